@@ -1,0 +1,156 @@
+"""``python -m trainer``: synthesize, inspect, convert, fit, evaluate, export.
+
+Human progress goes to stderr; ``--json`` prints one JSON document on stdout.
+Every user error is an ``NBTFError``: printed as one line, exit status 2, no traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from .errors import NBTFError, UsageError
+from .progress import say
+
+EXIT_USER_ERROR = 2
+
+
+def parse_crop(text: str | None) -> tuple[int, int, int, int] | None:
+    if text is None:
+        return None
+    try:
+        x, y, w, h = (int(v) for v in text.split(","))
+    except ValueError:
+        raise UsageError(f"--crop expects X,Y,W,H as four integers, got {text!r}") from None
+    return x, y, w, h
+
+
+def emit_json(doc) -> None:
+    json.dump(doc, sys.stdout, indent=2, default=_json_default)
+    sys.stdout.write("\n")
+
+
+def _json_default(o):
+    import numpy as np
+    if isinstance(o, np.integer):
+        return int(o)
+    if isinstance(o, np.floating):
+        return float(o)
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def open_source(path: str, crop: str | None = None, orientation: str | None = None):
+    from .formats import open_btf
+    opts = {"orientation": orientation} if orientation else {}
+    ds = open_btf(path, **opts)
+    c = parse_crop(crop)
+    return ds.crop(*c) if c else ds
+
+
+# -- commands -----------------------------------------------------------------------------------
+def cmd_synth(args) -> int:
+    from .formats import write_btf
+    from .sampling import parse_spec
+    from .synth import make_synthetic
+    sampling = parse_spec(args.sampling)
+    ds = make_synthetic(args.material, args.size, sampling, seed=args.seed)
+    say(f"synthesizing {ds.source}: {ds.n_configs:,} configurations -> {args.out} ({args.format})")
+    path = write_btf(ds, args.out, args.format, **({"overwrite": True} if args.overwrite else {}))
+    doc = {"output": str(path), "format": args.format, "material": args.material, "size": args.size,
+           "sampling": sampling.name, "configurations": sampling.n_configs, "seed": args.seed,
+           "cosine_included": ds.cosine_included}
+    if args.json:
+        emit_json(doc)
+    else:
+        say(f"wrote {path}")
+    return 0
+
+
+def cmd_info(args) -> int:
+    from .summary import describe, format_description
+    ds = open_source(args.src, args.crop, args.orientation)
+    d = describe(ds, sample=args.sample, show_progress=not args.json)
+    if args.json:
+        emit_json(d)
+    else:
+        print(format_description(d))
+    return 0
+
+
+def cmd_convert(args) -> int:
+    from .formats import write_btf
+    ds = open_source(args.src, args.crop, args.orientation)
+    say(f"converting {ds.source} ({ds.width} x {ds.height}, {ds.n_configs:,} configurations) -> {args.out}")
+    path = write_btf(ds, args.out, args.format, **({"overwrite": True} if args.overwrite else {}))
+    if args.json:
+        emit_json({"output": str(path), "format": args.format, "cosine_included": ds.cosine_included})
+    else:
+        say(f"wrote {path}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m trainer", description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    s = sub.add_parser("synth", help="write a synthetic BTF with closed-form ground truth")
+    s.add_argument("out")
+    s.add_argument("--material", default="fabric", help="fabric, leather, satin or lambert")
+    s.add_argument("--size", type=int, default=32, help="texels per side")
+    s.add_argument("--sampling", default="ubo2014:every=3",
+                   help="ubo2014, ubo2014:every=N, sparse[:N[:SEED]], grid:NL,NV, list:FILE.csv")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--format", choices=("images", "dfmf", "bdi"), default="images")
+    s.add_argument("--overwrite", action="store_true")
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(func=cmd_synth)
+
+    for name, func, hlp in (("info", cmd_info, "sizes, sampling, value statistics of a BTF source"),
+                            ("convert", cmd_convert, "convert any readable BTF source to a writable format")):
+        c = sub.add_parser(name, help=hlp)
+        c.add_argument("src")
+        if name == "convert":
+            c.add_argument("out")
+            c.add_argument("--format", choices=("images", "dfmf", "bdi"), default="images")
+            c.add_argument("--overwrite", action="store_true")
+        else:
+            c.add_argument("--sample", type=int, default=None,
+                           help="estimate statistics from N random values instead of a full scan")
+        c.add_argument("--crop", metavar="X,Y,W,H")
+        c.add_argument("--orientation", default=None, help="Bonn texel order (btflib, btfhh, transpose, ...)")
+        c.add_argument("--json", action="store_true")
+        c.set_defaults(func=func)
+
+    try:
+        from . import cli_fit
+    except ImportError:
+        cli_fit = None
+    if cli_fit is not None:
+        cli_fit.add_subcommands(sub)
+    try:
+        from . import demo
+    except ImportError:
+        demo = None
+    if demo is not None:
+        demo.add_subcommand(sub)
+    return p
+
+
+def run(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except NBTFError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_USER_ERROR
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+def main() -> int:
+    return run(sys.argv[1:])
