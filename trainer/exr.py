@@ -1,0 +1,165 @@
+"""The project's one OpenEXR helper: read and write named float channels.
+
+Arrays are (H, W) per channel, row 0 = top of the image (the order EXR stores
+scanlines in, ``INCREASING_Y``). Values are float32 on read whatever the
+stored pixel type (HALF, FLOAT or UINT). Writing uses ZIP compression, float32
+by default, float16 ("half") per channel on request.
+
+The ``OpenEXR`` package (3.x, its ``OpenEXR.File`` API) is imported lazily,
+because Blender does not ship it reliably; without it every call raises a
+``BTFFormatError`` saying so. Every failure is a ``BTFFormatError`` naming the
+file.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+from .errors import BTFFormatError
+
+HALF_MAX = 65504.0
+# float16 has a 10-bit mantissa: relative rounding error at most 2**-11 for normal numbers.
+HALF_REL_EPS = 2.0 ** -11
+HALF_MIN_NORMAL = 2.0 ** -14
+
+
+def _openexr(path):
+    try:
+        import OpenEXR  # noqa: PLC0415 (lazy: Blender may not ship it)
+    except ImportError:
+        raise BTFFormatError(path, "the OpenEXR Python package is not installed; "
+                                   "install it (pip install OpenEXR) to read or write .exr files") from None
+    return OpenEXR
+
+
+def write_exr(path: str | os.PathLike, channels: dict[str, np.ndarray], half: bool | dict[str, bool] = False) -> None:
+    """Write ``channels`` (name -> (H, W) array, all the same shape) as a scanline EXR.
+
+    ``half`` is one flag for all channels or a per-channel dict (missing names: float).
+    Non-finite values are written as they are (EXR can hold them); callers that
+    must not store them check first.
+    """
+    OpenEXR = _openexr(path)
+    if not channels:
+        raise BTFFormatError(path, "cannot write an EXR with no channels")
+    shape = None
+    prepared = {}
+    for name, arr in channels.items():
+        a = np.asarray(arr)
+        if a.ndim != 2:
+            raise BTFFormatError(path, f"channel {name!r}: expected a 2-D (H, W) array, got shape {a.shape}")
+        if shape is None:
+            shape = a.shape
+        elif a.shape != shape:
+            raise BTFFormatError(path, f"channel {name!r}: shape {a.shape} differs from {shape}")
+        if a.shape[0] < 1 or a.shape[1] < 1:
+            raise BTFFormatError(path, f"channel {name!r}: empty image {a.shape}")
+        use_half = half.get(name, False) if isinstance(half, dict) else bool(half)
+        with np.errstate(over="ignore", invalid="ignore"):
+            prepared[name] = np.ascontiguousarray(a, dtype=np.float16 if use_half else np.float32)
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    try:
+        f = OpenEXR.File(header, prepared)
+        f.write(os.fspath(path))
+    except (RuntimeError, ValueError, TypeError, OSError) as exc:
+        raise BTFFormatError(path, f"cannot write EXR: {exc}") from None
+
+
+def _open(path, header_only: bool):
+    OpenEXR = _openexr(path)
+    p = os.fspath(path)
+    if not os.path.exists(p):
+        raise BTFFormatError(path, "no such EXR file")
+    if not os.path.isfile(p):
+        raise BTFFormatError(path, "not a file")
+    try:
+        return OpenEXR.File(p, separate_channels=True, header_only=header_only)
+    except (RuntimeError, ValueError, OSError) as exc:
+        raise BTFFormatError(path, f"not a readable OpenEXR file (corrupt or truncated?): {exc}") from None
+
+
+def exr_size(path: str | os.PathLike) -> tuple[int, int]:
+    """(height, width) of an EXR from its header only (cheap)."""
+    f = _open(path, header_only=True)
+    try:
+        lo, hi = f.header()["dataWindow"]
+    except (KeyError, RuntimeError, ValueError, TypeError) as exc:
+        raise BTFFormatError(path, f"EXR header has no usable dataWindow: {exc}") from None
+    return int(hi[1]) - int(lo[1]) + 1, int(hi[0]) - int(lo[0]) + 1
+
+
+def read_exr(path: str | os.PathLike) -> dict[str, np.ndarray]:
+    """All channels of the first part: name -> float32 (H, W), row 0 = top."""
+    f = _open(path, header_only=False)
+    try:
+        chans = f.channels()
+        out = {}
+        for name, ch in chans.items():
+            px = np.asarray(ch.pixels)
+            if px.ndim != 2:
+                raise BTFFormatError(path, f"channel {name!r}: unexpected pixel array shape {px.shape}"
+                                           " (subsampled or deep channels are not supported)")
+            out[name] = px.astype(np.float32, copy=False)
+    except BTFFormatError:
+        raise
+    except (RuntimeError, ValueError, TypeError, AttributeError) as exc:
+        raise BTFFormatError(path, f"cannot read EXR pixels (corrupt or truncated?): {exc}") from None
+    if not out:
+        raise BTFFormatError(path, "EXR has no channels")
+    return out
+
+
+def write_rgba(path: str | os.PathLike, array: np.ndarray, half: bool = False) -> None:
+    """Write an (H, W, 3) RGB or (H, W, 4) RGBA image."""
+    a = np.asarray(array)
+    if a.ndim != 3 or a.shape[2] not in (3, 4):
+        raise BTFFormatError(path, f"expected an (H, W, 3) or (H, W, 4) image, got shape {a.shape}")
+    names = "RGBA"[: a.shape[2]]
+    write_exr(path, {n: a[:, :, i] for i, n in enumerate(names)}, half=half)
+
+
+def read_rgba(path: str | os.PathLike) -> np.ndarray:
+    """Read an RGB(A) EXR as float32 (H, W, 3) or (H, W, 4) (4 when it has an A channel).
+
+    A luminance-only image (channel ``Y``) is replicated to RGB. Channel names
+    may carry one common layer prefix (``diffuse.R``...).
+    """
+    chans = read_exr(path)
+    names = _find_rgba(chans)
+    if names is None:
+        raise BTFFormatError(path, f"EXR has no R, G, B channels (channels: {', '.join(sorted(chans))})")
+    return np.stack([chans[n] for n in names], axis=-1)
+
+
+def _find_rgba(chans: dict) -> list[str] | None:
+    for prefix in [""] + sorted({k.rsplit(".", 1)[0] + "." for k in chans if "." in k}):
+        if all(prefix + c in chans for c in "RGB"):
+            names = [prefix + c for c in "RGB"]
+            if prefix + "A" in chans:
+                names.append(prefix + "A")
+            return names
+    if "Y" in chans:
+        return ["Y", "Y", "Y"]
+    return None
+
+
+def half_roundtrip_ok(array: np.ndarray, rel_tol: float = 1e-3, abs_tol: float = 1e-6) -> bool:
+    """Whether storing ``array`` as float16 keeps every value within tolerance.
+
+    A value passes when ``|half(x) - x| <= abs_tol + rel_tol * |x|``. Values
+    above 65504 in magnitude are out of half range and fail; so do non-finite
+    values (they are not data). Tiny values lose precision as subnormals and
+    pass only where ``abs_tol`` covers it.
+    """
+    a = np.asarray(array, dtype=np.float64)
+    if a.size == 0:
+        return True
+    if not np.all(np.isfinite(a)):
+        return False
+    if np.max(np.abs(a)) > HALF_MAX:
+        return False
+    with np.errstate(over="ignore"):
+        back = a.astype(np.float16).astype(np.float64)
+    return bool(np.all(np.abs(back - a) <= abs_tol + rel_tol * np.abs(a)))
