@@ -53,12 +53,14 @@ def open_source(path: str, crop: str | None = None, orientation: str | None = No
 # -- commands -----------------------------------------------------------------------------------
 def cmd_synth(args) -> int:
     from .formats import write_btf
+    from .ground_truth import write_sidecar
     from .sampling import parse_spec
     from .synth import make_synthetic
     sampling = parse_spec(args.sampling)
     ds = make_synthetic(args.material, args.size, sampling, seed=args.seed)
     say(f"synthesizing {ds.source}: {ds.n_configs:,} configurations -> {args.out} ({args.format})")
     path = write_btf(ds, args.out, args.format, **({"overwrite": True} if args.overwrite else {}))
+    write_sidecar(path, args.material, args.size, args.seed, ds.texel_size_mm)
     doc = {"output": str(path), "format": args.format, "material": args.material, "size": args.size,
            "sampling": sampling.name, "configurations": sampling.n_configs, "seed": args.seed,
            "cosine_included": ds.cosine_included}

@@ -1,0 +1,455 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""Decoder weights -> a self-contained OSL shader for a Cycles Script node (pure Python, no bpy).
+
+The shader implements ``trainer.decoder.evaluate`` followed by
+``trainer.preprocess.inverse_log`` (de-whitening with the per-texel
+statistics), for exactly the lights it is generated for.
+
+Sockets (PascalCase; every parameter has a default and ``help`` metadata):
+
+* ``Latents{g}`` (color) and ``Latents{g}Alpha`` (float): latent group ``g``
+  holds latents ``4g .. 4g+3``; the colour carries ``4g, 4g+1, 4g+2`` and the
+  alpha ``4g+3``. One RGBA float image per group feeds them (Image Texture
+  Color -> ``Latents{g}``, Alpha -> ``Latents{g}Alpha``, Non-Color,
+  ``alpha_mode = 'CHANNEL_PACKED'``). A group with fewer than 4 latents has
+  no alpha socket (unused colour channels are ignored). See
+  :func:`latent_sockets`.
+* ``StatsMean``, ``StatsStd`` (color): the whitening statistics of the texel.
+* ``Normal`` (normal, default ``N``) and ``Tangent`` (vector, from a Tangent
+  node in UV-map mode; if zero, ``dPdu`` is used) define the tangent frame
+  ``(t, b = n x t, n)``; ``Rotation`` (radians) turns it about ``n``:
+  ``t' = cos(r) t - sin(r) b``, which matches a UV mapping rotated by ``r``.
+* Per light ``i`` (:func:`light_sockets`): sun ``Light{i}Direction`` (world,
+  towards the light); point and spot ``Light{i}Position``; spot also
+  ``Light{i}SpotDirection`` (world, the way the spot shines), ``Light{i}SpotSize``
+  (full cone angle, radians), ``Light{i}SpotBlend``; all ``Light{i}Color`` =
+  light colour x strength (sun: irradiance in W/m^2; point, spot: power in W,
+  irradiance ``P / (4 pi d^2)``, as Cycles does for radius 0).
+* ``Shadows`` (checkbox) and ``ShadowOffset``: a ``trace()`` shadow test from
+  ``P + ShadowOffset * Ng`` (key-light mode only; CPU only).
+* ``AmbientStrength``: weight of the ambient term built from the texel's mean
+  reflectance ``a = clamp(pi * (exp(StatsMean) - LOG_EPS) * c, 0, 1)``
+  (``c = 2`` where the cosine is included, the hemispherical mean of cos being
+  1/2; 1 otherwise).
+* Output ``BSDF`` (closure).
+
+The view direction is ``wo = normalize(I)``: Cycles sets ``I`` to the
+direction towards the viewer (``sd->wi``), not along the ray as the OSL
+specification has it (measured: tests/test_cycles_parity.py).
+
+Modes:
+
+* ``key_lights``: ``BSDF = emission(sum_i f_cos(wi_i, wo) * E_i * V_i)
+  + AmbientStrength * a * diffuse(n)``, with ``f_cos = value`` where the asset's
+  values include the light cosine and ``value * cos(theta_i)`` otherwise.
+  The modeled lights must be light-linked away from the object (the material
+  builder does this), so the ambient closure only sees the world, indirect
+  light and unmodeled lights.
+* ``key_closure``: exactly one light, the key light.
+  ``BSDF = (pi * f(wi_key, wo)) * diffuse(n) + AmbientStrength * a * emission()``
+  with ``f = f_cos / max(cos(theta_i), 1e-4)``: exact for the key light
+  (Cycles multiplies by cos theta_i and E and supplies shadows); other lights
+  get a plausible response. The ambient is an emission (a uniform ambient
+  radiance of ``AmbientStrength``) so the key light is not counted twice.
+
+Numerics: directions are normalized with a guard (a zero vector stays zero,
+as ``trainer.decoder.normalize``); the decoder output is de-whitened, NaN
+mapped to ``LOG_MIN`` and clamped to ``[LOG_MIN, LOG_MAX]`` before ``exp``
+exactly as ``inverse_log``; zero below the horizon (light or view); the final
+colours are made finite and non-negative before they leave the shader.
+Names that reach the source are sanitized (:func:`sanitize_identifier`,
+:func:`sanitize_text`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import re
+
+import numpy as np
+
+try:  # inside the extension package (Blender) or the test alias package
+    from ..trainer.decoder import ACTIVATIONS, LEAKY_SLOPE, DecoderWeights
+    from ..trainer.preprocess import LOG_EPS, LOG_MAX, LOG_MIN
+except ImportError:  # `osl` imported as a top-level package (repository root on sys.path)
+    from trainer.decoder import ACTIVATIONS, LEAKY_SLOPE, DecoderWeights
+    from trainer.preprocess import LOG_EPS, LOG_MAX, LOG_MIN
+
+LIGHT_KINDS = ("sun", "point", "spot")
+MODES = ("key_lights", "key_closure")
+# A point or spot light of power P (W) gives irradiance P * POINT_IRRADIANCE_FACTOR / d^2
+# at normal incidence in Cycles (radius 0; measured, 1 / (4 pi)).
+POINT_IRRADIANCE_FACTOR = 1.0 / (4.0 * math.pi)
+CLOSURE_COS_FLOOR = 1e-4
+MAX_RADIANCE = 1e8
+
+
+@dataclasses.dataclass(frozen=True)
+class LightSpec:
+    """One light the shader models. ``kind``: sun | point | spot; ``name`` is informational."""
+
+    kind: str
+    name: str = ""
+
+    def __post_init__(self) -> None:
+        if self.kind not in LIGHT_KINDS:
+            raise ValueError(f"light {self.name!r}: unsupported kind {self.kind!r}; "
+                             f"supported: {', '.join(LIGHT_KINDS)}")
+
+
+@dataclasses.dataclass
+class GeneratorOptions:
+    mode: str = "key_lights"
+    cosine_included: bool = True
+    shader_name: str = "nbtf_decoder"
+    asset_name: str = ""
+    shadow_offset: float = 1e-3
+    ambient_strength: float = 0.0
+
+    def validate(self) -> None:
+        if self.mode not in MODES:
+            raise ValueError(f"unknown mode {self.mode!r}; known: {', '.join(MODES)}")
+        if not (math.isfinite(self.shadow_offset) and self.shadow_offset >= 0):
+            raise ValueError("shadow_offset must be finite and >= 0")
+        if not math.isfinite(self.ambient_strength):
+            raise ValueError("ambient_strength must be finite")
+
+
+def sanitize_identifier(name: str, prefix: str = "nbtf") -> str:
+    """An OSL-safe identifier from any string: [A-Za-z0-9_], not starting with a digit, not empty."""
+    s = re.sub(r"[^A-Za-z0-9_]", "_", str(name))
+    s = re.sub(r"_+", "_", s).strip("_")
+    if not s:
+        s = prefix
+    if s[0].isdigit():
+        s = f"{prefix}_{s}"
+    return s[:63]
+
+
+def sanitize_text(text: str, limit: int = 80) -> str:
+    """Text safe inside an OSL string literal or comment: only [A-Za-z0-9 _.,:()+=^/-], others become '_'."""
+    s = re.sub(r"[^A-Za-z0-9 _.,:()+=^/-]", "_", str(text))
+    return s[:limit]
+
+
+def latent_sockets(latent_dim: int) -> list[tuple[str, str, list[int]]]:
+    """[(socket name, 'color' | 'float', latent indices)] in group order."""
+    out = []
+    for g in range((latent_dim + 3) // 4):
+        idx = list(range(4 * g, min(4 * g + 4, latent_dim)))
+        out.append((f"Latents{g}", "color", idx[:3]))
+        if len(idx) == 4:
+            out.append((f"Latents{g}Alpha", "float", idx[3:]))
+    return out
+
+
+def light_sockets(index: int, kind: str) -> dict[str, str]:
+    """Role -> socket name of light ``index``.
+
+    Roles: direction, position, color, spot_direction, spot_size, spot_blend.
+    """
+    p = f"Light{index}"
+    if kind == "sun":
+        return {"direction": f"{p}Direction", "color": f"{p}Color"}
+    if kind == "point":
+        return {"position": f"{p}Position", "color": f"{p}Color"}
+    if kind == "spot":
+        return {"position": f"{p}Position", "color": f"{p}Color", "spot_direction": f"{p}SpotDirection",
+                "spot_size": f"{p}SpotSize", "spot_blend": f"{p}SpotBlend"}
+    raise ValueError(f"unsupported light kind {kind!r}")
+
+
+def _f(x: float) -> str:
+    v = float(np.float32(x))
+    if not math.isfinite(v):
+        raise ValueError("non-finite constant")
+    s = f"{v:.9g}"
+    if not any(c in s for c in ".e"):
+        s += ".0"
+    return s
+
+
+def _array(name: str, values: np.ndarray, per_line: int = 8) -> str:
+    flat = np.asarray(values, dtype=np.float32).ravel()
+    lines = []
+    for i in range(0, flat.size, per_line):
+        lines.append("        " + ", ".join(_f(v) for v in flat[i:i + per_line]))
+    return f"    float {name}[{flat.size}] = {{\n" + ",\n".join(lines) + "\n    };"
+
+
+def _activation_body(name: str) -> str:
+    if name == "relu":
+        return "return max(x, 0.0);"
+    if name == "leaky_relu":
+        return f"return x > 0.0 ? x : {_f(LEAKY_SLOPE)} * x;"
+    if name == "tanh":
+        return "return tanh(x);"
+    raise ValueError(f"unknown activation {name!r}; known: {', '.join(ACTIVATIONS)}")
+
+
+_HELPERS = """\
+float nbtf_activation(float x)
+{
+    %(act)s
+}
+
+/* d / max(|d|, 1e-12): a zero (or tiny) vector stays (close to) zero, never NaN. */
+vector nbtf_normalize(vector d)
+{
+    float len = length(d);
+    if (!(len > 1e-12))
+        return vector(0.0);
+    return d / len;
+}
+
+/* Stereographic projection of a tangent-space direction, z clamped to >= 0 first. */
+void nbtf_stereographic(vector d, output float s0, output float s1)
+{
+    vector u = nbtf_normalize(d);
+    float z = max(u[2], 0.0);
+    s0 = u[0] / (1.0 + z);
+    s1 = u[1] / (1.0 + z);
+}
+
+/* inverse_log of one de-whitened channel: NaN -> LOG_MIN, clamp, exp, minus LOG_EPS, >= 0. */
+float nbtf_inverse_log(float z)
+{
+    float v = isnan(z) ? %(log_min)s : z;
+    v = clamp(v, %(log_min)s, %(log_max)s);
+    return max(exp(v) - %(log_eps)s, 0.0);
+}
+
+float nbtf_finite(float x, float hi)
+{
+    if (isnan(x))
+        return 0.0;
+    return clamp(x, 0.0, hi);
+}
+
+color nbtf_finite_color(color c, float hi)
+{
+    return color(nbtf_finite(c[0], hi), nbtf_finite(c[1], hi), nbtf_finite(c[2], hi));
+}
+
+/* Cycles' spot cone: smoothstep((cos_angle - cos_half) / ((1 - cos_half) * blend)), hard edge for blend 0. */
+float nbtf_spot_attenuation(vector to_surface, vector spot_direction, float spot_size, float spot_blend)
+{
+    float cos_half = cos(0.5 * clamp(spot_size, 0.0, M_PI));
+    float c = dot(nbtf_normalize(to_surface), nbtf_normalize(spot_direction));
+    if (c <= cos_half)
+        return 0.0;
+    float width = (1.0 - cos_half) * max(spot_blend, 0.0);
+    if (width <= 0.0)
+        return 1.0;
+    return smoothstep(0.0, 1.0, (c - cos_half) / width);
+}
+"""
+
+
+def _param(decl: str, help_text: str, extra: str = "") -> str:
+    meta = f'string help = "{sanitize_text(help_text, 200)}"'
+    if extra:
+        meta += ", " + extra
+    return f"    {decl} [[ {meta} ]]"
+
+
+def generate_osl(decoder: DecoderWeights, lights: list[LightSpec], options: GeneratorOptions | None = None) -> str:
+    """OSL source for ``decoder`` lit by exactly ``lights`` (see the module docstring)."""
+    options = options or GeneratorOptions()
+    options.validate()
+    decoder.validate()
+    lights = list(lights)
+    for light in lights:
+        if not isinstance(light, LightSpec):
+            raise TypeError(f"lights must be LightSpec, got {type(light).__name__}")
+    if options.mode == "key_closure" and len(lights) != 1:
+        raise ValueError(f"key_closure mode needs exactly one key light, got {len(lights)}")
+    if options.mode == "key_lights" and not lights:
+        raise ValueError("key_lights mode needs at least one light")
+
+    k = decoder.latent_dim
+    n_layers = len(decoder.weights)
+    max_width = max([k + 4] + [w.shape[0] for w in decoder.weights])
+    shader = sanitize_identifier(options.shader_name)
+    closure = options.mode == "key_closure"
+
+    params = []
+    for sock, typ, idx in latent_sockets(k):
+        which = ", ".join(str(i) for i in idx)
+        if typ == "color":
+            params.append(_param(f"color {sock} = color(0.0)",
+                                 f"Latents {which} (Image Texture Color; Non-Color float image)"))
+        else:
+            params.append(_param(f"float {sock} = 0.0", f"Latent {which} (Image Texture Alpha; Channel Packed)"))
+    params.append(_param("color StatsMean = color(0.0)", "Per-texel mean of the log ABRDF (whitening)"))
+    params.append(_param("color StatsStd = color(1.0)", "Per-texel standard deviation of the log ABRDF (whitening)"))
+    params.append(_param("normal Normal = N", "Shading normal"))
+    params.append(_param("vector Tangent = vector(0.0)",
+                         "Tangent along the UV map's U (Tangent node, UV Map); zero: dPdu"))
+    params.append(_param("float Rotation = 0.0", "Material rotation about the normal (radians)",
+                         'string unit = "radians"'))
+    if not closure:
+        params.append(_param("int Shadows = 0", "Shadow test with trace() for the modeled lights (CPU only)",
+                             'string widget = "checkBox"'))
+        params.append(_param(f"float ShadowOffset = {_f(options.shadow_offset)}",
+                             "Shadow ray origin offset along the geometric normal (scene units)"))
+    params.append(_param(f"float AmbientStrength = {_f(options.ambient_strength)}",
+                         "Weight of the ambient term from the texel's mean reflectance"))
+    for i, light in enumerate(lights):
+        socks = light_sockets(i, light.kind)
+        who = sanitize_text(f"{light.kind} light {light.name}".strip(), 60)
+        if "direction" in socks:
+            params.append(_param(f"vector {socks['direction']} = vector(0.0, 0.0, 1.0)",
+                                 f"{who}: world direction towards the light"))
+        if "position" in socks:
+            params.append(_param(f"point {socks['position']} = point(0.0, 0.0, 1.0)", f"{who}: world position"))
+        if "spot_direction" in socks:
+            params.append(_param(f"vector {socks['spot_direction']} = vector(0.0, 0.0, -1.0)",
+                                 f"{who}: world direction the spot shines in"))
+            params.append(_param(f"float {socks['spot_size']} = {_f(math.radians(45))}",
+                                 f"{who}: full cone angle (radians)", 'string unit = "radians"'))
+            params.append(_param(f"float {socks['spot_blend']} = 0.15", f"{who}: cone edge softness"))
+        unit = "irradiance (W/m^2)" if light.kind == "sun" else "power (W)"
+        params.append(_param(f"color {socks['color']} = color(1.0)", f"{who}: colour x {unit}"))
+    params.append("    output closure color BSDF = 0")
+
+    out = []
+    out.append("// SPDX-License-Identifier: GPL-3.0-or-later")
+    out.append("/* Neural BTF decoder shader, generated by osl/generator.py: do not edit.")
+    out.append(f" * Asset: {sanitize_text(options.asset_name) or '(unnamed)'}")
+    out.append(f" * Decoder: {k + 4} -> {' -> '.join(str(w) for w in decoder.hidden_widths)} -> 3, "
+               f"activation {decoder.activation}, {decoder.n_parameters} parameters")
+    out.append(f" * Mode: {options.mode}; lights: {', '.join(l.kind for l in lights)}; "
+               f"cosine included: {'yes' if options.cosine_included else 'no'} */")
+    out.append("")
+    out.append(_HELPERS % {"act": _activation_body(decoder.activation), "log_min": _f(LOG_MIN),
+                           "log_max": _f(LOG_MAX), "log_eps": _f(LOG_EPS)})
+    out.append(f"shader {shader}(")
+    out.append(",\n".join(params))
+    out.append(")")
+    out.append("{")
+    body = []
+    for i, (w, b) in enumerate(zip(decoder.weights, decoder.biases)):
+        body.append(_array(f"W{i}", np.asarray(w)))
+        body.append(_array(f"b{i}", np.asarray(b)))
+    body.append(f"""
+    /* Tangent frame: n, t (from the UV tangent, else dPdu, else any perpendicular), b = n x t. */
+    vector n = nbtf_normalize(Normal);
+    if (length(n) == 0.0)
+        n = nbtf_normalize(N);
+    if (length(n) == 0.0)
+        n = vector(0.0, 0.0, 1.0);
+    vector t = nbtf_normalize(Tangent - n * dot(n, Tangent));
+    if (length(t) == 0.0)
+        t = nbtf_normalize(dPdu - n * dot(n, dPdu));
+    if (length(t) == 0.0) {{
+        vector a = fabs(n[0]) < 0.9 ? vector(1.0, 0.0, 0.0) : vector(0.0, 1.0, 0.0);
+        t = nbtf_normalize(a - n * dot(n, a));
+    }}
+    vector bt = cross(n, t);
+    float cr = cos(Rotation);
+    float sr = sin(Rotation);
+    vector tr = cr * t - sr * bt;
+    bt = cross(n, tr);
+    t = tr;
+
+    /* Cycles sets I to the direction towards the viewer (sd->wi), not along the ray as the OSL spec says. */
+    vector wo_world = nbtf_normalize(I);
+    vector wo = vector(dot(wo_world, t), dot(wo_world, bt), dot(wo_world, n));
+
+    float x[{max_width}];
+    float y[{max_width}];
+    float lat[{k}];""")
+    for sock, typ, idx in latent_sockets(k):
+        if typ == "color":
+            for c, j in enumerate(idx):
+                body.append(f"    lat[{j}] = {sock}[{c}];")
+        else:
+            body.append(f"    lat[{idx[0]}] = {sock};")
+    body.append(f"""    float so0, so1;
+    nbtf_stereographic(wo, so0, so1);
+
+    /* Lights: tangent-space direction towards each light and its irradiance at normal incidence. */
+    vector light_wi[{len(lights)}];
+    color light_e[{len(lights)}];""")
+    for i, light in enumerate(lights):
+        s = light_sockets(i, light.kind)
+        body.append(f"    {{ /* light {i}: {light.kind} {sanitize_text(light.name, 40)} */")
+        if light.kind == "sun":
+            body.append(f"        vector l = nbtf_normalize({s['direction']});")
+            body.append(f"        color e = {s['color']};")
+            body.append("        float maxdist = 1.0e30;")
+        else:
+            body.append(f"        vector to_light = {s['position']} - P;")
+            body.append("        float d2 = dot(to_light, to_light);")
+            body.append("        vector l = nbtf_normalize(to_light);")
+            body.append(f"        color e = d2 > 1e-20 ? {s['color']} * ({_f(POINT_IRRADIANCE_FACTOR)} / d2)"
+                        " : color(0.0);")
+            body.append("        float maxdist = sqrt(d2);")
+            if light.kind == "spot":
+                body.append(f"        e *= nbtf_spot_attenuation(-to_light, {s['spot_direction']}, "
+                            f"{s['spot_size']}, {s['spot_blend']});")
+        if not closure:
+            body.append("        if (Shadows && (e[0] != 0.0 || e[1] != 0.0 || e[2] != 0.0) && dot(l, Ng) > 0.0) {")
+            body.append("            point origin = P + ShadowOffset * nbtf_normalize(Ng);")
+            body.append("            if (trace(origin, l, \"maxdist\", max(maxdist - ShadowOffset, 0.0)))")
+            body.append("                e = color(0.0);")
+            body.append("        }")
+        body.append(f"        light_wi[{i}] = vector(dot(l, t), dot(l, bt), dot(l, n));")
+        body.append(f"        light_e[{i}] = e;")
+        body.append("    }")
+    body.append(f"""
+    color radiance = color(0.0);
+    color key_albedo = color(0.0);
+    for (int li = 0; li < {len(lights)}; ++li) {{
+        vector wi = light_wi[li];
+        if (!(wi[2] > 0.0 && wo[2] > 0.0))
+            continue;
+        for (int j = 0; j < {k}; ++j)
+            x[j] = lat[j];
+        nbtf_stereographic(wi, x[{k}], x[{k + 1}]);
+        x[{k + 2}] = so0;
+        x[{k + 3}] = so1;""")
+    widths = [k + 4] + [w.shape[0] for w in decoder.weights]
+    src, dst = "x", "y"
+    for i in range(n_layers):
+        # y = act(W x + b), W (nout, nin) row-major (torch Linear layout): loops over constant arrays
+        # (a helper function taking the arrays measured the same cost, within noise).
+        nin, nout = widths[i], widths[i + 1]
+        value = "nbtf_activation(acc)" if i < n_layers - 1 else "acc"
+        body.append(f"""        for (int o = 0; o < {nout}; ++o) {{ /* layer {i}: {nin} -> {nout} */
+            float acc = b{i}[o];
+            int row = o * {nin};
+            for (int i = 0; i < {nin}; ++i)
+                acc += W{i}[row + i] * {src}[i];
+            {dst}[o] = {value};
+        }}""")
+        src, dst = dst, src
+    body.append(f"""        color value = color(nbtf_inverse_log({src}[0] * StatsStd[0] + StatsMean[0]),
+                            nbtf_inverse_log({src}[1] * StatsStd[1] + StatsMean[1]),
+                            nbtf_inverse_log({src}[2] * StatsStd[2] + StatsMean[2]));""")
+    if options.cosine_included:
+        body.append("        color f_cos = value;")
+    else:
+        body.append("        color f_cos = value * wi[2];")
+    if closure:
+        body.append(f"        key_albedo = M_PI * f_cos / max(wi[2], {_f(CLOSURE_COS_FLOOR)});")
+    else:
+        body.append("        radiance += f_cos * light_e[li];")
+    body.append("    }")
+    mean_factor = 2.0 if options.cosine_included else 1.0
+    body.append(f"""
+    color ambient_albedo = color(0.0);
+    for (int c = 0; c < 3; ++c)
+        ambient_albedo[c] = clamp(M_PI * {_f(mean_factor)} * nbtf_inverse_log(StatsMean[c]), 0.0, 1.0);
+    float ambient = nbtf_finite(AmbientStrength, {_f(MAX_RADIANCE)});""")
+    if closure:
+        body.append(f"    BSDF = nbtf_finite_color(key_albedo, {_f(MAX_RADIANCE)}) * diffuse(n)"
+                    f" + (ambient * ambient_albedo) * emission();")
+    else:
+        body.append(f"    BSDF = nbtf_finite_color(radiance, {_f(MAX_RADIANCE)}) * emission()"
+                    f" + (ambient * ambient_albedo) * diffuse(n);")
+    out.extend(body)
+    out.append("}")
+    return "\n".join(out) + "\n"

@@ -1,0 +1,642 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""Comparison renders: one scene, each BTF representation, images, errors, timings, report.
+
+Run either way (arguments after ``--``):
+
+    blender -b [scene.blend] --python render_cmp.py -- --src BTF --asset A.nbtf ... --out DIR
+    python render_cmp.py -- --src BTF --asset A.nbtf ... --out DIR        (bpy module)
+
+Methods: ``reference`` (for a synthetic source the closed-form ground truth, for a
+measured source barycentric interpolation of the measured data), ``neural`` and
+``pca`` (one render per asset given), ``lambert`` (mean albedo, diffuse BSDF).
+
+The reference is evaluated in numpy at each pixel's shading point, read from a
+Cycles render of the same scene with AOV passes (UV, shading normal, tangent,
+view vector): the same geometry, camera and pixel centres as every other render,
+but exact values rather than a second approximation of the BTF.
+
+All renders use direct light only from the key light (no bounces), a tiny pixel
+filter (so each pixel samples its centre, like the AOV pass) and no denoiser, so
+differences are the representations' own.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import importlib.util
+import json
+import math
+import os
+import pathlib
+import resource
+import sys
+import time
+
+ROOT = pathlib.Path(__file__).resolve().parent
+if str(ROOT) not in sys.path:  # running as a script, not as the extension
+    sys.path.insert(0, str(ROOT))
+
+import numpy as np  # noqa: E402
+
+METHODS = ("reference", "neural", "pca", "lambert")
+AOVS = ("uv", "normal", "tangent", "incoming")
+PACKAGE_ALIAS = "neural_btf"
+
+
+class CmpError(Exception):
+    """A problem found before rendering: printed as one line, exit status 2."""
+
+
+# -- arguments ------------------------------------------------------------------------------------
+def script_args(argv: list[str]) -> list[str]:
+    return argv[argv.index("--") + 1:] if "--" in argv else []
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="render_cmp.py", description="render one scene with each BTF representation")
+    p.add_argument("--src", help="BTF source (image folder, .btf, .zip, .binary); default: the embedded fabric")
+    p.add_argument("--asset", action="append", default=[], help="a .nbtf asset (repeatable)")
+    p.add_argument("--methods", default="reference,neural,pca,lambert",
+                   help=f"comma-separated subset of {', '.join(METHODS)}")
+    p.add_argument("--samples", type=int, default=16)
+    p.add_argument("--resolution", default="256x192", help="WxH pixels")
+    p.add_argument("--out", default="render_out")
+    p.add_argument("--blend", help="open this .blend first (when run as python with the bpy module)")
+    p.add_argument("--light-theta", type=float, default=50.0, help="key light elevation from zenith (deg)")
+    p.add_argument("--light-phi", type=float, default=30.0)
+    p.add_argument("--strength", type=float, default=3.0, help="sun strength (irradiance)")
+    p.add_argument("--tiles", type=float, default=3.0, help="texture repeats across the cloth")
+    return p
+
+
+def parse_resolution(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+        if w < 8 or h < 8 or w > 8192 or h > 8192:
+            raise ValueError
+    except ValueError:
+        raise CmpError(f"--resolution expects WxH between 8 and 8192, got {text!r}") from None
+    return w, h
+
+
+# -- package access (the add-on modules use relative imports) ----------------------------------------
+def addon_package():
+    """The repository root imported as a package, so blender_addon's relative imports resolve."""
+    if PACKAGE_ALIAS in sys.modules:
+        return sys.modules[PACKAGE_ALIAS]
+    spec = importlib.util.spec_from_file_location(PACKAGE_ALIAS, ROOT / "__init__.py",
+                                                  submodule_search_locations=[str(ROOT)])
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[PACKAGE_ALIAS] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def addon_module(name: str):
+    addon_package()
+    return importlib.import_module(f"{PACKAGE_ALIAS}.{name}")
+
+
+# -- validation (everything before the first render) ---------------------------------------------
+def validate(args) -> dict:
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    unknown = [m for m in methods if m not in METHODS]
+    if unknown:
+        raise CmpError(f"unknown method(s) {', '.join(unknown)}; known: {', '.join(METHODS)}")
+    if args.samples < 1:
+        raise CmpError("--samples must be at least 1")
+    res = parse_resolution(args.resolution)
+    asset_mod = addon_module("trainer.asset")
+    errors_mod = addon_module("trainer.errors")
+    assets = []
+    for a in args.asset:
+        try:
+            assets.append(asset_mod.read_asset(a))
+        except errors_mod.NBTFError as exc:
+            raise CmpError(f"cannot use asset: {exc}") from None
+    if any(m in methods for m in ("neural", "pca")) and not assets:
+        methods = [m for m in methods if m not in ("neural", "pca")]
+    out = pathlib.Path(args.out).resolve()
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".write_probe"
+        probe.write_text("ok")
+        probe.unlink()
+    except OSError as exc:
+        raise CmpError(f"{out}: output folder cannot be written: {exc.strerror or exc}") from None
+    source = load_source(args.src)
+    for a in assets:
+        if (a.height, a.width) != (source["dataset"].height, source["dataset"].width):
+            raise CmpError(f"{a.path}: asset texel grid {a.width} x {a.height} differs from the source's "
+                           f"{source['dataset'].width} x {source['dataset'].height}")
+    return {"methods": methods, "resolution": res, "assets": assets, "out": out, "source": source}
+
+
+def load_source(src: str | None) -> dict:
+    formats = addon_module("trainer.formats")
+    synth = addon_module("trainer.synth")
+    errors_mod = addon_module("trainer.errors")
+    sampling_mod = addon_module("trainer.sampling")
+    try:
+        if src is None:
+            ds = synth.make_synthetic("fabric", 32, sampling_mod.parse_spec("ubo2014:every=3"), seed=0)
+            return {"dataset": ds, "ground_truth": ds, "label": ds.source}
+        ds = formats.open_btf(src)
+    except errors_mod.NBTFError as exc:
+        raise CmpError(str(exc)) from None
+    try:
+        truth = addon_module("trainer.ground_truth").load_ground_truth(src, ds.sampling)
+    except errors_mod.NBTFError as exc:
+        raise CmpError(str(exc)) from None
+    return {"dataset": ds, "ground_truth": truth, "label": ds.source}
+
+
+# -- scene ------------------------------------------------------------------------------------------
+def build_default_scene(bpy, args, resolution):
+    """A cloth draped over a sphere, a key sun, a camera. Returns (cloth object, sun object)."""
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    scene = bpy.context.scene
+    mesh = bpy.data.meshes.new("Cloth")
+    n = 96
+    xs = np.linspace(-1.6, 1.6, n)
+    verts, faces, uvs = [], [], []
+    for j, y in enumerate(xs):
+        for i, x in enumerate(xs):
+            r = math.hypot(x, y)
+            z = math.sqrt(max(0.0, 1.0 - r * r)) if r < 1.0 else 0.0
+            drape = 0.55 * math.exp(-((r - 1.0) ** 2) / 0.12) * (r >= 1.0)
+            z = max(z, drape) + 0.04 * math.sin(3.0 * x) * math.cos(2.0 * y)  # folds
+            verts.append((x, y, z))
+    for j in range(n - 1):
+        for i in range(n - 1):
+            a = j * n + i
+            faces.append((a, a + 1, a + n + 1, a + n))
+    mesh.from_pydata(verts, [], faces)
+    uv = mesh.uv_layers.new(name="UVMap")
+    for poly in mesh.polygons:
+        for li in poly.loop_indices:
+            vi = mesh.loops[li].vertex_index
+            uvs.append(((vi % n) / (n - 1) * args.tiles, (vi // n) / (n - 1) * args.tiles))
+    uv.data.foreach_set("uv", np.asarray(uvs, dtype=np.float32).ravel())
+    for poly in mesh.polygons:
+        poly.use_smooth = True
+    cloth = bpy.data.objects.new("Cloth", mesh)
+    scene.collection.objects.link(cloth)
+
+    sun_data = bpy.data.lights.new("Key", "SUN")
+    sun_data.energy = args.strength
+    sun_data.angle = 0.0
+    sun = bpy.data.objects.new("Key", sun_data)
+    th, ph = math.radians(args.light_theta), math.radians(args.light_phi)
+    sun.rotation_euler = (th, 0.0, ph + math.pi / 2)
+    scene.collection.objects.link(sun)
+
+    cam = bpy.data.objects.new("Camera", bpy.data.cameras.new("Camera"))
+    cam.location = (0.0, -4.2, 3.4)
+    cam.rotation_euler = (math.radians(52), 0.0, 0.0)
+    scene.collection.objects.link(cam)
+    scene.camera = cam
+    configure_render(scene, resolution)
+    return cloth, sun
+
+
+def configure_render(scene, resolution):
+    scene.render.engine = "CYCLES"
+    scene.cycles.device = "CPU"
+    scene.cycles.shading_system = True           # OSL
+    scene.cycles.use_denoising = False
+    scene.cycles.max_bounces = 0                  # direct light only: every method sees the same light
+    scene.cycles.filter_width = 0.01              # pixel centres, like the AOV pass
+    scene.cycles.use_adaptive_sampling = False
+    scene.render.resolution_x, scene.render.resolution_y = resolution
+    scene.render.resolution_percentage = 100
+    scene.render.film_transparent = True
+    scene.view_settings.view_transform = "Standard"
+    scene.view_settings.look = "None"
+    scene.view_settings.exposure = 0.0
+    scene.view_settings.gamma = 1.0
+    if scene.world is None:
+        scene.world = bpy_module().data.worlds.new("World")
+    scene.world.color = (0.0, 0.0, 0.0)
+
+
+def bpy_module():
+    import bpy
+    return bpy
+
+
+def find_scene_objects(bpy):
+    """In a user's .blend: the active (or first) mesh object and the first sun/point/spot light."""
+    scene = bpy.context.scene
+    obj = bpy.context.view_layer.objects.active
+    if obj is None or obj.type != "MESH":
+        obj = next((o for o in scene.objects if o.type == "MESH"), None)
+    light = next((o for o in scene.objects if o.type == "LIGHT" and o.data.type in ("SUN", "POINT", "SPOT")), None)
+    if obj is None or light is None or scene.camera is None:
+        raise CmpError("the scene needs a mesh object, a sun/point/spot light and a camera")
+    if not obj.data.uv_layers:
+        raise CmpError(f"object {obj.name!r} has no UV map")
+    return obj, light
+
+
+# -- rendering --------------------------------------------------------------------------------------
+class StatsProbe:
+    """Cycles' own peak memory, read from the render_stats handler strings."""
+
+    def __init__(self, bpy):
+        self.bpy, self.peak_mb = bpy, 0.0
+
+    def __call__(self, stats):
+        import re
+        m = re.search(r"Peak[: ]+([\d.]+)\s*([MG])", str(stats))
+        if m:
+            self.peak_mb = max(self.peak_mb, float(m.group(1)) * (1024 if m.group(2) == "G" else 1))
+
+    def __enter__(self):
+        self.bpy.app.handlers.render_stats.append(self)
+        return self
+
+    def __exit__(self, *exc):
+        if self in self.bpy.app.handlers.render_stats:
+            self.bpy.app.handlers.render_stats.remove(self)
+
+
+def render_to_exr(bpy, scene, path: pathlib.Path, samples: int, multilayer: bool = False) -> dict:
+    scene.cycles.samples = samples
+    s = scene.render.image_settings
+    s.media_type = "MULTI_LAYER_IMAGE" if multilayer else "IMAGE"
+    s.file_format = "OPEN_EXR"
+    s.color_depth = "32"
+    s.exr_codec = "ZIP"
+    if not multilayer:
+        s.color_mode = "RGBA"
+    scene.render.filepath = str(path)
+    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    with StatsProbe(bpy) as probe:
+        t0 = time.perf_counter()
+        bpy.ops.render.render(write_still=True)
+        seconds = time.perf_counter() - t0
+    rss1 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return {"seconds": seconds, "seconds_per_sample": seconds / samples, "samples": samples,
+            "cycles_peak_mb": probe.peak_mb or None, "process_peak_rss_mb": rss1 / 1024,
+            "process_peak_growth_mb": (rss1 - rss0) / 1024}
+
+
+def read_rgba(path: pathlib.Path) -> np.ndarray:
+    import OpenEXR
+    with OpenEXR.File(str(path)) as f:
+        ch = f.channels()
+        if "RGBA" in ch:
+            return np.asarray(ch["RGBA"].pixels, dtype=np.float32)
+        if "RGB" in ch:
+            rgb = np.asarray(ch["RGB"].pixels, dtype=np.float32)
+            return np.concatenate([rgb, np.ones_like(rgb[..., :1])], axis=-1)
+        return np.stack([np.asarray(ch[c].pixels, dtype=np.float32) for c in "RGBA"], axis=-1)
+
+
+def read_multilayer(path: pathlib.Path) -> dict[str, np.ndarray]:
+    import OpenEXR
+    out = {}
+    with OpenEXR.File(str(path)) as f:
+        for part in f.parts:
+            for name, ch in part.channels.items():
+                out[name.split(".")[-1] if "." in name else name] = np.asarray(ch.pixels, dtype=np.float32)
+    return out
+
+
+def write_rgb_exr(path: pathlib.Path, rgb: np.ndarray) -> None:
+    import OpenEXR
+    hdr = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    with OpenEXR.File(hdr, {"RGB": np.ascontiguousarray(rgb[..., :3], dtype=np.float32)}) as f:
+        f.write(str(path))
+
+
+def srgb_png(path: pathlib.Path, rgb: np.ndarray, alpha: np.ndarray | None = None) -> None:
+    from PIL import Image
+    x = np.clip(np.nan_to_num(rgb[..., :3]), 0.0, 1.0)
+    x = np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
+    img = (x * 255 + 0.5).astype(np.uint8)
+    if alpha is not None:
+        img = np.concatenate([img, (np.clip(alpha, 0, 1)[..., None] * 255 + 0.5).astype(np.uint8)], axis=-1)
+    Image.fromarray(img).save(path)
+
+
+def error_png(path: pathlib.Path, err: np.ndarray, scale: float) -> None:
+    """Signed error of the luminance as a diverging colour map (blue = too dark, red = too bright)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    from matplotlib import colormaps
+    from PIL import Image
+    lum = err[..., :3] @ np.array([0.2126, 0.7152, 0.0722])
+    rgba = colormaps["RdBu_r"](np.clip(0.5 + 0.5 * lum / max(scale, 1e-12), 0, 1))
+    Image.fromarray((rgba[..., :3] * 255 + 0.5).astype(np.uint8)).save(path)
+
+
+# -- materials --------------------------------------------------------------------------------------
+def aov_material(bpy, scene):
+    """Writes the shading point's UV, normal, tangent and view vector into AOV passes."""
+    for name in AOVS:
+        if name not in scene.view_layers[0].aovs:
+            aov = scene.view_layers[0].aovs.add()
+            aov.name, aov.type = name, "COLOR"
+    mat = bpy.data.materials.new("NBTF_AOV_probe")
+    nt = mat.node_tree
+    nt.nodes.clear()
+    geo = nt.nodes.new("ShaderNodeNewGeometry")
+    tc = nt.nodes.new("ShaderNodeTexCoord")
+    tan = nt.nodes.new("ShaderNodeTangent")
+    tan.direction_type = "UV_MAP"
+    tan.uv_map = "UVMap"
+    out = nt.nodes.new("ShaderNodeOutputMaterial")
+    em = nt.nodes.new("ShaderNodeEmission")
+    em.inputs["Strength"].default_value = 0.0
+    nt.links.new(em.outputs[0], out.inputs["Surface"])
+    for name, socket in (("uv", tc.outputs["UV"]), ("normal", geo.outputs["Normal"]),
+                         ("tangent", tan.outputs["Tangent"]), ("incoming", geo.outputs["Incoming"])):
+        node = nt.nodes.new("ShaderNodeOutputAOV")
+        node.aov_name = name
+        nt.links.new(socket, node.inputs["Color"])
+    return mat
+
+
+def lambert_material(bpy, albedo: np.ndarray, tiles_node_uv: bool = True):
+    """Diffuse BSDF whose colour is the per-texel mean albedo (Closest filtering, tiled by the UVs)."""
+    h, w, _ = albedo.shape
+    img = bpy.data.images.new("NBTF_lambert_albedo", w, h, alpha=True, float_buffer=True)
+    img.colorspace_settings.name = "Non-Color"
+    rgba = np.concatenate([albedo, np.ones((h, w, 1), np.float32)], axis=-1)
+    img.pixels.foreach_set(np.ascontiguousarray(rgba[::-1]).ravel())  # Blender stores rows bottom-up
+    img.pack()
+    mat = bpy.data.materials.new("NBTF_lambert")
+    nt = mat.node_tree
+    nt.nodes.clear()
+    tex = nt.nodes.new("ShaderNodeTexImage")
+    tex.image, tex.interpolation, tex.extension = img, "Closest", "REPEAT"
+    dif = nt.nodes.new("ShaderNodeBsdfDiffuse")
+    out = nt.nodes.new("ShaderNodeOutputMaterial")
+    nt.links.new(tex.outputs["Color"], dif.inputs["Color"])
+    nt.links.new(dif.outputs[0], out.inputs["Surface"])
+    return mat
+
+
+def mean_albedo(ds, max_configs: int = 400) -> np.ndarray:
+    """Per-texel albedo of the best Lambertian fit: pi * mean of f over (a subset of) configurations."""
+    idx = np.linspace(0, ds.n_configs - 1, min(max_configs, ds.n_configs)).astype(int)
+    vals = ds.block(0, 0, ds.height, ds.width, idx).astype(np.float64)
+    if ds.cosine_included:
+        cos_l = np.maximum(np.cos(ds.sampling.light_theta[idx]), 1e-3)
+        vals = vals / cos_l[None, None, :, None]
+    return (np.pi * vals.mean(axis=2)).astype(np.float32)
+
+
+def assign(obj, mat):
+    obj.data.materials.clear()
+    obj.data.materials.append(mat)
+
+
+# -- reference from the AOV pass --------------------------------------------------------------------
+def tangent_frames(aov: dict[str, np.ndarray]):
+    n = aov["normal"][..., :3].astype(np.float64)
+    t = aov["tangent"][..., :3].astype(np.float64)
+    n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
+    t -= n * np.sum(t * n, axis=-1, keepdims=True)
+    t /= np.maximum(np.linalg.norm(t, axis=-1, keepdims=True), 1e-12)
+    b = np.cross(n, t)
+    return t, b, n
+
+
+def to_tangent(v, t, b, n):
+    return np.stack([np.sum(v * t, -1), np.sum(v * b, -1), np.sum(v * n, -1)], axis=-1)
+
+
+def reference_image(aov, sun_dir_world: np.ndarray, strength: float, truth, dataset) -> np.ndarray:
+    """Radiance at each pixel from the closed-form BTF (or interpolated measurement) under the key sun."""
+    alpha = aov["uv"][..., 3] if aov["uv"].shape[-1] == 4 else np.ones(aov["uv"].shape[:2])
+    covered = alpha > 0.5
+    t, b, n = tangent_frames(aov)
+    wo = to_tangent(aov["incoming"][..., :3].astype(np.float64), t, b, n)
+    wi = to_tangent(np.broadcast_to(sun_dir_world, wo.shape), t, b, n)
+    uv = aov["uv"][..., :2].astype(np.float64)
+    u = np.mod(uv[..., 0], 1.0)
+    v = np.mod(uv[..., 1], 1.0)
+    # texel (0, 0) is the top-left of the map; UV v = 1 is the top of an image in Blender
+    tx = np.clip((u * dataset.width).astype(int), 0, dataset.width - 1)
+    ty = np.clip(((1.0 - v) * dataset.height).astype(int), 0, dataset.height - 1)
+    img = np.zeros(wo.shape, dtype=np.float64)
+    sel = covered
+    if truth is not None:
+        vals = truth.evaluate_uv(u[sel], v[sel], wi[sel], wo[sel])
+    else:
+        interp_mod = addon_module("trainer.interpolate")
+        it = interp_mod.Interpolator(dataset.sampling)
+        cfg, wts = it.weights(wi[sel], wo[sel])
+        flat = (ty[sel] * dataset.width + tx[sel])
+        vals = np.zeros((flat.size, 3))
+        for j in range(cfg.shape[1]):
+            vals += wts[:, j:j + 1] * dataset.values(flat, cfg[:, j])
+        up = (wi[sel][:, 2] > 0) & (wo[sel][:, 2] > 0)
+        vals *= up[:, None]
+    vals = np.asarray(vals, dtype=np.float64)
+    if not dataset.cosine_included and truth is None:
+        vals = vals * np.maximum(wi[sel][:, 2:3], 0.0)
+    img[sel] = vals * strength
+    return np.concatenate([img, covered[..., None].astype(np.float64)], axis=-1).astype(np.float32)
+
+
+# -- report -----------------------------------------------------------------------------------------
+def rmse(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:
+    d = (a[..., :3] - b[..., :3])[mask]
+    return float(np.sqrt(np.mean(d ** 2))) if d.size else float("nan")
+
+
+def write_report(out: pathlib.Path, report: dict) -> None:
+    tmp = out / "report.json.tmp"
+    tmp.write_text(json.dumps(report, indent=2))
+    os.replace(tmp, out / "report.json")
+    lines = [f"# Render comparison: {report['source']}", "",
+             f"{report['resolution'][0]} x {report['resolution'][1]} px, {report['samples']} samples, "
+             f"key sun at theta {report['light']['theta_deg']} deg, strength {report['light']['strength']}; "
+             "direct light only.", "",
+             "| method | status | render s | s / sample | RMSE vs reference | stored coefficients | bytes on disk |",
+             "|---|---|---:|---:|---:|---:|---:|"]
+    for r in report["renders"]:
+        def fmt(key, spec, r=r):
+            v = r.get(key)
+            return format(v, spec) if isinstance(v, (int, float)) and v is not None else "-"
+        lines.append(f"| {r['label']} | {r['status']} | {fmt('seconds', '.2f')} | {fmt('seconds_per_sample', '.4f')} "
+                     f"| {fmt('rmse', '.5f')} | {fmt('coefficients', ',')} | {fmt('bytes_on_disk', ',')} |")
+    missing = [r["label"] for r in report["renders"] if r["status"] != "done"]
+    lines += ["", f"Missing: {', '.join(missing)}" if missing else "All renders done.", ""]
+    for key, title in (("contact_sheet", "Contact sheet"), ("pareto", "Speed / accuracy")):
+        if report.get(key):
+            lines += [f"![{title}]({os.path.basename(report[key])})", ""]
+    (out / "report.md").write_text("\n".join(lines))
+
+
+def contact_sheet(out: pathlib.Path, renders: list[dict]) -> str | None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from PIL import Image
+    done = [r for r in renders if r["status"] == "done"]
+    if not done:
+        return None
+    rows = 2 if any(r.get("error_png") for r in done) else 1
+    fig, axes = plt.subplots(rows, len(done), figsize=(3.2 * len(done), 2.9 * rows), squeeze=False)
+    for i, r in enumerate(done):
+        ax = axes[0, i]
+        ax.imshow(Image.open(out / r["png"]))
+        sub = f"{r['seconds']:.1f} s" + (f", RMSE {r['rmse']:.4f}" if r.get("rmse") is not None else "")
+        ax.set_title(f"{r['label']}\n{sub}", fontsize=9)
+        ax.axis("off")
+        if rows == 2:
+            axes[1, i].axis("off")
+            if r.get("error_png"):
+                axes[1, i].imshow(Image.open(out / r["error_png"]))
+                axes[1, i].set_title("signed error (luminance)", fontsize=8)
+    fig.tight_layout()
+    path = out / "contact_sheet.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return str(path)
+
+
+def pareto_plot(out: pathlib.Path, renders: list[dict]) -> str | None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    pts = [r for r in renders if r["status"] == "done" and r.get("rmse") is not None and r["method"] != "reference"]
+    if not pts:
+        return None
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 4))
+    for r in pts:
+        a1.scatter(r["seconds_per_sample"] * 1000, r["rmse"])
+        a1.annotate(r["label"], (r["seconds_per_sample"] * 1000, r["rmse"]), fontsize=8)
+        if r.get("coefficients"):
+            a2.scatter(r["coefficients"], r["rmse"])
+            a2.annotate(r["label"], (r["coefficients"], r["rmse"]), fontsize=8)
+    a1.set_xlabel("render time per sample (ms)")
+    a2.set_xlabel("stored coefficients")
+    a2.set_xscale("log")
+    for a in (a1, a2):
+        a.set_ylabel("RMSE vs reference (linear radiance)")
+        a.grid(alpha=0.3)
+    fig.suptitle("Speed / accuracy / storage")
+    fig.tight_layout()
+    path = out / "pareto.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return str(path)
+
+
+# -- main -------------------------------------------------------------------------------------------
+def plan(cfg) -> list[dict]:
+    items = []
+    for m in cfg["methods"]:
+        if m in ("neural", "pca"):
+            for a in cfg["assets"]:
+                if a.method == m:
+                    k = a.latents.shape[-1] if a.latents is not None else a.pca_coeffs.shape[-1]
+                    items.append({"method": m, "label": f"{m}({k}) {a.name}", "asset": a})
+        else:
+            items.append({"method": m, "label": m})
+    for i, it in enumerate(items):
+        it["file"] = f"{i:02d}_{it['method']}"
+    return items
+
+
+def run(argv: list[str]) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        cfg = validate(args)
+    except CmpError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    import bpy
+    bpy_env = addon_module("blender_addon.bpy_env")
+    bpy_env.setup()
+    out, res = cfg["out"], cfg["resolution"]
+    if args.blend:
+        bpy.ops.wm.open_mainfile(filepath=args.blend)
+    if args.blend or len(bpy.data.objects) > 0 and bpy.data.filepath:
+        try:
+            obj, light = find_scene_objects(bpy)
+        except CmpError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        configure_render(bpy.context.scene, res)
+    else:
+        obj, light = build_default_scene(bpy, args, res)
+    scene = bpy.context.scene
+    items = plan(cfg)
+    report = {"source": cfg["source"]["label"], "resolution": list(res), "samples": args.samples,
+              "light": {"theta_deg": args.light_theta, "phi_deg": args.light_phi, "strength": light.data.energy},
+              "renders": [{"method": i["method"], "label": i["label"], "status": "missing"} for i in items]}
+    write_report(out, report)
+
+    # a Blender sun shines along its local -Z: the direction towards it is local +Z
+    sun_dir = np.array(light.matrix_world.to_3x3().col[2], dtype=np.float64)
+    sun_dir /= np.linalg.norm(sun_dir)
+    strength = float(light.data.energy)
+    ds = cfg["source"]["dataset"]
+
+    print("rendering the geometry (AOV) pass", file=sys.stderr)
+    assign(obj, aov_material(bpy, scene))
+    aov_info = render_to_exr(bpy, scene, out / "aov_pass.exr", 1, multilayer=True)
+    aov = read_multilayer(out / "aov_pass.exr")
+    reference = reference_image(aov, sun_dir, strength, cfg["source"]["ground_truth"], ds)
+    mask = reference[..., 3] > 0.5
+    peak = float(np.percentile(reference[..., :3][mask], 99)) if mask.any() else 1.0
+
+    material_mod = None
+    try:
+        for entry, it in zip(report["renders"], items):
+            print(f"rendering {it['label']}", file=sys.stderr)
+            exr = out / f"{it['file']}.exr"
+            if it["method"] == "reference":
+                write_rgb_exr(exr, reference)
+                img, info = reference, {"seconds": aov_info["seconds"], "seconds_per_sample": None,
+                                        "note": "AOV pass render time + numpy evaluation"}
+            else:
+                if it["method"] == "lambert":
+                    mat = lambert_material(bpy, mean_albedo(ds))
+                else:
+                    material_mod = material_mod or addon_module("blender_addon.material")
+                    mat = material_mod.build_material(it["asset"], obj, lights=[light], mode="key_lights",
+                                                      representation=it["method"])
+                assign(obj, mat)
+                info = render_to_exr(bpy, scene, exr, args.samples)
+                img = read_rgba(exr)
+                if it.get("asset") is not None:
+                    counts = it["asset"].manifest.get("coefficients", {})
+                    info["coefficients"] = counts.get("total")
+                    info["bytes_on_disk"] = it["asset"].manifest.get("bytes_on_disk") or sum(
+                        f.stat().st_size for f in pathlib.Path(it["asset"].path).iterdir() if f.is_file())
+            entry.update(info)
+            entry["exr"] = exr.name
+            entry["png"] = f"{it['file']}.png"
+            srgb_png(out / entry["png"], img[..., :3] / max(peak, 1e-6) * 0.8, img[..., 3] if img.shape[-1] > 3 else None)
+            if it["method"] != "reference":
+                err = img[..., :3] - reference[..., :3]
+                write_rgb_exr(out / f"{it['file']}_error.exr", err)
+                error_png(out / f"{it['file']}_error.png", err * mask[..., None], scale=0.25 * peak)
+                entry["error_exr"] = f"{it['file']}_error.exr"
+                entry["error_png"] = f"{it['file']}_error.png"
+                entry["rmse"] = rmse(img, reference, mask)
+                entry["finite"] = bool(np.isfinite(img).all())
+            entry["status"] = "done"
+            write_report(out, report)
+    except KeyboardInterrupt:
+        print("interrupted: the report lists what is missing", file=sys.stderr)
+        write_report(out, report)
+        return 130
+    report["contact_sheet"] = contact_sheet(out, report["renders"])
+    report["pareto"] = pareto_plot(out, report["renders"])
+    write_report(out, report)
+    print(f"Report: {out / 'report.md'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(run(script_args(sys.argv)))

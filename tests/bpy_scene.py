@@ -1,0 +1,267 @@
+"""Test helpers for Cycles renders with the bpy module (tiny, deterministic, OSL on).
+
+Import scheme: the add-on's modules use relative imports (``from .. import
+trainer``), so they must be imported as sub-modules of the extension package.
+:func:`package` registers the repository root as a package named
+``neural_btf`` (its ``id`` in blender_manifest.toml) and tests import
+``neural_btf.blender_addon.material`` etc. Everything a test hands to those
+modules (DecoderWeights, Whitening, Asset) must come from the same package
+(``nb.trainer...``), not from the top-level ``trainer`` import.
+
+The scene: a 2 x 2 m plane at the origin (UV 0..1), an orthographic camera
+straight above it whose frame is exactly the plane, so an N x N texel map
+renders to N x N pixels with pixel centres on texel centres; 1 sample, a
+0.01 px pixel filter, Standard view transform, no denoiser, black world.
+"""
+
+from __future__ import annotations
+
+import importlib
+import importlib.util
+import math
+import os
+import sys
+
+import numpy as np
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+PACKAGE = "neural_btf"
+
+
+def package():
+    """The repository root as the package ``neural_btf`` (idempotent)."""
+    if PACKAGE in sys.modules:
+        return sys.modules[PACKAGE]
+    spec = importlib.util.spec_from_file_location(PACKAGE, os.path.join(ROOT, "__init__.py"),
+                                                  submodule_search_locations=[ROOT])
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[PACKAGE] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def load(name: str):
+    """Import ``neural_btf.<name>`` (e.g. ``blender_addon.material``)."""
+    package()
+    return importlib.import_module(f"{PACKAGE}.{name}")
+
+
+def have_bpy_osl() -> bool:
+    try:
+        import bpy  # noqa: PLC0415
+    except ImportError:
+        return False
+    return bool(getattr(bpy.app.build_options, "cycles_osl", False))
+
+
+def reset_scene(resolution: int = 8, plane_size: float = 2.0):
+    """Empty factory scene with the plane and the camera; returns (scene, plane, camera)."""
+    import bpy  # noqa: PLC0415
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    scene = bpy.context.scene
+    scene.render.engine = "CYCLES"
+    scene.cycles.device = "CPU"
+    scene.cycles.shading_system = True
+    scene.cycles.samples = 1
+    scene.cycles.use_adaptive_sampling = False
+    scene.cycles.use_denoising = False
+    scene.cycles.filter_width = 0.01
+    scene.cycles.seed = 0
+    scene.cycles.max_bounces = 0
+    scene.cycles.sample_clamp_direct = 0.0
+    scene.cycles.sample_clamp_indirect = 0.0
+    scene.render.threads_mode = "FIXED"
+    scene.render.threads = 2
+    scene.render.film_transparent = False
+    scene.render.resolution_x = resolution
+    scene.render.resolution_y = resolution
+    scene.render.resolution_percentage = 100
+    scene.render.use_simplify = False
+    scene.view_settings.view_transform = "Standard"
+    scene.view_settings.look = "None"
+    scene.view_settings.exposure = 0.0
+    scene.view_settings.gamma = 1.0
+    scene.display_settings.display_device = "sRGB"
+    world = bpy.data.worlds.new("black")
+    if world.node_tree is None:
+        world.use_nodes = True
+    world.node_tree.nodes["Background"].inputs["Strength"].default_value = 0.0
+    scene.world = world
+
+    bpy.ops.mesh.primitive_plane_add(size=plane_size, location=(0.0, 0.0, 0.0))
+    plane = bpy.context.active_object
+    plane.name = "BTFPlane"
+
+    cam_data = bpy.data.cameras.new("OrthoCam")
+    cam_data.type = "ORTHO"
+    cam_data.ortho_scale = plane_size
+    cam_data.clip_start = 0.01
+    cam_data.clip_end = 100.0
+    cam = bpy.data.objects.new("OrthoCam", cam_data)
+    scene.collection.objects.link(cam)
+    cam.location = (0.0, 0.0, 5.0)
+    cam.rotation_euler = (0.0, 0.0, 0.0)
+    scene.camera = cam
+    return scene, plane, cam
+
+
+def tilt_camera(cam, theta_deg: float, phi_deg: float = 0.0, distance: float = 5.0) -> np.ndarray:
+    """Put the camera on the sphere at (theta, phi) looking at the origin; returns wo (unit, world)."""
+    from mathutils import Vector  # noqa: PLC0415
+
+    th, ph = math.radians(theta_deg), math.radians(phi_deg)
+    wo = np.array([math.sin(th) * math.cos(ph), math.sin(th) * math.sin(ph), math.cos(th)])
+    cam.location = Vector(tuple(distance * wo))
+    cam.rotation_euler = Vector(tuple(-wo)).to_track_quat("-Z", "Y").to_euler()
+    return wo
+
+
+def add_sun(scene, direction, strength: float = 1.0, color=(1.0, 1.0, 1.0), name: str = "Sun"):
+    """A sun whose light arrives from ``direction`` (world, towards the light)."""
+    import bpy  # noqa: PLC0415
+
+    data = bpy.data.lights.new(name, "SUN")
+    data.energy = strength
+    data.color = color
+    data.angle = 0.0
+    obj = bpy.data.objects.new(name, data)
+    scene.collection.objects.link(obj)
+    point_sun(obj, direction)
+    return obj
+
+
+def point_sun(obj, direction) -> None:
+    from mathutils import Vector  # noqa: PLC0415
+
+    d = Vector(tuple(float(v) for v in direction)).normalized()
+    # A sun shines along its local -Z: its +Z axis must point towards the light.
+    obj.rotation_euler = d.to_track_quat("Z", "Y").to_euler()
+
+
+def add_point(scene, location, power: float = 100.0, color=(1.0, 1.0, 1.0), name: str = "Point"):
+    import bpy  # noqa: PLC0415
+
+    data = bpy.data.lights.new(name, "POINT")
+    data.energy = power
+    data.color = color
+    data.shadow_soft_size = 0.0
+    obj = bpy.data.objects.new(name, data)
+    scene.collection.objects.link(obj)
+    obj.location = location
+    return obj
+
+
+def render(scene, path: str) -> dict[str, np.ndarray]:
+    """Render to a 32-bit float EXR and read it back: channel -> (H, W) float32, row 0 = top."""
+    import bpy  # noqa: PLC0415
+
+    scene.render.filepath = path
+    settings = scene.render.image_settings
+    settings.file_format = "OPEN_EXR"
+    settings.color_depth = "32"
+    settings.exr_codec = "ZIP"
+    settings.color_mode = "RGBA"
+    bpy.ops.render.render(write_still=True)
+    import OpenEXR  # noqa: PLC0415
+
+    f = OpenEXR.File(path, separate_channels=True)
+    return {name: np.asarray(ch.pixels, dtype=np.float32) for name, ch in f.channels().items()}
+
+
+def rgb(channels: dict[str, np.ndarray]) -> np.ndarray:
+    return np.stack([channels["R"], channels["G"], channels["B"]], axis=-1)
+
+
+def random_decoder(latent_dim: int, hidden: list[int], activation: str = "relu", seed: int = 0,
+                   weight_scale: float = 1.0, cls=None):
+    """A random DecoderWeights (He-like scale), from ``neural_btf.trainer.decoder`` unless ``cls`` is given."""
+    if cls is None:
+        cls = load("trainer.decoder").DecoderWeights
+    rng = np.random.default_rng(seed)
+    dims = [latent_dim + 4] + list(hidden) + [3]
+    ws = [(weight_scale * rng.normal(0.0, 1.0 / np.sqrt(dims[i]), (dims[i + 1], dims[i]))).astype(np.float32)
+          for i in range(len(dims) - 1)]
+    bs = [rng.normal(0.0, 0.1, dims[i + 1]).astype(np.float32) for i in range(len(dims) - 1)]
+    return cls(latent_dim, ws, bs, activation)
+
+
+def random_asset(height: int = 8, width: int | None = None, latent_dim: int = 6, hidden=(32, 32),
+                 activation: str = "relu", seed: int = 0, cosine_included: bool = True, name: str = "test asset",
+                 uniform: bool = False, texel_size_mm: float | None = None, weight_scale: float = 1.0):
+    """A neural ``Asset`` with random decoder, latents and whitening (uniform: the same for every texel)."""
+    width = width or height
+    asset_mod = load("trainer.asset")
+    Whitening = load("trainer.preprocess").Whitening
+    AngularSampling = load("trainer.sampling").AngularSampling
+    rng = np.random.default_rng(seed + 1000)
+    shape = (1, 1) if uniform else (height, width)
+    lat = rng.normal(0.0, 1.0, shape + (latent_dim,)).astype(np.float32)
+    mean = rng.normal(-1.5, 0.5, shape + (3,)).astype(np.float32)
+    std = rng.uniform(0.2, 1.0, shape + (3,)).astype(np.float32)
+    if uniform:
+        lat = np.broadcast_to(lat, (height, width, latent_dim)).copy()
+        mean = np.broadcast_to(mean, (height, width, 3)).copy()
+        std = np.broadcast_to(std, (height, width, 3)).copy()
+    sampling = AngularSampling(np.zeros(1), np.zeros(1), np.zeros(1), np.zeros(1))
+    dec = random_decoder(latent_dim, list(hidden), activation, seed, weight_scale)
+    return asset_mod.Asset(name, "neural", height, width, sampling, cosine_included, texel_size_mm,
+                           Whitening(mean, std), latents=lat, decoder=dec)
+
+
+def reference(asset, wi, wo, irradiance) -> np.ndarray:
+    """numpy f_cos * E per texel: (H, W, 3). ``wi``/``wo``: (3,) or (H, W, 3) tangent-space; E scalar or (H, W[, 3])."""
+    dec_mod = load("trainer.decoder")
+    pre = load("trainer.preprocess")
+    H, W, k = asset.latents.shape
+    wi = np.broadcast_to(np.asarray(wi, dtype=np.float64), (H, W, 3)).reshape(-1, 3)
+    wo = np.broadcast_to(np.asarray(wo, dtype=np.float64), (H, W, 3)).reshape(-1, 3)
+    wi = dec_mod.normalize(wi)
+    wo = dec_mod.normalize(wo)
+    y = dec_mod.evaluate(asset.decoder, asset.latents.reshape(-1, k), wi, wo)
+    value = pre.inverse_log(y * asset.whitening.std.reshape(-1, 3) + asset.whitening.mean.reshape(-1, 3))
+    value = value * dec_mod.horizon_mask(wi, wo)[:, None]
+    if not asset.cosine_included:
+        value = value * np.maximum(wi[:, 2:3], 0.0)
+    e = np.asarray(irradiance, dtype=np.float64)
+    if e.ndim >= 2:
+        e = e.reshape(H * W, -1)
+    return (value * e).reshape(H, W, 3)
+
+
+def texel_centres(height: int, width: int, plane_size: float = 2.0) -> np.ndarray:
+    """World positions (H, W, 3) of the texel centres on the plane, row 0 = top (+y)."""
+    xs = -plane_size / 2 + (np.arange(width) + 0.5) * plane_size / width
+    ys = plane_size / 2 - (np.arange(height) + 0.5) * plane_size / height
+    X, Y = np.meshgrid(xs, ys)
+    return np.stack([X, Y, np.zeros_like(X)], axis=-1)
+
+
+def direction(theta_deg: float, phi_deg: float) -> np.ndarray:
+    th, ph = math.radians(theta_deg), math.radians(phi_deg)
+    return np.array([math.sin(th) * math.cos(ph), math.sin(th) * math.sin(ph), math.cos(th)])
+
+
+def random_pca_asset(height: int = 8, k: int = 8, seed: int = 0, cosine_included: bool = True,
+                     name: str = "pca asset"):
+    """A PCA ``Asset`` on a small product sampling with random basis, mean, coefficients and whitening."""
+    asset_mod = load("trainer.asset")
+    Whitening = load("trainer.preprocess").Whitening
+    AngularSampling = load("trainer.sampling").AngularSampling
+    rng = np.random.default_rng(seed + 2000)
+    lt = np.radians([0.0, 30.0, 30.0, 30.0, 60.0, 60.0, 60.0, 60.0, 80.0, 80.0, 80.0])
+    lp = np.radians([0.0, 0.0, 120.0, 240.0, 45.0, 135.0, 225.0, 315.0, 0.0, 120.0, 240.0])
+    sampling = AngularSampling.product(lt, lp, lt[:8], lp[:8])
+    c = sampling.n_configs
+    basis = (rng.normal(0.0, 1.0, (k, c, 3)) / np.sqrt(c)).astype(np.float32)
+    mean_cfg = rng.normal(0.0, 0.3, (c, 3)).astype(np.float32)
+    coeffs = rng.normal(0.0, 2.0, (height, height, k)).astype(np.float32)
+    mean = rng.normal(-1.5, 0.5, (height, height, 3)).astype(np.float32)
+    std = rng.uniform(0.2, 1.0, (height, height, 3)).astype(np.float32)
+    return asset_mod.Asset(name, "pca", height, height, sampling, cosine_included, None, Whitening(mean, std),
+                           pca_coeffs=coeffs, pca_basis=basis, pca_mean=mean_cfg)
+
+
+def inverse_stereographic(sx: float, sy: float) -> np.ndarray:
+    r2 = sx * sx + sy * sy
+    return np.array([2 * sx, 2 * sy, 1.0 - r2]) / (1.0 + r2)

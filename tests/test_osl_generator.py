@@ -1,0 +1,155 @@
+"""osl.generator: structure of the generated source (pure Python) and compilation with Cycles' oslc (bpy)."""
+
+from __future__ import annotations
+
+import re
+
+import bpy_scene as bs
+import numpy as np
+import pytest
+
+from osl import generator
+from osl.generator import GeneratorOptions, LightSpec, generate_osl
+from trainer.decoder import DecoderWeights
+
+ARCHS = [(8, (32, 32), "relu"), (8, (64, 64, 64), "leaky_relu"), (8, (106, 106, 106, 106), "tanh"),
+         (3, (16,), "relu"), (13, (32, 32), "tanh")]
+
+
+def _decoder(k, hidden, act, seed=0):
+    return bs.random_decoder(k, list(hidden), act, seed, cls=DecoderWeights)
+
+
+def _params(src: str) -> list[str]:
+    head = src[src.index("shader "):]
+    head = head[head.index("(") + 1:head.index("\n)\n")]
+    return [line.strip() for line in head.splitlines() if line.strip()]
+
+
+def test_header_helpers_above_shader_and_loops():
+    src = generate_osl(_decoder(8, (32, 32), "relu"), [LightSpec("sun")])
+    assert src.splitlines()[0] == "// SPDX-License-Identifier: GPL-3.0-or-later"
+    assert src.index("float nbtf_activation") < src.index("shader ")
+    assert "#include" not in src  # self-contained
+    assert src.count("acc += W") == 3  # one loop nest per layer, inside one loop over lights
+    assert "for (int li = 0; li < 1; ++li)" in src
+    # weights are constant arrays, not unrolled arithmetic
+    sizes = [int(m) for m in re.findall(r"float W\d+\[(\d+)\]", src)]
+    assert sizes == [12 * 32, 32 * 32, 32 * 3]
+
+
+def test_weights_round_trip_exactly_as_float32():
+    dec = _decoder(5, (7,), "tanh", seed=3)
+    src = generate_osl(dec, [LightSpec("point")])
+    for i, (w, b) in enumerate(zip(dec.weights, dec.biases)):
+        for name, arr in ((f"W{i}", w), (f"b{i}", b)):
+            body = re.search(rf"float {name}\[\d+\] = \{{(.*?)\}};", src, re.S).group(1)
+            vals = np.array([float(v) for v in body.replace("\n", " ").split(",")], dtype=np.float32)
+            np.testing.assert_array_equal(vals, np.asarray(arr, np.float32).ravel())
+
+
+def test_every_parameter_has_a_default_help_and_pascal_case_name():
+    src = generate_osl(_decoder(8, (32, 32), "relu"), [LightSpec("sun"), LightSpec("point"), LightSpec("spot")])
+    params = _params(src)
+    assert params[-1] == "output closure color BSDF = 0"
+    for p in params[:-1]:
+        m = re.match(r"(color|float|int|vector|point|normal) ([A-Za-z0-9]+) = ([^\[]+) "
+                     r"\[\[ string help = \"[^\"]+\"", p)
+        assert m, p
+        assert m.group(2)[0].isupper(), p
+    names = [re.match(r"\w+ (\w+)", p).group(1) for p in params[:-1]]
+    for expected in ("Latents0", "Latents0Alpha", "Latents1", "Latents1Alpha", "StatsMean", "StatsStd", "Tangent",
+                     "Rotation", "Shadows", "ShadowOffset", "AmbientStrength", "Light0Direction", "Light0Color",
+                     "Light1Position", "Light2SpotDirection", "Light2SpotSize", "Light2SpotBlend"):
+        assert expected in names
+
+
+def test_latent_sockets_group_four_per_image():
+    assert generator.latent_sockets(5) == [("Latents0", "color", [0, 1, 2]), ("Latents0Alpha", "float", [3]),
+                                           ("Latents1", "color", [4])]
+    assert [s for s, _, _ in generator.latent_sockets(8)] == ["Latents0", "Latents0Alpha", "Latents1",
+                                                              "Latents1Alpha"]
+
+
+def test_code_only_for_the_lights_given():
+    dec = _decoder(4, (16,), "relu")
+    one = generate_osl(dec, [LightSpec("sun")])
+    assert "Light1" not in one and "Position" not in one
+    three = generate_osl(dec, [LightSpec("sun"), LightSpec("sun"), LightSpec("spot")])
+    assert "Light2SpotSize" in three and "Light3" not in three
+    assert "trace(" in three
+    closure = generate_osl(dec, [LightSpec("point")], GeneratorOptions(mode="key_closure"))
+    assert "trace(" not in closure and "diffuse(n)" in closure and "Shadows" not in closure
+
+
+def test_clamps_and_guards_present():
+    src = generate_osl(_decoder(4, (16,), "relu"), [LightSpec("sun")])
+    assert "isnan" in src and "clamp(v, " in src
+    assert "wi[2] > 0.0 && wo[2] > 0.0" in src
+    assert "nbtf_finite_color(radiance" in src
+
+
+def test_names_are_sanitized():
+    evil = 'x"; } shader evil() { /* */ \\ \n'
+    src = generate_osl(_decoder(4, (16,), "relu"), [LightSpec("sun", evil)],
+                       GeneratorOptions(shader_name="3 bad-name " + evil, asset_name=evil))
+    assert "shader nbtf_3_bad_name_x_shader_evil(" in src
+    assert [line for line in src.splitlines() if line.startswith("shader ")] == [
+        "shader nbtf_3_bad_name_x_shader_evil("]
+    clean = generator.sanitize_text(evil)
+    assert not any(c in clean for c in "{};*\"\\\n")
+    for line in src.splitlines():
+        if "evil" in line and not line.startswith("shader "):
+            assert clean[:20] in line and line.count('"') in (0, 2), line
+    for line in src.splitlines():
+        if line.lstrip().startswith(("/*", "*")) or "help" in line:
+            assert "\\" not in line
+    assert generator.sanitize_identifier("") == "nbtf"
+    assert generator.sanitize_identifier("9lives") == "nbtf_9lives"
+
+
+def test_bad_inputs_raise():
+    dec = _decoder(4, (16,), "relu")
+    with pytest.raises(ValueError):
+        generate_osl(dec, [LightSpec("sun"), LightSpec("sun")], GeneratorOptions(mode="key_closure"))
+    with pytest.raises(ValueError):
+        generate_osl(dec, [], GeneratorOptions())
+    with pytest.raises(ValueError):
+        generate_osl(dec, [LightSpec("sun")], GeneratorOptions(mode="lobes"))
+    with pytest.raises(ValueError):
+        LightSpec("area")
+
+
+# -- compilation with Cycles' own compiler (bpy) ---------------------------------------------------
+
+@pytest.mark.bpy
+@pytest.mark.skipif(not bs.have_bpy_osl(), reason="needs bpy with Cycles OSL")
+@pytest.mark.parametrize("k,hidden,act", ARCHS)
+@pytest.mark.parametrize("mode,kinds", [("key_lights", ("sun", "point", "spot")), ("key_closure", ("spot",))])
+def test_compiles_with_cycles_oslc(k, hidden, act, mode, kinds):
+    bpy_env = bs.load("blender_addon.bpy_env")
+    src = generate_osl(_decoder(k, hidden, act), [LightSpec(kind, f"L{i}") for i, kind in enumerate(kinds)],
+                       GeneratorOptions(mode=mode, cosine_included=(act != "tanh"), asset_name="arch test"))
+    ok, messages = bpy_env.compile_osl_source(src)
+    assert ok, messages
+
+
+@pytest.mark.bpy
+@pytest.mark.skipif(not bs.have_bpy_osl(), reason="needs bpy with Cycles OSL")
+def test_compile_errors_are_reported():
+    bpy_env = bs.load("blender_addon.bpy_env")
+    ok, messages = bpy_env.compile_osl_source("shader broken(output closure color BSDF = 0) { BSDF = nope; }\n")
+    assert not ok
+    assert "nope" in messages
+
+
+@pytest.mark.bpy
+@pytest.mark.skipif(not bs.have_bpy_osl(), reason="needs bpy with Cycles OSL")
+def test_oslquery_fix_is_idempotent():
+    import sys
+
+    bpy_env = bs.load("blender_addon.bpy_env")
+    q1 = bpy_env.ensure_oslquery()
+    n = len(sys.path)
+    q2 = bpy_env.ensure_oslquery()
+    assert q1 is q2 and len(sys.path) == n
