@@ -1,0 +1,102 @@
+"""Evaluation of an asset against a dataset (trainer.evaluate) and the comparison table (trainer.compare)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from test_asset import neural_asset, pca_asset
+
+from trainer.asset import write_asset
+from trainer.compare import compare_assets, markdown_table, plot_tradeoff
+from trainer.dataset import DatasetInfo, DenseDataset
+from trainer.errors import UsageError
+from trainer.evaluate import evaluate_asset
+from trainer.reconstruct import reconstruct
+from trainer.sampling import parse_spec
+
+
+def brute_force(asset, ds):
+    H, W, C = ds.height, ds.width, ds.n_configs
+    ty, tx, c = np.meshgrid(np.arange(H), np.arange(W), np.arange(C), indexing="ij")
+    pred = reconstruct(asset, ty.ravel(), tx.ravel(), ds.sampling.light_dirs[c.ravel()],
+                       ds.sampling.view_dirs[c.ravel()]).reshape(H, W, C, 3)
+    ref = ds.to_array()
+    return float(np.sqrt(np.mean((pred.astype(np.float64) - ref) ** 2))), float(ref.max())
+
+
+def unseen_dataset(rng, asset, spec="grid:7,6"):
+    s = parse_spec(spec)
+    v = np.exp(rng.normal(-2, 0.5, (asset.height, asset.width, s.n_configs, 3))).astype(np.float32)
+    return DenseDataset(v, s, DatasetInfo(source="unseen"))
+
+
+@pytest.mark.parametrize("kind", ["neural", "pca"])
+def test_matches_brute_force_reconstruction_at_unseen_directions(rng, kind):
+    a = neural_asset(rng) if kind == "neural" else pca_asset(rng)[0]
+    ds = unseen_dataset(rng, a)
+    res = evaluate_asset(a, ds, rows=2)
+    rmse, peak = brute_force(a, ds)
+    assert res["rmse"] == pytest.approx(rmse, rel=1e-4)
+    assert res["psnr"] == pytest.approx(20 * math.log10(peak / rmse), rel=1e-4)
+    assert res["n_samples"] == ds.n_texels * ds.n_configs
+    assert res["input_coefficients"] == ds.n_texels * ds.n_configs * 3
+    assert res["compression_ratio"] == pytest.approx(res["input_coefficients"] / res["coefficients"]["total"])
+    assert res["bytes_on_disk"] is None
+    assert res["rmse_preprocessed"] > 0
+
+
+def test_pca_full_rank_on_training_configs_is_nearly_exact(rng):
+    a, ds, p, m = pca_asset(rng, k=30, h=6, w=5)
+    res = evaluate_asset(a, ds)
+    assert res["rmse"] < 1e-5 and res["rmse_preprocessed"] < 1e-4
+    assert res["psnr"] > 80
+
+
+def test_preprocessed_rmse_uses_the_asset_whitening(rng):
+    a, ds, p, m = pca_asset(rng, k=3)
+    res = evaluate_asset(a, ds)
+    want = np.sqrt(np.mean((m.reconstruct().astype(np.float64) - p.values) ** 2))
+    assert res["rmse_preprocessed"] == pytest.approx(want, rel=1e-4)
+
+
+def test_coefficient_counts_and_bytes(tmp_path, rng):
+    a = neural_asset(rng, h=5, w=7, k=6)
+    write_asset(a, tmp_path / "n.nbtf")
+    res = evaluate_asset(a, unseen_dataset(rng, a))
+    dec = a.decoder.n_parameters
+    assert res["coefficients"] == {"decoder": dec, "maps": 5 * 7 * (6 + 6), "total": dec + 5 * 7 * 12}
+    assert res["bytes_on_disk"] == sum(f.stat().st_size for f in (tmp_path / "n.nbtf").iterdir())
+
+
+def test_texel_grid_mismatch_is_a_usage_error(rng):
+    a = neural_asset(rng, h=5, w=7)
+    s = parse_spec("grid:3,3")
+    ds = DenseDataset(np.ones((7, 5, 9, 3), np.float32), s)
+    with pytest.raises(UsageError, match="texel grid"):
+        evaluate_asset(a, ds)
+
+
+def test_nonfinite_reference_skipped_and_counted(rng):
+    a = neural_asset(rng)
+    ds = unseen_dataset(rng, a)
+    ds.array[0, 0, 0, 0] = np.nan
+    res = evaluate_asset(a, ds)
+    assert res["skipped_nonfinite"] == 1 and math.isfinite(res["rmse"])
+
+
+def test_compare_markdown_and_plot(tmp_path, rng):
+    a1, ds, _, _ = pca_asset(rng, k=2)
+    a2 = pca_asset(rng, k=6)[0]
+    a2.whitening = a1.whitening
+    p1 = write_asset(a1, tmp_path / "pca2.nbtf")
+    p2 = write_asset(a2, tmp_path / "pca6.nbtf")
+    rows = compare_assets([p1, p2], ds)
+    assert [r["label"] for r in rows] == ["PCA(2)", "PCA(6)"]
+    md = markdown_table(rows)
+    assert md.count("\n| PCA(") == 2 and "compression ratio" in md and "`pca2.nbtf`" in md
+    out = plot_tradeoff(rows, tmp_path / "plot.png")
+    assert out.stat().st_size > 1000
+    with pytest.raises(UsageError):
+        compare_assets([], ds)

@@ -1,0 +1,594 @@
+"""The asset folder NAME.nbtf: the one reader/writer (see docs/asset-format.md).
+
+    ASSET_VERSION: int
+    @dataclass Asset: name, method ("neural" | "pca"), height, width, sampling,
+        cosine_included, texel_size_mm, whitening, latents, decoder, pca_coeffs,
+        pca_basis, pca_mean, manifest, path
+    write_asset(asset, path, overwrite=False, half="auto") -> pathlib.Path   # atomic
+    read_asset(path) -> Asset                                              # validates, AssetError
+
+Layout: ``manifest.json``; ``stats_mean.exr`` and ``stats_std.exr`` (RGB, the
+per-texel whitening); ``latents_<i>.exr`` (neural) or ``pca_coeffs_<i>.exr``
+(PCA) holding maps 4i..4i+3 as R, G, B, A (zero padded); ``decoder.npz``
+(neural: W0, b0, W1, ...) or ``pca_basis.npz`` (PCA: basis, mean). Each EXR
+is half float when its round trip stays within the tolerance recorded next to
+it in the manifest, float otherwise.
+
+Writing goes to a temporary folder beside the destination, then ``os.replace``:
+a kill leaves either the old asset, the new one, or (in the short moment
+between moving the old one aside and the new one in, with ``overwrite``) none,
+never a half-written one. numpy only (used inside Blender).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import pathlib
+import re
+import shutil
+import tempfile
+import zipfile
+
+import numpy as np
+
+from .decoder import ACTIVATIONS, DecoderWeights
+from .errors import AssetError, BTFFormatError, NBTFError, UsageError
+from .preprocess import LOG_EPS, LOG_MAX, LOG_MIN, STD_FLOOR, Whitening
+from .sampling import AngularSampling
+
+ASSET_VERSION = 1
+SUPPORTED_VERSIONS = (1,)
+FORMAT_NAME = "nbtf"
+METHODS = ("neural", "pca")
+MANIFEST = "manifest.json"
+CHANNELS = "RGBA"
+
+# Half-float tolerances (max |half(x) - x|), per map kind; see docs/asset-format.md.
+HALF_REL_RANGE_TOL = 1e-3      # latent and PCA coefficient maps: relative to the map's value range
+HALF_LOG_ABS_TOL = 1e-3        # stats_mean (log units): 1e-3 there is 0.1 % relative in linear RGB
+HALF_STD_REL_TOL = 1e-3        # stats_std: relative, element-wise (it scales every output)
+
+_SAFE_NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$")
+
+
+@dataclasses.dataclass
+class Asset:
+    name: str
+    method: str                         # "neural" | "pca"
+    height: int
+    width: int
+    sampling: AngularSampling           # the configurations the fit saw
+    cosine_included: bool
+    texel_size_mm: float | None
+    whitening: Whitening                # mean/std (H, W, 3)
+    latents: np.ndarray | None = None   # (H, W, k) float32, method == "neural"
+    decoder: DecoderWeights | None = None
+    pca_coeffs: np.ndarray | None = None  # (H, W, k) float32, method == "pca"
+    pca_basis: np.ndarray | None = None   # (k, n_configs, 3) float32
+    pca_mean: np.ndarray | None = None    # (n_configs, 3) float32
+    manifest: dict = dataclasses.field(default_factory=dict)
+    path: pathlib.Path | None = None
+
+    @property
+    def k(self) -> int:
+        maps = self.latents if self.method == "neural" else self.pca_coeffs
+        return int(maps.shape[2])
+
+    @property
+    def maps(self) -> np.ndarray:
+        """The per-texel coefficient maps (H, W, k): latents or PCA coefficients."""
+        return self.latents if self.method == "neural" else self.pca_coeffs
+
+    def validate(self, where=None) -> None:
+        """Shapes, types and finiteness; raises AssetError."""
+        where = where if where is not None else (self.path or self.name)
+        if self.method not in METHODS:
+            raise AssetError(where, f"unknown method {self.method!r}; expected one of {', '.join(METHODS)}")
+        H, W = int(self.height), int(self.width)
+        if H < 1 or W < 1:
+            raise AssetError(where, f"texel grid must be at least 1 x 1, got {H} x {W}")
+        for nm, a in (("stats mean", self.whitening.mean), ("stats std", self.whitening.std)):
+            if np.shape(a) != (H, W, 3):
+                raise AssetError(where, f"{nm} has shape {np.shape(a)}, expected ({H}, {W}, 3)")
+            if not np.all(np.isfinite(a)):
+                raise AssetError(where, f"{nm} holds NaN or Inf")
+        if np.any(self.whitening.std <= 0):
+            raise AssetError(where, "stats std has values <= 0")
+        maps = self.maps
+        if maps is None or np.ndim(maps) != 3 or maps.shape[:2] != (H, W) or maps.shape[2] < 1:
+            raise AssetError(where, f"{self.method} maps have shape {np.shape(maps)}, expected ({H}, {W}, k)")
+        if not np.all(np.isfinite(maps)):
+            raise AssetError(where, f"{self.method} maps hold NaN or Inf")
+        k = maps.shape[2]
+        if self.method == "neural":
+            if self.decoder is None:
+                raise AssetError(where, "neural asset without decoder weights")
+            if self.decoder.latent_dim != k:
+                raise AssetError(where, f"decoder expects {self.decoder.latent_dim} latents, maps hold {k}")
+        else:
+            C = self.sampling.n_configs
+            if self.pca_basis is None or np.shape(self.pca_basis) != (k, C, 3):
+                raise AssetError(where, f"PCA basis has shape {np.shape(self.pca_basis)}, expected ({k}, {C}, 3)")
+            if self.pca_mean is None or np.shape(self.pca_mean) != (C, 3):
+                raise AssetError(where, f"PCA mean has shape {np.shape(self.pca_mean)}, expected ({C}, 3)")
+            if not (np.all(np.isfinite(self.pca_basis)) and np.all(np.isfinite(self.pca_mean))):
+                raise AssetError(where, "PCA basis or mean holds NaN or Inf")
+
+
+# -- counting and fingerprints ------------------------------------------------------------------
+def coefficient_counts(asset: Asset) -> dict:
+    """Stored coefficients, counted as the seed paper's Table 1 (plus the whitening statistics).
+
+    decoder: the shared part (neural: decoder weights and biases; PCA: basis
+    k * n_configs * 3 plus the mean n_configs * 3); maps: per texel k map
+    values plus 6 whitening statistics (mean and std of RGB); total = both.
+    """
+    H, W, k = asset.height, asset.width, asset.k
+    if asset.method == "neural":
+        shared = asset.decoder.n_parameters
+    else:
+        shared = int(asset.pca_basis.size + asset.pca_mean.size)
+    maps = H * W * (k + 6)
+    return {"decoder": int(shared), "maps": int(maps), "total": int(shared + maps),
+            "per_texel": int(k + 6), "statistics_per_texel": 6}
+
+
+def source_fingerprint(dataset, n_samples: int = 256) -> dict:
+    """A cheap identity of a source: sha256 of its description, shape and a fixed sample of values."""
+    h = hashlib.sha256()
+    h.update(str(dataset.source).encode("utf-8"))
+    h.update(repr(tuple(int(s) for s in dataset.shape)).encode("ascii"))
+    h.update(json.dumps(dataset.sampling.to_json(), sort_keys=True).encode("utf-8"))
+    rng = np.random.default_rng(0)
+    t = rng.integers(0, dataset.n_texels, size=n_samples)
+    c = rng.integers(0, dataset.n_configs, size=n_samples)
+    vals = np.ascontiguousarray(dataset.values(t, c), dtype=np.float32)
+    h.update(np.nan_to_num(vals).tobytes())
+    return {"description": str(dataset.source), "shape": [int(s) for s in dataset.shape],
+            "sha256": h.hexdigest()}
+
+
+def jsonable(obj):
+    """numpy scalars/arrays to Python, non-finite floats to None (strict JSON)."""
+    if isinstance(obj, dict):
+        return {str(k): jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return jsonable(obj.tolist())
+    if isinstance(obj, (bool, np.bool_)):
+        return bool(obj)
+    if isinstance(obj, (int, np.integer)):
+        return int(obj)
+    if isinstance(obj, (float, np.floating)):
+        f = float(obj)
+        return f if math.isfinite(f) else None
+    if isinstance(obj, (str, type(None))):
+        return obj
+    if isinstance(obj, os.PathLike):
+        return os.fspath(obj)
+    return str(obj)
+
+
+# -- EXR through trainer.exr ----------------------------------------------------------------------
+def _write_exr(path, channels, half):
+    from . import exr
+    exr.write_exr(path, channels, half=half)
+
+
+def _read_exr(path):
+    from . import exr
+    return exr.read_exr(path)
+
+
+def _half_error(a: np.ndarray) -> float:
+    a = np.asarray(a, dtype=np.float64)
+    if not np.all(np.isfinite(a)) or (a.size and np.max(np.abs(a)) > 65504.0):
+        return math.inf
+    with np.errstate(over="ignore"):
+        back = a.astype(np.float16).astype(np.float64)
+    return float(np.max(np.abs(back - a))) if a.size else 0.0
+
+
+def _half_decision(kind: str, data: np.ndarray, half) -> tuple[bool, float, float]:
+    """(use_half, max_abs_error_if_half, tolerance) for one file's data."""
+    err = _half_error(data)
+    if kind == "stats_mean":
+        tol = HALF_LOG_ABS_TOL
+        ok = err <= tol
+    elif kind == "stats_std":
+        tol = HALF_STD_REL_TOL
+        ok = False
+        if math.isfinite(err):
+            a = np.asarray(data, dtype=np.float64)
+            rel = np.abs(a.astype(np.float16).astype(np.float64) - a) / np.maximum(np.abs(a), 1e-300)
+            ok = bool(a.size == 0 or float(np.max(rel)) <= tol)
+    else:
+        rng = float(np.max(data) - np.min(data)) if data.size else 0.0
+        tol = HALF_REL_RANGE_TOL * max(rng, float(np.max(np.abs(data))) if data.size else 0.0, 1e-12)
+        ok = err <= tol
+    if half == "auto":
+        use = ok
+    else:
+        use = bool(half) and math.isfinite(err)
+    return use, err, tol
+
+
+def _map_files(prefix: str, maps: np.ndarray, half) -> list[tuple[str, dict, dict]]:
+    """RGBA groups of (H, W, k) maps: [(file name, channels, manifest entry)]."""
+    out = []
+    k = maps.shape[2]
+    for g in range(0, k, 4):
+        idx = list(range(g, min(g + 4, k)))
+        chans = {}
+        for j, c in enumerate(CHANNELS):
+            chans[c] = maps[:, :, idx[j]] if j < len(idx) else np.zeros(maps.shape[:2], np.float32)
+        block = maps[:, :, idx]
+        use, err, tol = _half_decision("maps", block, half)
+        name = f"{prefix}_{g // 4}.exr"
+        entry = {"file": name, "channels": list(CHANNELS), "maps": idx + [None] * (4 - len(idx)),
+                 "pixel_type": "half" if use else "float", "half_max_abs_error": err, "tolerance": tol}
+        out.append((name, chans, entry))
+    return out
+
+
+# -- manifest ------------------------------------------------------------------------------------
+def build_manifest(asset: Asset, files: dict) -> dict:
+    base = dict(asset.manifest or {})
+    k = asset.k
+    if asset.method == "neural":
+        arch = {"type": "neural", **asset.decoder.architecture()}
+    else:
+        arch = {"type": "pca", "k": k, "n_configs": asset.sampling.n_configs,
+                "interpolation": "barycentric over Delaunay triangulations of the measured light and "
+                                 "view directions (trainer.interpolate)"}
+    man = {
+        "format": FORMAT_NAME,
+        "asset_version": ASSET_VERSION,
+        "name": asset.name,
+        "method": asset.method,
+        "k": k,
+        "height": int(asset.height),
+        "width": int(asset.width),
+        "architecture": arch,
+        "preprocessing": {
+            "transform": "y = (log(max(x, 0) + LOG_EPS) - mean) / std; "
+                         "x = max(exp(clip(y * std + mean, LOG_MIN, LOG_MAX)) - LOG_EPS, 0)",
+            "LOG_EPS": LOG_EPS, "STD_FLOOR": STD_FLOOR, "LOG_MIN": LOG_MIN, "LOG_MAX": LOG_MAX,
+            "whitening": "per texel, per channel, over the fitted configurations",
+        },
+        "sampling": asset.sampling.to_json(),
+        "n_configs": int(asset.sampling.n_configs),
+        "texel_size_mm": None if asset.texel_size_mm is None else float(asset.texel_size_mm),
+        "cosine_included": bool(asset.cosine_included),
+        "training": base.get("training", {}),
+        "source": base.get("source", {}),
+        "coefficients": coefficient_counts(asset),
+        "files": files,
+    }
+    try:
+        from . import __version__
+        man["created_by"] = f"neural-btf trainer {__version__}"
+    except ImportError:  # pragma: no cover
+        pass
+    for key, val in base.items():
+        if key not in man:
+            man[key] = val
+    return jsonable(man)
+
+
+# -- write ------------------------------------------------------------------------------------------
+def _write_npz(path: pathlib.Path, arrays: dict) -> None:
+    with open(path, "wb") as f:
+        np.savez_compressed(f, **{k: np.ascontiguousarray(v, dtype=np.float32) for k, v in arrays.items()})
+
+
+def _fsync_dir(path: pathlib.Path) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def _write_contents(asset: Asset, root: pathlib.Path, half) -> dict:
+    files: dict = {}
+    mean_use, mean_err, mean_tol = _half_decision("stats_mean", asset.whitening.mean, half)
+    std_use, std_err, std_tol = _half_decision("stats_std", asset.whitening.std, half)
+    for kind, arr, use, err, tol in (("stats_mean", asset.whitening.mean, mean_use, mean_err, mean_tol),
+                                     ("stats_std", asset.whitening.std, std_use, std_err, std_tol)):
+        name = f"{kind}.exr"
+        _write_exr(root / name, {c: arr[:, :, i] for i, c in enumerate("RGB")}, half=use)
+        files[kind] = {"file": name, "channels": ["R", "G", "B"], "pixel_type": "half" if use else "float",
+                       "half_max_abs_error": err, "tolerance": tol,
+                       "tolerance_kind": "absolute (log units)" if kind == "stats_mean" else "relative"}
+    prefix = "latents" if asset.method == "neural" else "pca_coeffs"
+    entries = []
+    for name, chans, entry in _map_files(prefix, asset.maps.astype(np.float32), half):
+        _write_exr(root / name, chans, half=entry["pixel_type"] == "half")
+        entry["tolerance_kind"] = "absolute (1e-3 of the map group's value range)"
+        entries.append(entry)
+    files[prefix] = entries
+    if asset.method == "neural":
+        _write_npz(root / "decoder.npz", asset.decoder.to_arrays())
+        files["decoder"] = {"file": "decoder.npz", "arrays": [f"W{i}, b{i}" for i in range(len(asset.decoder.weights))],
+                            "layout": "W{i}: (out, in) as torch.nn.Linear, b{i}: (out,), float32"}
+    else:
+        _write_npz(root / "pca_basis.npz", {"basis": asset.pca_basis, "mean": asset.pca_mean})
+        files["pca_basis"] = {"file": "pca_basis.npz", "arrays": ["basis", "mean"],
+                              "layout": "basis: (k, n_configs, 3), mean: (n_configs, 3), float32, whitened log"}
+    return files
+
+
+def _umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def write_asset(asset: Asset, path, overwrite: bool = False, half="auto") -> pathlib.Path:
+    """Write ``asset`` as the folder ``path`` atomically; returns the path.
+
+    ``half``: "auto" (half float per file where within tolerance), True (half
+    wherever representable) or False (always float). An existing ``path`` is
+    replaced only with ``overwrite=True`` and only if it is an asset folder.
+    """
+    dest = pathlib.Path(path)
+    asset.validate()
+    if dest.exists() or dest.is_symlink():
+        if not overwrite:
+            raise AssetError(dest, "already exists; pass overwrite=True (--overwrite) to replace it")
+        if not dest.is_dir() or dest.is_symlink() or not (dest / MANIFEST).is_file():
+            raise AssetError(dest, "exists and is not an asset folder (no manifest.json); refusing to replace it")
+    parent = dest.parent if str(dest.parent) else pathlib.Path(".")
+    if not parent.is_dir():
+        raise AssetError(dest, f"parent folder {parent} does not exist")
+    tmp = pathlib.Path(tempfile.mkdtemp(prefix=f".{dest.name}.tmp-", dir=parent))
+    old = None
+    try:
+        os.chmod(tmp, 0o777 & ~_umask())   # mkdtemp makes 0700; an asset folder is an ordinary folder
+        files = _write_contents(asset, tmp, half)
+        manifest = build_manifest(asset, files)
+        with open(tmp / MANIFEST, "w", encoding="utf-8") as f:
+            json.dump(manifest, f, indent=2, allow_nan=False)
+            f.write("\n")
+            f.flush()
+            os.fsync(f.fileno())
+        _fsync_dir(tmp)
+        if dest.exists():
+            old = pathlib.Path(tempfile.mkdtemp(prefix=f".{dest.name}.old-", dir=parent))
+            os.rmdir(old)
+            os.replace(dest, old)
+        os.replace(tmp, dest)
+        _fsync_dir(parent)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        if old is not None and old.exists() and not dest.exists():
+            os.replace(old, dest)  # put the previous asset back
+        raise
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+    asset.manifest = manifest
+    asset.path = dest
+    return dest
+
+
+# -- read -------------------------------------------------------------------------------------------
+def _safe_file(root: pathlib.Path, name, what: str) -> pathlib.Path:
+    if not isinstance(name, str) or not name:
+        raise AssetError(root, f"manifest: {what} file name must be a non-empty string, got {name!r}")
+    if os.path.isabs(name) or "/" in name or "\\" in name or ".." in name or not _SAFE_NAME.match(name):
+        raise AssetError(root, f"manifest: {what} file name {name!r} is not a plain file name inside the asset")
+    p = root / name
+    if p.is_symlink():
+        target = p.resolve()
+        try:
+            target.relative_to(root.resolve())
+        except ValueError:
+            raise AssetError(p, f"{what} file is a symbolic link out of the asset folder") from None
+    if not p.is_file():
+        raise AssetError(p, f"{what} file is missing")
+    return p
+
+
+def _req(man: dict, key: str, types, root, what=None):
+    if key not in man:
+        raise AssetError(root / MANIFEST, f"missing key {key!r}")
+    v = man[key]
+    if types is int:
+        ok = isinstance(v, int) and not isinstance(v, bool)
+    else:
+        ok = isinstance(v, types)
+    if not ok:
+        raise AssetError(root / MANIFEST, f"{what or key} has type {type(v).__name__}, "
+                                          f"expected {getattr(types, '__name__', types)}")
+    return v
+
+
+def _read_map_group(root: pathlib.Path, entries, H: int, W: int, k: int, what: str) -> np.ndarray:
+    if not isinstance(entries, list) or not entries:
+        raise AssetError(root / MANIFEST, f"files.{what} must be a non-empty list")
+    maps = np.full((H, W, k), np.nan, dtype=np.float32)
+    seen = np.zeros(k, dtype=bool)
+    for e in entries:
+        if not isinstance(e, dict):
+            raise AssetError(root / MANIFEST, f"files.{what}: entries must be objects")
+        p = _safe_file(root, e.get("file"), what)
+        idx = e.get("maps")
+        chans = e.get("channels", list(CHANNELS))
+        if not isinstance(idx, list) or not isinstance(chans, list) or len(idx) != len(chans):
+            raise AssetError(p, "manifest entry needs 'channels' and 'maps' lists of equal length")
+        data = _read_exr_checked(p)
+        for c, i in zip(chans, idx):
+            if i is None:
+                continue
+            if not isinstance(i, int) or isinstance(i, bool) or not 0 <= i < k:
+                raise AssetError(p, f"map index {i!r} outside 0..{k - 1}")
+            if c not in data:
+                raise AssetError(p, f"channel {c!r} missing (has {', '.join(sorted(data))})")
+            a = data[c]
+            if a.shape != (H, W):
+                raise AssetError(p, f"channel {c} is {a.shape[1]} x {a.shape[0]}, expected {W} x {H} (width x height)")
+            maps[:, :, i] = a
+            seen[i] = True
+    if not np.all(seen):
+        raise AssetError(root, f"{what}: maps {np.flatnonzero(~seen).tolist()} are in no file")
+    if not np.all(np.isfinite(maps)):
+        raise AssetError(root, f"{what} maps hold NaN or Inf")
+    return maps
+
+
+def _read_exr_checked(p: pathlib.Path) -> dict:
+    try:
+        return _read_exr(p)
+    except BTFFormatError as exc:
+        raise AssetError(p, exc.problem) from None
+
+
+def _read_rgb(root: pathlib.Path, entry, H: int, W: int, what: str) -> np.ndarray:
+    if not isinstance(entry, dict):
+        raise AssetError(root / MANIFEST, f"files.{what} must be an object")
+    p = _safe_file(root, entry.get("file"), what)
+    data = _read_exr_checked(p)
+    out = np.empty((H, W, 3), dtype=np.float32)
+    for i, c in enumerate("RGB"):
+        if c not in data:
+            raise AssetError(p, f"channel {c!r} missing (has {', '.join(sorted(data))})")
+        if data[c].shape != (H, W):
+            raise AssetError(p, f"channel {c} is {data[c].shape[1]} x {data[c].shape[0]}, "
+                                f"expected {W} x {H} (width x height)")
+        out[:, :, i] = data[c]
+    if not np.all(np.isfinite(out)):
+        raise AssetError(p, "holds NaN or Inf")
+    return out
+
+
+def _load_npz(p: pathlib.Path) -> dict:
+    try:
+        with np.load(p, allow_pickle=False) as z:
+            return {k: np.asarray(z[k]) for k in z.files}
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError, KeyError) as exc:
+        raise AssetError(p, f"not a readable .npz (corrupt, truncated or pickled?): {exc}") from None
+
+
+def read_asset(path) -> Asset:
+    """Read and validate an asset folder; every problem is an ``AssetError`` naming the file."""
+    root = pathlib.Path(path)
+    if not root.exists():
+        raise AssetError(root, "no such asset folder")
+    if not root.is_dir():
+        raise AssetError(root, "not a folder (an asset is a NAME.nbtf folder)")
+    mpath = root / MANIFEST
+    if not mpath.is_file():
+        raise AssetError(mpath, "missing (not an asset folder?)")
+    try:
+        with open(mpath, encoding="utf-8") as f:
+            man = json.load(f)
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise AssetError(mpath, f"not valid JSON: {exc}") from None
+    if not isinstance(man, dict):
+        raise AssetError(mpath, "top level must be an object")
+    version = man.get("asset_version")
+    if not isinstance(version, int) or isinstance(version, bool):
+        raise AssetError(mpath, f"asset_version missing or not an integer: {version!r}")
+    if version not in SUPPORTED_VERSIONS:
+        raise AssetError(mpath, f"unsupported asset version {version} (this reader supports "
+                                f"{', '.join(map(str, SUPPORTED_VERSIONS))})")
+    method = _req(man, "method", str, root)
+    if method not in METHODS:
+        raise AssetError(mpath, f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
+    H = _req(man, "height", int, root)
+    W = _req(man, "width", int, root)
+    k = _req(man, "k", int, root)
+    if H < 1 or W < 1 or H * W > 1 << 28:
+        raise AssetError(mpath, f"texel grid {W} x {H} out of range")
+    if not 1 <= k <= 4096:
+        raise AssetError(mpath, f"k={k} out of range 1..4096")
+    try:
+        sampling = AngularSampling.from_json(_req(man, "sampling", dict, root))
+    except (UsageError, ValueError, TypeError) as exc:
+        raise AssetError(mpath, f"sampling: {exc}") from None
+    if sampling.n_configs < 1:
+        raise AssetError(mpath, "sampling has no configurations")
+    tsize = man.get("texel_size_mm")
+    if tsize is not None and (not isinstance(tsize, (int, float)) or isinstance(tsize, bool)
+                              or not math.isfinite(tsize) or tsize <= 0):
+        raise AssetError(mpath, f"texel_size_mm must be a positive number or null, got {tsize!r}")
+    cosine = _req(man, "cosine_included", bool, root)
+    prep = _req(man, "preprocessing", dict, root)
+    for key, val in (("LOG_EPS", LOG_EPS), ("STD_FLOOR", STD_FLOOR), ("LOG_MIN", LOG_MIN), ("LOG_MAX", LOG_MAX)):
+        got = prep.get(key)
+        if not isinstance(got, (int, float)) or isinstance(got, bool) or not math.isclose(got, val, rel_tol=1e-9):
+            raise AssetError(mpath, f"preprocessing constant {key}={got!r} differs from this reader's {val}")
+    files = _req(man, "files", dict, root)
+    mean = _read_rgb(root, files.get("stats_mean"), H, W, "stats_mean")
+    std = _read_rgb(root, files.get("stats_std"), H, W, "stats_std")
+    if np.any(std <= 0):
+        raise AssetError(root / str(files["stats_std"].get("file")), "standard deviations must be > 0")
+    whitening = Whitening(mean, std)
+    name = man.get("name") if isinstance(man.get("name"), str) else root.stem
+    kw = dict(name=name, method=method, height=H, width=W, sampling=sampling, cosine_included=cosine,
+              texel_size_mm=None if tsize is None else float(tsize), whitening=whitening, manifest=man, path=root)
+    if method == "neural":
+        latents = _read_map_group(root, files.get("latents"), H, W, k, "latents")
+        dentry = files.get("decoder")
+        if not isinstance(dentry, dict):
+            raise AssetError(mpath, "files.decoder must be an object")
+        dpath = _safe_file(root, dentry.get("file"), "decoder")
+        arrays = _load_npz(dpath)
+        arch = _req(man, "architecture", dict, root)
+        act = arch.get("activation")
+        if act not in ACTIVATIONS:
+            raise AssetError(mpath, f"architecture.activation {act!r} unknown; known: {', '.join(ACTIVATIONS)}")
+        try:
+            dec = DecoderWeights.from_arrays(arrays, k, act)
+        except ValueError as exc:
+            raise AssetError(dpath, f"{exc}") from None
+        if arch.get("latent_dim") != k:
+            raise AssetError(dpath, f"manifest architecture.latent_dim {arch.get('latent_dim')!r} != k={k}")
+        if arch.get("hidden") != dec.hidden_widths:
+            raise AssetError(dpath, f"hidden layer widths {dec.hidden_widths} disagree with the manifest's "
+                                    f"architecture.hidden {arch.get('hidden')!r}")
+        asset = Asset(latents=latents, decoder=dec, **kw)
+    else:
+        coeffs = _read_map_group(root, files.get("pca_coeffs"), H, W, k, "pca_coeffs")
+        pentry = files.get("pca_basis")
+        if not isinstance(pentry, dict):
+            raise AssetError(mpath, "files.pca_basis must be an object")
+        ppath = _safe_file(root, pentry.get("file"), "pca_basis")
+        arrays = _load_npz(ppath)
+        C = sampling.n_configs
+        basis, pmean = arrays.get("basis"), arrays.get("mean")
+        if basis is None or pmean is None:
+            raise AssetError(ppath, f"needs arrays 'basis' and 'mean' (has {', '.join(sorted(arrays))})")
+        if basis.shape != (k, C, 3):
+            raise AssetError(ppath, f"basis has shape {basis.shape}, manifest implies ({k}, {C}, 3)")
+        if pmean.shape != (C, 3):
+            raise AssetError(ppath, f"mean has shape {pmean.shape}, manifest implies ({C}, 3)")
+        if not (np.all(np.isfinite(basis)) and np.all(np.isfinite(pmean))):
+            raise AssetError(ppath, "holds NaN or Inf")
+        asset = Asset(pca_coeffs=coeffs, pca_basis=basis.astype(np.float32), pca_mean=pmean.astype(np.float32), **kw)
+    try:
+        asset.validate(root)
+    except NBTFError:
+        raise
+    return asset
+
+
+def asset_files(path) -> list[pathlib.Path]:
+    """The regular files of an asset folder (for bytes_on_disk)."""
+    root = pathlib.Path(path)
+    return sorted(p for p in root.iterdir() if p.is_file() and not p.is_symlink())
+
+
+def bytes_on_disk(path) -> int:
+    return int(sum(p.stat().st_size for p in asset_files(path)))

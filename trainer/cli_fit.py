@@ -1,0 +1,321 @@
+"""``python -m trainer fit | eval | asset-info | compare``: fitting, evaluation and export.
+
+The command bodies are plain functions of the parsed ``args`` (``fit_command``,
+``eval_command``, ``asset_info_command``, ``compare_command``) returning an exit
+status; the work itself is in ``fit_asset(dataset, method, options) -> Asset``
+so tests and the add-on call it without files. Human progress goes to stderr;
+with ``--json`` exactly one JSON document goes to stdout. torch is imported only
+by the neural fit.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import pathlib
+import sys
+import time
+
+import numpy as np
+
+from .asset import Asset, coefficient_counts, jsonable, read_asset, source_fingerprint, write_asset
+from .errors import BTFFormatError, UsageError
+from .prepare import prepare, split_configs
+
+METHODS = ("neural", "pca")
+
+
+def say(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+@dataclasses.dataclass
+class FitOptions:
+    """Everything ``fit`` takes besides the source; saved in the manifest (``training.options``)."""
+
+    latent: int = 8                    # k: latents (neural) or PCA components
+    layers: int = 4                    # hidden layers of the decoder
+    width: int = 106                   # units per hidden layer
+    activation: str = "relu"
+    holdout: float = 0.0               # fraction of configurations held out for validation/evaluation
+    max_minutes: float = 10.0
+    crop: tuple[int, int, int, int] | None = None   # X, Y, W, H
+    seed: int = 0
+    sanitize: bool = False
+    checkpoint: str | None = None
+    name: str | None = None
+    evaluate_holdout: bool = True      # evaluate the asset on the held-out configurations after the fit
+    neural: dict = dataclasses.field(default_factory=dict)  # extra NeuralConfig fields (e.g. max_steps)
+    quiet: bool = False
+
+    def validate(self) -> None:
+        for key in ("latent", "layers", "width"):
+            v = getattr(self, key)
+            if not isinstance(v, (int, np.integer)) or isinstance(v, bool):
+                raise UsageError(f"--{key} must be an integer, got {v!r}")
+        if self.latent < 1:
+            raise UsageError(f"--latent must be at least 1, got {self.latent}")
+        if self.layers < 0:
+            raise UsageError(f"--layers must be >= 0, got {self.layers}")
+        if self.width < 1:
+            raise UsageError(f"--width must be at least 1, got {self.width}")
+        if not (self.max_minutes > 0):
+            raise UsageError(f"--max-minutes must be positive, got {self.max_minutes}")
+        from .decoder import ACTIVATIONS
+        if self.activation not in ACTIVATIONS:
+            raise UsageError(f"--activation {self.activation!r} unknown; choose one of {', '.join(ACTIVATIONS)}")
+
+
+def parse_crop(text):
+    if text is None or isinstance(text, tuple):
+        return text
+    try:
+        x, y, w, h = (int(v) for v in str(text).split(","))
+    except ValueError:
+        raise UsageError(f"--crop expects X,Y,W,H as four integers, got {text!r}") from None
+    return x, y, w, h
+
+
+def fit_asset(dataset, method: str, options: FitOptions | None = None, log=None) -> Asset:
+    """Fit ``dataset`` with ``method`` ("neural" or "pca"); returns an unsaved Asset.
+
+    With ``options.holdout`` > 0 a deterministic fraction of the configurations
+    is held out: the fit sees the rest (the asset's sampling), and the held-out
+    ones give the validation split (neural early stopping) and the held-out
+    metrics in ``manifest["training"]["holdout"]`` (PCA through interpolation).
+    """
+    options = options or FitOptions()
+    options.validate()
+    if method not in METHODS:
+        raise UsageError(f"--method {method!r} unknown; choose one of {', '.join(METHODS)}")
+    note = (lambda m: None) if options.quiet else say
+    source_full = dataset
+    if options.crop is not None:
+        dataset = dataset.crop(*parse_crop(options.crop))
+    t0 = time.perf_counter()
+    train_idx, hold_idx = split_configs(dataset.n_configs, options.holdout, options.seed)
+    if method == "pca":   # the rank bound is known before any data is read
+        bound = min(dataset.n_texels, 3 * int(train_idx.size))
+        if options.latent > bound:
+            raise UsageError(f"PCA: k={options.latent} exceeds the rank bound {bound} of the {dataset.n_texels} "
+                             f"texel x {3 * int(train_idx.size)} (configurations x RGB) matrix; "
+                             f"choose --latent <= {bound}")
+    note(f"preparing {dataset.source or 'source'}: {dataset.width} x {dataset.height} texels, "
+         f"{train_idx.size:,} training / {hold_idx.size:,} held-out configurations")
+    train = prepare(dataset, train_idx, sanitize=options.sanitize)
+    hold = None
+    if hold_idx.size and method == "neural":   # validation split for early stopping (PCA does not use it)
+        hold = prepare(dataset, hold_idx, whitening=train.whitening, sanitize=options.sanitize)
+    t_prep = time.perf_counter() - t0
+    sampling = train.sampling
+    name = options.name or "asset"
+    common = dict(name=name, method=method, height=dataset.height, width=dataset.width, sampling=sampling,
+                  cosine_included=bool(dataset.cosine_included), texel_size_mm=dataset.texel_size_mm,
+                  whitening=train.whitening)
+    t1 = time.perf_counter()
+    if method == "pca":
+        from .pca import fit_pca
+        note(f"PCA: k={options.latent} of a {train.height * train.width:,} x {train.n_configs * 3:,} matrix")
+        model = fit_pca(train, options.latent, seed=options.seed)
+        asset = Asset(pca_coeffs=model.coeffs, pca_basis=model.basis, pca_mean=model.mean, **common)
+        # residual of an orthogonal projection: |Xc|^2 - |coeffs|^2 (no reconstructed copy of the data)
+        resid = model.total_variance - float(np.sum(model.coeffs.astype(np.float64) ** 2))
+        train_rmse_pre = float(np.sqrt(max(resid, 0.0) / train.values.size))
+        fit_stats = {"svd": model.method, "singular_values": model.singular_values.tolist(),
+                     "explained_variance": float(np.sum(model.explained_variance_ratio)),
+                     "train_rmse_preprocessed": train_rmse_pre}
+    else:
+        try:
+            from .neural import NeuralConfig, fit_neural
+        except ImportError as exc:
+            raise UsageError(f"--method neural needs torch and trainer.neural: {exc}") from None
+        fields = {f.name for f in dataclasses.fields(NeuralConfig)}
+        cfg_kw = dict(latent_dim=int(options.latent), hidden=[int(options.width)] * int(options.layers),
+                      activation=options.activation, max_minutes=float(options.max_minutes),
+                      seed=int(options.seed), checkpoint=options.checkpoint)
+        unknown = set(options.neural) - fields
+        if unknown:
+            raise UsageError(f"unknown neural options: {', '.join(sorted(unknown))}")
+        cfg_kw.update(options.neural)
+        config = NeuralConfig(**{k: v for k, v in cfg_kw.items() if k in fields})
+        val = None
+        if hold is not None:
+            val = (hold.values, hold.light_dirs, hold.view_dirs)
+        note(f"neural: k={options.latent}, decoder {config.hidden} {config.activation}, "
+             f"at most {config.max_minutes:g} min")
+        result = fit_neural(train.values, train.light_dirs, train.view_dirs, config, val=val, log=log)
+        del val
+        asset = Asset(latents=np.asarray(result.latents, np.float32), decoder=result.decoder, **common)
+        fit_stats = dict(result.stats)
+        fit_stats["config"] = config.to_json() if hasattr(config, "to_json") else dataclasses.asdict(config)
+    t_fit = time.perf_counter() - t1
+    training = {
+        "options": {**dataclasses.asdict(options), "method": method},
+        "train_configs": int(train_idx.size),
+        "holdout_configs": int(hold_idx.size),
+        "holdout_indices": hold_idx.tolist() if hold_idx.size <= 100000 else None,
+        "sanitized_values": int(train.n_sanitized + (hold.n_sanitized if hold is not None else 0)),
+        "seconds_prepare": t_prep,
+        "seconds_fit": t_fit,
+        "fit": fit_stats,
+    }
+    del train
+    asset.manifest = {"training": training, "source": source_fingerprint(dataset)}
+    asset.manifest["source"]["uncropped"] = source_full.source if options.crop is not None else None
+    asset.manifest["source"]["crop"] = list(parse_crop(options.crop)) if options.crop is not None else None
+    asset.manifest["coefficients"] = coefficient_counts(asset)
+    hold = None
+    if hold_idx.size and options.evaluate_holdout:
+        from .evaluate import evaluate_asset
+        res = evaluate_asset(asset, dataset.with_sampling_subset(hold_idx))
+        if res["skipped_nonfinite"] and method == "pca":   # the neural path counted them in prepare
+            if not options.sanitize:
+                raise BTFFormatError(dataset.source or None,
+                                     f"{res['skipped_nonfinite']:,} non-finite values (NaN or Inf) in the "
+                                     "source's held-out configurations; pass --sanitize to replace them by 0")
+            training["sanitized_values"] += int(res["skipped_nonfinite"])
+        training["holdout"] = {k: res[k] for k in ("rmse", "rmse_preprocessed", "psnr", "relative_rmse", "n_samples")}
+        note(f"held-out configurations: rmse {res['rmse']:.5g}, preprocessed {res['rmse_preprocessed']:.5g}")
+    return asset
+
+
+# -- commands -----------------------------------------------------------------------------------
+def _emit(doc) -> None:
+    json.dump(jsonable(doc), sys.stdout, indent=2, allow_nan=False)
+    sys.stdout.write("\n")
+    sys.stdout.flush()
+
+
+def _open(src):
+    from .formats import open_btf
+    return open_btf(src)
+
+
+def options_from_args(args) -> FitOptions:
+    return FitOptions(latent=args.latent, layers=args.layers, width=args.width, activation=args.activation,
+                      holdout=args.holdout, max_minutes=args.max_minutes, crop=parse_crop(args.crop),
+                      seed=args.seed, sanitize=args.sanitize, checkpoint=getattr(args, "checkpoint", None),
+                      name=pathlib.Path(args.out).stem)
+
+
+def fit_command(args) -> int:
+    options = options_from_args(args)
+    options.validate()
+    out = pathlib.Path(args.out)
+    if (out.exists() or out.is_symlink()) and not args.overwrite:
+        raise UsageError(f"{out}: already exists; pass --overwrite to replace it")
+    dataset = _open(args.src)
+    asset = fit_asset(dataset, args.method, options)
+    path = write_asset(asset, out, overwrite=args.overwrite)
+    say(f"wrote {path}")
+    if args.json:
+        _emit(info_document(asset))
+    return 0
+
+
+def eval_command(args) -> int:
+    from .evaluate import evaluate_asset
+    asset = read_asset(args.asset)
+    dataset = _open(args.src)
+    crop = parse_crop(args.crop) if getattr(args, "crop", None) else asset.manifest.get("source", {}).get("crop")
+    if crop and (dataset.height, dataset.width) != (asset.height, asset.width):
+        dataset = dataset.crop(*crop)
+    say(f"evaluating {args.asset} on {dataset.source}: {dataset.n_texels * dataset.n_configs:,} samples")
+    res = evaluate_asset(asset, dataset)
+    if args.json:
+        _emit(res)
+    else:
+        for key in ("rmse", "rmse_preprocessed", "psnr", "relative_rmse", "compression_ratio", "bytes_on_disk"):
+            print(f"{key:20s} {res[key]}")
+        print(f"{'coefficients':20s} {res['coefficients']}")
+    return 0
+
+
+def info_document(asset: Asset) -> dict:
+    man = asset.manifest
+    training = man.get("training", {})
+    return {"path": str(asset.path) if asset.path else None, "name": asset.name, "method": asset.method,
+            "asset_version": man.get("asset_version"), "k": asset.k, "texels": [asset.height, asset.width],
+            "n_configs": asset.sampling.n_configs, "sampling": asset.sampling.name,
+            "architecture": man.get("architecture"), "cosine_included": asset.cosine_included,
+            "texel_size_mm": asset.texel_size_mm, "coefficients": coefficient_counts(asset),
+            "files": man.get("files"), "source": man.get("source"),
+            "holdout": training.get("holdout"), "seconds_fit": training.get("seconds_fit"),
+            "bytes_on_disk": _bytes(asset)}
+
+
+def _bytes(asset):
+    from .asset import bytes_on_disk
+    return bytes_on_disk(asset.path) if asset.path is not None else None
+
+
+def asset_info_command(args) -> int:
+    asset = read_asset(args.asset)
+    doc = info_document(asset)
+    if args.json:
+        _emit(doc)
+    else:
+        for key in ("path", "method", "k", "texels", "n_configs", "sampling", "architecture", "coefficients",
+                    "holdout", "bytes_on_disk"):
+            print(f"{key:14s} {doc[key]}")
+    return 0
+
+
+def compare_command(args) -> int:
+    from .compare import compare_assets, markdown_table, plot_tradeoff
+    dataset = _open(args.src)
+    rows = compare_assets(args.assets, dataset, log=say)
+    md = markdown_table(rows)
+    if args.markdown:
+        pathlib.Path(args.markdown).write_text(md, encoding="utf-8")
+        say(f"wrote {args.markdown}")
+    if args.plot:
+        plot_tradeoff(rows, args.plot)
+        say(f"wrote {args.plot}")
+    if args.json:
+        _emit({"rows": rows})
+    elif not args.markdown:
+        print(md)
+    return 0
+
+
+def add_subcommands(subparsers) -> None:
+    f = subparsers.add_parser("fit", help="fit a neural BTF or PCA to a BTF source and write NAME.nbtf")
+    f.add_argument("src")
+    f.add_argument("out", help="output asset folder, NAME.nbtf")
+    f.add_argument("--method", default="neural", help="neural or pca")
+    f.add_argument("--latent", type=int, default=8, metavar="K", help="latents (neural) or components (pca)")
+    f.add_argument("--layers", type=int, default=4, metavar="N", help="decoder hidden layers")
+    f.add_argument("--width", type=int, default=106, metavar="W", help="decoder units per hidden layer")
+    f.add_argument("--activation", default="relu", help="relu, leaky_relu or tanh")
+    f.add_argument("--holdout", type=float, default=0.0, metavar="FRACTION",
+                   help="fraction of configurations held out (validation, held-out metrics)")
+    f.add_argument("--max-minutes", type=float, default=10.0, metavar="M")
+    f.add_argument("--crop", metavar="X,Y,W,H")
+    f.add_argument("--seed", type=int, default=0)
+    f.add_argument("--checkpoint", default=None, help="neural: checkpoint file (resumed if it exists)")
+    f.add_argument("--sanitize", action="store_true", help="replace NaN/Inf source values by 0 (counted)")
+    f.add_argument("--overwrite", action="store_true")
+    f.add_argument("--json", action="store_true")
+    f.set_defaults(func=fit_command)
+
+    e = subparsers.add_parser("eval", help="evaluate an asset at every sample of a BTF source")
+    e.add_argument("asset")
+    e.add_argument("src")
+    e.add_argument("--crop", metavar="X,Y,W,H", default=None,
+                   help="crop of SRC (default: the crop recorded in the asset, if SRC is larger)")
+    e.add_argument("--json", action="store_true")
+    e.set_defaults(func=eval_command)
+
+    i = subparsers.add_parser("asset-info", help="describe an asset folder")
+    i.add_argument("asset")
+    i.add_argument("--json", action="store_true")
+    i.set_defaults(func=asset_info_command)
+
+    c = subparsers.add_parser("compare", help="Table-1-style comparison of several assets on one source")
+    c.add_argument("assets", nargs="+", metavar="ASSET")
+    c.add_argument("--src", required=True)
+    c.add_argument("--markdown", metavar="OUT.md")
+    c.add_argument("--plot", metavar="OUT.png")
+    c.add_argument("--json", action="store_true")
+    c.set_defaults(func=compare_command)
