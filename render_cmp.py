@@ -161,12 +161,13 @@ def build_default_scene(bpy, args, resolution):
     n = 96
     xs = np.linspace(-1.6, 1.6, n)
     verts, faces, uvs = [], [], []
-    for j, y in enumerate(xs):
-        for i, x in enumerate(xs):
+    for y in xs:
+        for x in xs:
+            # a cloth draped over a ball: a smooth dome, a skirt, and radial folds growing outwards
             r = math.hypot(x, y)
-            z = math.sqrt(max(0.0, 1.0 - r * r)) if r < 1.0 else 0.0
-            drape = 0.55 * math.exp(-((r - 1.0) ** 2) / 0.12) * (r >= 1.0)
-            z = max(z, drape) + 0.04 * math.sin(3.0 * x) * math.cos(2.0 * y)  # folds
+            dome = 0.95 / (1.0 + (r / 0.8) ** 4)
+            folds = 0.06 * math.sin(7.0 * math.atan2(y, x)) * min(1.0, max(0.0, r - 0.7) / 0.6)
+            z = dome + folds * (1.0 - dome)
             verts.append((x, y, z))
     for j in range(n - 1):
         for i in range(n - 1):
@@ -247,7 +248,7 @@ class StatsProbe:
     def __init__(self, bpy):
         self.bpy, self.peak_mb = bpy, 0.0
 
-    def __call__(self, stats):
+    def __call__(self, stats, *_):
         import re
         m = re.search(r"Peak[: ]+([\d.]+)\s*([MG])", str(stats))
         if m:
@@ -265,8 +266,9 @@ class StatsProbe:
 def render_to_exr(bpy, scene, path: pathlib.Path, samples: int, multilayer: bool = False) -> dict:
     scene.cycles.samples = samples
     s = scene.render.image_settings
+    # Blender 5 splits the media type (single or multi-layer) from the file format
     s.media_type = "MULTI_LAYER_IMAGE" if multilayer else "IMAGE"
-    s.file_format = "OPEN_EXR"
+    s.file_format = "OPEN_EXR_MULTILAYER" if multilayer else "OPEN_EXR"
     s.color_depth = "32"
     s.exr_codec = "ZIP"
     if not multilayer:
@@ -412,9 +414,13 @@ def to_tangent(v, t, b, n):
 
 def reference_image(aov, sun_dir_world: np.ndarray, strength: float, truth, dataset) -> np.ndarray:
     """Radiance at each pixel from the closed-form BTF (or interpolated measurement) under the key sun."""
-    alpha = aov["uv"][..., 3] if aov["uv"].shape[-1] == 4 else np.ones(aov["uv"].shape[:2])
-    covered = alpha > 0.5
+    # Cycles accumulates AOV colour and alpha per contribution (alpha reached 9 at 1 sample on folds):
+    # the per-pixel mean is colour / alpha; pixels mixing several surfaces are left out.
+    alpha = aov["uv"][..., 3]
+    aov = {k: v / np.maximum(alpha, 1e-12)[..., None] for k, v in aov.items() if k in AOVS}
     t, b, n = tangent_frames(aov)
+    covered = (alpha > 0.5) & (np.linalg.norm(aov["normal"][..., :3], axis=-1) > 0.99) & (
+        np.linalg.norm(aov["tangent"][..., :3], axis=-1) > 0.99)
     wo = to_tangent(aov["incoming"][..., :3].astype(np.float64), t, b, n)
     wi = to_tangent(np.broadcast_to(sun_dir_world, wo.shape), t, b, n)
     uv = aov["uv"][..., :2].astype(np.float64)
@@ -555,7 +561,7 @@ def run(argv: list[str]) -> int:
         return 2
     import bpy
     bpy_env = addon_module("blender_addon.bpy_env")
-    bpy_env.setup()
+    bpy_env.ensure_oslquery()
     out, res = cfg["out"], cfg["resolution"]
     if args.blend:
         bpy.ops.wm.open_mainfile(filepath=args.blend)
@@ -583,7 +589,9 @@ def run(argv: list[str]) -> int:
 
     print("rendering the geometry (AOV) pass", file=sys.stderr)
     assign(obj, aov_material(bpy, scene))
+    scene.cycles.shading_system = False  # Cycles writes no AOVs from OSL shading (measured: all zero)
     aov_info = render_to_exr(bpy, scene, out / "aov_pass.exr", 1, multilayer=True)
+    scene.cycles.shading_system = True
     aov = read_multilayer(out / "aov_pass.exr")
     reference = reference_image(aov, sun_dir, strength, cfg["source"]["ground_truth"], ds)
     mask = reference[..., 3] > 0.5
@@ -603,8 +611,9 @@ def run(argv: list[str]) -> int:
                     mat = lambert_material(bpy, mean_albedo(ds))
                 else:
                     material_mod = material_mod or addon_module("blender_addon.material")
+                    # the cloth's UVs already carry the tiling, so the material uses them as they are
                     mat = material_mod.build_material(it["asset"], obj, lights=[light], mode="key_lights",
-                                                      representation=it["method"])
+                                                      representation=it["method"], uv_scale=1.0)
                 assign(obj, mat)
                 info = render_to_exr(bpy, scene, exr, args.samples)
                 img = read_rgba(exr)

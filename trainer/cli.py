@@ -8,8 +8,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 
+from . import cli_fit, demo
 from .errors import NBTFError, UsageError
 from .progress import say
 
@@ -73,6 +75,10 @@ def cmd_synth(args) -> int:
 
 def cmd_info(args) -> int:
     from .summary import describe, format_description
+    if os.path.isfile(os.path.join(args.src, "manifest.json")):  # an asset folder NAME.nbtf
+        from .cli_fit import asset_info_command
+        args.asset = args.src
+        return asset_info_command(args)
     ds = open_source(args.src, args.crop, args.orientation)
     d = describe(ds, sample=args.sample, show_progress=not args.json)
     if args.json:
@@ -95,7 +101,8 @@ def cmd_convert(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m trainer", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m trainer",
+                                description="Neural BTF trainer: synthesize, inspect, convert, fit, evaluate, export.")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     s = sub.add_parser("synth", help="write a synthetic BTF with closed-form ground truth")
@@ -110,7 +117,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--json", action="store_true")
     s.set_defaults(func=cmd_synth)
 
-    for name, func, hlp in (("info", cmd_info, "sizes, sampling, value statistics of a BTF source"),
+    for name, func, hlp in (("info", cmd_info, "sizes, sampling, value statistics of a BTF source (or an asset)"),
                             ("convert", cmd_convert, "convert any readable BTF source to a writable format")):
         c = sub.add_parser(name, help=hlp)
         c.add_argument("src")
@@ -126,18 +133,8 @@ def build_parser() -> argparse.ArgumentParser:
         c.add_argument("--json", action="store_true")
         c.set_defaults(func=func)
 
-    try:
-        from . import cli_fit
-    except ImportError:
-        cli_fit = None
-    if cli_fit is not None:
-        cli_fit.add_subcommands(sub)
-    try:
-        from . import demo
-    except ImportError:
-        demo = None
-    if demo is not None:
-        demo.add_subcommand(sub)
+    cli_fit.add_subcommands(sub)
+    demo.add_subcommand(sub)
     return p
 
 

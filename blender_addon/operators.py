@@ -1,0 +1,476 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""The Neural BTF operators (thin: the work is in trainer/, runner.py, material.py, library.py).
+
+idnames are part of the contract: nbtf.import_btf, nbtf.train, nbtf.cancel_training,
+nbtf.load_asset, nbtf.build_material, nbtf.update_lights, nbtf.save_to_library,
+nbtf.apply_from_library. Every failure is reported with ``self.report({'ERROR'}, ...)``
+and returns {'CANCELLED'} before anything in the scene changed.
+"""
+
+from __future__ import annotations
+
+import os
+import pathlib
+
+import bpy
+from bpy_extras.io_utils import ImportHelper
+
+from ..trainer.errors import NBTFError
+from . import library, preferences, presets, properties, runner, timers
+
+SUPPORTED_GLOB = "*.btf;*.zip;*.binary;btf.json"
+USER_ERRORS = (NBTFError, OSError, ValueError, RuntimeError)  # MaterialError is a RuntimeError
+
+
+# -- helpers (no operator state) ----------------------------------------------------------------
+def settings_material(context):
+    """The material the Neural BTF panel edits: the Properties editor's, else the active object's."""
+    material = getattr(context, "material", None)
+    if material is None:
+        obj = context.object
+        material = obj.active_material if obj is not None else None
+    return material
+
+
+def _mesh_object(context):
+    obj = context.object
+    return obj if obj is not None and obj.type == "MESH" else None
+
+
+def describe_source(path: str) -> dict:
+    """Metadata of a BTF source via the trainer's numpy readers; raises the reader's NBTFError."""
+    from ..trainer.formats import detect_format, open_btf  # noqa: PLC0415
+    from ..trainer.summary import human_bytes  # noqa: PLC0415
+    fmt = detect_format(path)
+    ds = open_btf(path)
+    s = ds.sampling
+    return {
+        "format": fmt, "width": int(ds.width), "height": int(ds.height), "configurations": int(ds.n_configs),
+        "sampling": s.name, "memory": human_bytes(ds.nbytes_expanded), "texel_size_mm": ds.texel_size_mm,
+        "summary": (f"{ds.width} x {ds.height} texels, {s.name}, {ds.n_configs:,} configurations, "
+                    f"{human_bytes(ds.nbytes_expanded)} as float32"),
+    }
+
+
+SYNTHETIC_ITEMS = [
+    ("NONE", "File...", "Import a measured BTF file or image folder"),
+    ("fabric", "Synthetic Fabric", "The embedded default: a 32 x 32 woven fabric with closed-form ground truth"),
+    ("leather", "Synthetic Leather", "A 32 x 32 synthetic leather with closed-form ground truth"),
+    ("satin", "Synthetic Satin", "A 32 x 32 anisotropic satin with closed-form ground truth"),
+    ("lambert", "Synthetic Lambert", "A 32 x 32 Lambertian texture (the simplest check)"),
+]
+SYNTHETIC_SIZE, SYNTHETIC_SAMPLING = 32, "ubo2014:every=3"
+
+
+def synthetic_folder(context) -> str:
+    """Where synthetic sources are written: the extension's user folder, else the library, else temp."""
+    try:
+        return bpy.utils.extension_path_user(preferences.ADDON_PACKAGE, path="synthetic", create=True)
+    except ValueError:  # not installed as an extension (scripts, tests)
+        pass
+    folder = preferences.library_folder(context) or bpy.app.tempdir or os.path.expanduser("~")
+    return os.path.join(folder, "synthetic")
+
+
+def synthetic_source(material: str, folder: str) -> str:
+    """A synthetic BTF as a Bonn DFMF file (numpy only, ~1 s), written once and reused."""
+    from ..trainer.formats import write_btf  # noqa: PLC0415
+    from ..trainer.sampling import parse_spec  # noqa: PLC0415
+    from ..trainer.synth import make_synthetic  # noqa: PLC0415
+    path = os.path.join(folder, f"synthetic_{material}_{SYNTHETIC_SIZE}.btf")
+    if not os.path.isfile(path):
+        os.makedirs(folder, exist_ok=True)
+        ds = make_synthetic(material, SYNTHETIC_SIZE, parse_spec(SYNTHETIC_SAMPLING), seed=0)
+        tmp = path + ".tmp"
+        write_btf(ds, tmp, "dfmf")
+        os.replace(tmp, path)
+    return path
+
+
+def read_asset(path: str):
+    from ..trainer.asset import read_asset as _read  # noqa: PLC0415
+    return _read(asset_folder(path))
+
+
+def asset_folder(path: str) -> str:
+    """The asset folder for a path the user picked (the folder itself or a file inside it, e.g. manifest.json)."""
+    p = pathlib.Path(bpy.path.abspath(path))
+    if p.is_file():
+        p = p.parent
+    return str(p)
+
+
+def describe_asset_into(settings, path: str):
+    asset = read_asset(path)
+    k = asset.latents.shape[2] if asset.latents is not None else asset.pca_coeffs.shape[2]
+    settings.asset_path = asset_folder(path)
+    settings.asset_summary = f"{asset.method}, k = {k}, {asset.width} x {asset.height} texels"
+    if asset.texel_size_mm:
+        settings.texel_size_mm = asset.texel_size_mm
+    settings.representation = "NEURAL" if asset.method == "neural" else "PCA"
+    return asset
+
+
+def modeled_lights(scene, settings) -> list:
+    """The lights the material models: the collection's (else the scene's), key light first, at most max."""
+    from .material import scene_lights  # noqa: PLC0415
+    if settings.light_collection is not None:
+        lights = sorted((o for o in settings.light_collection.all_objects if o.type == "LIGHT" and not o.hide_render),
+                        key=lambda o: o.name)
+    else:
+        lights = scene_lights(scene)
+    key = settings.key_light
+    if key is None and lights:
+        key = max(lights, key=lambda o: o.data.energy)
+    if key is not None:
+        lights = [key] + [o for o in lights if o != key]
+    if settings.lighting_mode == "KEY_CLOSURE":
+        return lights[:1]
+    return lights[:settings.max_lights]
+
+
+def training_output(settings, context) -> str:
+    """Where Train writes the asset: next to the source, else in the library folder, else in the temp folder."""
+    src = pathlib.Path(bpy.path.abspath(settings.source_path))
+    if src.name == "btf.json":
+        src = src.parent
+    name = f"{bpy.path.clean_name(src.stem)}_{settings.preset.lower()}.nbtf"
+    for folder in (src.parent, preferences.library_folder(context), bpy.app.tempdir or ""):
+        if folder and os.path.isdir(folder) and os.access(folder, os.W_OK):
+            return str(pathlib.Path(folder) / name)
+    return str(pathlib.Path(os.path.expanduser("~")) / name)
+
+
+def _uv_scale(material_mod, asset, obj, scale: float):
+    if abs(scale - 1.0) < 1e-9:
+        return None
+    base = material_mod._uv_scale(asset, obj, None)
+    return (base[0] / scale, base[1] / scale)
+
+
+def build_for(context, obj, settings):
+    """Read the settings' asset and build its material on ``obj``; return the material."""
+    from . import material as material_mod  # noqa: PLC0415
+    asset = read_asset(settings.asset_path)
+    lights = modeled_lights(context.scene, settings)
+    mode = properties.MODE_ARGUMENT[settings.lighting_mode]
+    representation = properties.REPRESENTATION_ARGUMENT[settings.representation]
+    return material_mod.build_material(asset, obj, lights=lights, mode=mode, representation=representation,
+                                       scene=context.scene,
+                                       uv_scale=_uv_scale(material_mod, asset, obj, settings.mapping_scale))
+
+
+def _new_settings_material(context, name: str):
+    """A new material for the active object (assigned to its active slot, or a new slot)."""
+    obj = context.object
+    material = bpy.data.materials.new(name)
+    if obj.material_slots and obj.active_material is None:
+        obj.active_material = material
+    else:
+        obj.data.materials.append(material)
+        obj.active_material_index = len(obj.material_slots) - 1
+    return material
+
+
+def _fail(op, message: str, settings=None) -> set[str]:
+    op.report({"ERROR"}, message)
+    if settings is not None:
+        settings.set_status(message, "ERROR")
+    return {"CANCELLED"}
+
+
+# -- operators ----------------------------------------------------------------------------------
+class NBTF_OT_import_btf(bpy.types.Operator, ImportHelper):
+    """Import a measured BTF: read its size, sampling and memory (nothing is loaded into memory yet)"""
+    bl_idname = "nbtf.import_btf"
+    bl_label = "Import BTF"
+    bl_options = {"REGISTER", "UNDO"}
+
+    filename_ext = ""
+    filter_glob: bpy.props.StringProperty(default=SUPPORTED_GLOB, options={"HIDDEN"})
+    synthetic: bpy.props.EnumProperty(name="Source", items=SYNTHETIC_ITEMS, default="NONE", options={"SKIP_SAVE"},
+                                      description="A file, or one of the embedded synthetic BTFs")
+
+    @classmethod
+    def poll(cls, context):
+        if _mesh_object(context) is None:
+            cls.poll_message_set("Select a mesh object to hold the BTF material")
+            return False
+        return True
+
+    def invoke(self, context, event):
+        if self.synthetic != "NONE":
+            return self.execute(context)
+        return super().invoke(context, event)
+
+    def execute(self, context):
+        try:
+            if self.synthetic != "NONE":
+                path = synthetic_source(self.synthetic, synthetic_folder(context))
+            else:
+                path = bpy.path.abspath(self.filepath)
+            meta = describe_source(path)
+        except USER_ERRORS as exc:
+            return _fail(self, str(exc))
+        material = settings_material(context) or _new_settings_material(context, f"NBTF {pathlib.Path(path).stem}")
+        s = material.nbtf
+        s.source_path = path
+        s.source_summary = meta["summary"]
+        s.source_width, s.source_height = meta["width"], meta["height"]
+        if meta["texel_size_mm"]:
+            s.texel_size_mm = meta["texel_size_mm"]
+        s.crop_width, s.crop_height = meta["width"], meta["height"]
+        s.set_status(f"Imported {meta['format']} source: {meta['summary']}")
+        self.report({"INFO"}, f"Neural BTF: {meta['summary']}")
+        return {"FINISHED"}
+
+
+class NBTF_OT_train(bpy.types.Operator):
+    """Train the BTF source with the chosen preset in the external trainer (Blender stays responsive)"""
+    bl_idname = "nbtf.train"
+    bl_label = "Train"
+    bl_options = {"REGISTER"}
+
+    @classmethod
+    def poll(cls, context):
+        material = settings_material(context)
+        if material is None or not material.nbtf.source_path:
+            cls.poll_message_set("Import a BTF source first")
+            return False
+        if timers.is_training(material):
+            cls.poll_message_set("Training is running")
+            return False
+        return True
+
+    def execute(self, context):
+        material = settings_material(context)
+        s = material.nbtf
+        src = bpy.path.abspath(s.source_path)
+        if not os.path.exists(src):
+            return _fail(self, f"{src}: BTF source not found", s)
+        crop = s.crop()
+        if crop and s.source_width and (crop[0] + crop[2] > s.source_width or crop[1] + crop[3] > s.source_height):
+            return _fail(self, f"Crop {crop[0]},{crop[1]} + {crop[2]} x {crop[3]} lies outside the "
+                               f"{s.source_width} x {s.source_height} source", s)
+        python, _why = preferences.trainer_python(context)
+        out = training_output(s, context)
+        options = {"method": properties.REPRESENTATION_ARGUMENT[s.representation], "crop": crop,
+                   "seed": s.seed, "overwrite": True}
+        prefs = preferences.preferences(context)
+        hang = prefs.hang_timeout_s if prefs is not None else runner.DEFAULT_HANG_TIMEOUT_S
+        env = dict(os.environ)
+        root = str(preferences.EXTENSION_ROOT)
+        env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+        env.setdefault("PYTHONUNBUFFERED", "1")
+        try:
+            cmd = runner.fit_command(python, src, out, presets.PRESETS[s.preset], options)
+            trainer = runner.TrainerRunner(cmd, cwd=root, env=env, hang_timeout_s=hang, expected_asset=out).start()
+        except USER_ERRORS as exc:
+            return _fail(self, f"Cannot start the trainer: {exc}", s)
+        timers.track(material, trainer)
+        s.training_state = "RUNNING"
+        s.training_progress = 0.0
+        s.training_eta_s = -1.0
+        s.training_loss = -1.0
+        s.set_status(f"Training ({presets.PRESETS[s.preset]['label']}) -> {out}")
+        self.report({"INFO"}, f"Neural BTF: training started (pid {trainer.pid})")
+        return {"FINISHED"}
+
+
+class NBTF_OT_cancel_training(bpy.types.Operator):
+    """Stop the running trainer of this material"""
+    bl_idname = "nbtf.cancel_training"
+    bl_label = "Cancel Training"
+    bl_options = {"REGISTER"}
+
+    @classmethod
+    def poll(cls, context):
+        if not timers.is_training(settings_material(context)):
+            cls.poll_message_set("No training is running for this material")
+            return False
+        return True
+
+    def execute(self, context):
+        material = settings_material(context)
+        timers.runner_for(material).cancel()
+        material.nbtf.set_status("Cancelling training...", "WARNING")
+        return {"FINISHED"}
+
+
+class NBTF_OT_load_asset(bpy.types.Operator, ImportHelper):
+    """Load an already trained neural BTF or PCA asset (a NAME.nbtf folder)"""
+    bl_idname = "nbtf.load_asset"
+    bl_label = "Load Asset"
+    bl_options = {"REGISTER", "UNDO"}
+
+    filename_ext = ""
+    filter_glob: bpy.props.StringProperty(default="manifest.json;*.nbtf", options={"HIDDEN"})
+    directory: bpy.props.StringProperty(subtype="DIR_PATH", options={"HIDDEN", "SKIP_SAVE"})
+
+    @classmethod
+    def poll(cls, context):
+        if _mesh_object(context) is None:
+            cls.poll_message_set("Select a mesh object to hold the BTF material")
+            return False
+        return True
+
+    def execute(self, context):
+        path = self.filepath or self.directory
+        if os.path.isdir(bpy.path.abspath(self.directory)) and not os.path.exists(bpy.path.abspath(self.filepath)):
+            path = self.directory
+        try:
+            read_asset(path)  # validate before touching anything
+        except USER_ERRORS as exc:
+            return _fail(self, str(exc))
+        material = settings_material(context) or _new_settings_material(
+            context, f"NBTF {pathlib.Path(asset_folder(path)).stem}")
+        asset = describe_asset_into(material.nbtf, path)
+        material.nbtf.set_status(f"Loaded asset {asset.name}: {material.nbtf.asset_summary}")
+        return {"FINISHED"}
+
+
+class NBTF_OT_build_material(bpy.types.Operator):
+    """Build (or rebuild) the BTF material on the active object from the asset and the scene's lights"""
+    bl_idname = "nbtf.build_material"
+    bl_label = "Build Material"
+    bl_options = {"REGISTER", "UNDO"}
+
+    @classmethod
+    def poll(cls, context):
+        material = settings_material(context)
+        if _mesh_object(context) is None:
+            cls.poll_message_set("Select a mesh object")
+            return False
+        if material is None or not material.nbtf.asset_path:
+            cls.poll_message_set("Train or load an asset first")
+            return False
+        return True
+
+    def execute(self, context):
+        obj = context.object
+        source = settings_material(context)
+        try:
+            built = build_for(context, obj, source.nbtf)
+        except USER_ERRORS as exc:
+            return _fail(self, f"Cannot build the material: {exc}", source.nbtf)
+        if built != source:
+            properties.copy_settings(source.nbtf, built.nbtf)
+        n = len(modeled_lights(context.scene, built.nbtf))
+        built.nbtf.set_status(f"Built {built.name} ({built.nbtf.representation.lower()}, {n} modeled light"
+                              f"{'s' if n != 1 else ''})")
+        self.report({"INFO"}, built.nbtf.status)
+        return {"FINISHED"}
+
+
+class NBTF_OT_update_lights(bpy.types.Operator):
+    """Rebuild the material for the scene's current lights (after adding, removing or retyping lights)"""
+    bl_idname = "nbtf.update_lights"
+    bl_label = "Update Lights"
+    bl_options = {"REGISTER", "UNDO"}
+
+    @classmethod
+    def poll(cls, context):
+        return NBTF_OT_build_material.poll(context)
+
+    def execute(self, context):
+        material = settings_material(context)
+        try:
+            built = build_for(context, context.object, material.nbtf)
+        except USER_ERRORS as exc:
+            return _fail(self, f"Cannot update the lights: {exc}", material.nbtf)
+        if built != material:
+            properties.copy_settings(material.nbtf, built.nbtf)
+        names = ", ".join(o.name for o in modeled_lights(context.scene, built.nbtf))
+        built.nbtf.set_status(f"Lights updated: {names}")
+        return {"FINISHED"}
+
+
+class NBTF_OT_save_to_library(bpy.types.Operator):
+    """Save this material (images packed, shader internal, with a preview) to the material library"""
+    bl_idname = "nbtf.save_to_library"
+    bl_label = "Save to Library"
+    bl_options = {"REGISTER"}
+
+    @classmethod
+    def poll(cls, context):
+        if settings_material(context) is None:
+            cls.poll_message_set("No material to save")
+            return False
+        if not preferences.library_folder(context):
+            cls.poll_message_set("Set the material library folder in the add-on preferences")
+            return False
+        return True
+
+    def execute(self, context):
+        material = settings_material(context)
+        preview = None
+        if material.nbtf.asset_path:
+            try:
+                import numpy as np  # noqa: PLC0415
+                preview = np.exp(read_asset(material.nbtf.asset_path).whitening.mean)
+            except Exception:  # noqa: BLE001 (the preview falls back to the material's own images)
+                preview = None
+        try:
+            path = library.save_material(material, preferences.library_folder(context), preview_rgb=preview)
+        except USER_ERRORS as exc:
+            return _fail(self, f"Cannot save to the library: {exc}", material.nbtf)
+        material.nbtf.set_status(f"Saved to library: {path}")
+        self.report({"INFO"}, f"Neural BTF: saved {path}")
+        return {"FINISHED"}
+
+
+def _library_items(_self, context):
+    folder = preferences.library_folder(context)
+    items = [(f"{path}\t{name}", name, f"{name} from {path}")
+             for path, name in library.list_entries(folder)]
+    _library_items.cache = items or [("NONE", "(library is empty)", "")]  # Blender needs the strings alive
+    return _library_items.cache
+
+
+class NBTF_OT_apply_from_library(bpy.types.Operator):
+    """Append a material from the material library into this file and assign it to the active object"""
+    bl_idname = "nbtf.apply_from_library"
+    bl_label = "Apply from Library"
+    bl_options = {"REGISTER", "UNDO"}
+    bl_property = "entry"
+
+    filepath: bpy.props.StringProperty(name="Library File", subtype="FILE_PATH", options={"SKIP_SAVE"})
+    material_name: bpy.props.StringProperty(name="Material", options={"SKIP_SAVE"})
+    entry: bpy.props.EnumProperty(name="Material", items=_library_items, options={"SKIP_SAVE"})
+
+    @classmethod
+    def poll(cls, context):
+        if _mesh_object(context) is None:
+            cls.poll_message_set("Select a mesh object")
+            return False
+        return True
+
+    def invoke(self, context, event):
+        if self.filepath:
+            return self.execute(context)
+        context.window_manager.invoke_search_popup(self)
+        return {"RUNNING_MODAL"}
+
+    def execute(self, context):
+        path, name = bpy.path.abspath(self.filepath), self.material_name or None
+        if not self.filepath:
+            if self.entry in ("", "NONE"):
+                return _fail(self, "The material library is empty or not set")
+            path, name = self.entry.split("\t", 1)
+        try:
+            material = library.append_material(path, name)
+        except USER_ERRORS as exc:
+            return _fail(self, f"Cannot apply from the library: {exc}")
+        obj = context.object
+        if obj.material_slots:
+            obj.active_material = material
+        else:
+            obj.data.materials.append(material)
+        material.nbtf.set_status(f"Applied {material.name} from {os.path.basename(path)}: lights keep their saved "
+                                 "values until Update Lights binds this scene's lights")
+        self.report({"INFO"}, f"Neural BTF: applied {material.name}")
+        return {"FINISHED"}
+
+
+CLASSES = (NBTF_OT_import_btf, NBTF_OT_train, NBTF_OT_cancel_training, NBTF_OT_load_asset,
+           NBTF_OT_build_material, NBTF_OT_update_lights, NBTF_OT_save_to_library, NBTF_OT_apply_from_library)

@@ -1,0 +1,145 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""The "Neural BTF" panel, in Material Properties and in the 3D viewport sidebar (same drawing code)."""
+
+from __future__ import annotations
+
+import bpy
+
+from . import operators, preferences, presets, properties, timers
+
+STATUS_ICONS = {"INFO": "INFO", "WARNING": "ERROR", "ERROR": "CANCEL"}
+
+
+def draw_settings(layout, context) -> None:
+    material = operators.settings_material(context)
+    obj = context.object
+    col = layout.column()
+    if obj is None or obj.type != "MESH":
+        col.label(text="Select a mesh object", icon="INFO")
+        return
+    if material is None:
+        row = col.row(align=True)
+        row.operator(operators.NBTF_OT_import_btf.bl_idname, icon="IMPORT")
+        row.operator(operators.NBTF_OT_load_asset.bl_idname, icon="FILE_FOLDER")
+        col.operator_menu_enum(operators.NBTF_OT_import_btf.bl_idname, "synthetic", text="Synthetic Default",
+                               icon="TEXTURE")
+        col.operator(operators.NBTF_OT_apply_from_library.bl_idname, icon="ASSET_MANAGER")
+        return
+    s = material.nbtf
+    training = timers.is_training(material)
+
+    # source
+    box = col.box()
+    box.label(text="Source", icon="TEXTURE")
+    row = box.row(align=True)
+    row.enabled = not training
+    row.operator(operators.NBTF_OT_import_btf.bl_idname, icon="IMPORT")
+    row.operator(operators.NBTF_OT_load_asset.bl_idname, icon="FILE_FOLDER")
+    row.operator_menu_enum(operators.NBTF_OT_import_btf.bl_idname, "synthetic", text="", icon="TEXTURE")
+    if s.source_path:
+        box.label(text=bpy.path.basename(s.source_path.rstrip("/\\")) or s.source_path, icon="FILE")
+        if s.source_summary:
+            box.label(text=s.source_summary)
+    if s.asset_path:
+        box.label(text=bpy.path.basename(s.asset_path.rstrip("/\\")), icon="PACKAGE")
+        if s.asset_summary:
+            box.label(text=s.asset_summary)
+
+    # training
+    box = col.box()
+    box.label(text="Training", icon="SETTINGS")
+    sub = box.column()
+    sub.enabled = not training
+    sub.prop(s, "preset")
+    p = presets.PRESETS[s.preset]
+    sub.label(text=f"{p['latent']} latents, {p['layers']} x {p['width']}, <= {p['max_minutes']:g} min, "
+                   f"~{p['osl_us_per_eval']:g} us/eval")
+    sub.prop(s, "representation")
+    row = sub.row(align=True)
+    row.prop(s, "use_crop")
+    if s.source_width:
+        row.label(text=f"Resolution {s.source_width} x {s.source_height}")
+    if s.use_crop:
+        grid = sub.grid_flow(columns=2, align=True)
+        grid.prop(s, "crop_x")
+        grid.prop(s, "crop_y")
+        grid.prop(s, "crop_width")
+        grid.prop(s, "crop_height")
+    sub.prop(s, "seed")
+    row = box.row(align=True)
+    row.operator(operators.NBTF_OT_train.bl_idname, icon="PLAY")
+    row.operator(operators.NBTF_OT_cancel_training.bl_idname, text="Cancel", icon="CANCEL")
+    if s.training_state == "RUNNING" or training:
+        text = f"{s.training_progress * 100:.0f} %  {properties.format_eta(s.training_eta_s)}"
+        if s.training_loss >= 0:
+            text += f"  loss {s.training_loss:.4g}"
+        box.progress(factor=s.training_progress, type="BAR", text=text)
+        if s.training_message:
+            box.label(text=s.training_message)
+    elif s.training_state in {"FAILED", "HUNG"} and s.training_log:
+        log = box.column(align=True)
+        log.scale_y = 0.8
+        for line in s.training_log.splitlines()[-timers.LOG_LINES:]:
+            log.label(text=line[:200])
+
+    # material
+    box = col.box()
+    box.label(text="Material", icon="MATERIAL")
+    box.prop(s, "lighting_mode")
+    box.prop(s, "key_light")
+    if s.lighting_mode == "KEY_LIGHTS":
+        box.prop(s, "light_collection")
+        box.prop(s, "max_lights")
+    box.prop(s, "mapping_scale")
+    if s.texel_size_mm > 0 and s.source_width:
+        w_mm = s.source_width * s.texel_size_mm * s.mapping_scale
+        h_mm = s.source_height * s.texel_size_mm * s.mapping_scale
+        box.label(text=f"Tile {w_mm:.1f} x {h_mm:.1f} mm (texel {s.texel_size_mm:g} mm)")
+    elif s.texel_size_mm > 0:
+        box.label(text=f"Texel size {s.texel_size_mm:g} mm")
+    else:
+        box.label(text="Texel size unknown: one tile per UV unit")
+    row = box.row(align=True)
+    row.operator(operators.NBTF_OT_build_material.bl_idname, icon="NODE_MATERIAL")
+    row.operator(operators.NBTF_OT_update_lights.bl_idname, icon="LIGHT")
+
+    # library
+    box = col.box()
+    box.label(text="Library", icon="ASSET_MANAGER")
+    row = box.row(align=True)
+    row.operator(operators.NBTF_OT_save_to_library.bl_idname, icon="EXPORT")
+    row.operator(operators.NBTF_OT_apply_from_library.bl_idname, icon="IMPORT")
+    if not preferences.library_folder(context):
+        box.label(text="Set a library folder in the preferences", icon="INFO")
+
+    if s.status:
+        col.label(text=s.status, icon=STATUS_ICONS.get(s.status_level, "INFO"))
+
+
+class NBTF_PT_material(bpy.types.Panel):
+    bl_label = "Neural BTF"
+    bl_idname = "NBTF_PT_material"
+    bl_space_type = "PROPERTIES"
+    bl_region_type = "WINDOW"
+    bl_context = "material"
+
+    @classmethod
+    def poll(cls, context):
+        return context.object is not None
+
+    def draw(self, context):
+        draw_settings(self.layout, context)
+
+
+class NBTF_PT_view3d(bpy.types.Panel):
+    bl_label = "Neural BTF"
+    bl_idname = "NBTF_PT_view3d"
+    bl_space_type = "VIEW_3D"
+    bl_region_type = "UI"
+    bl_category = "Neural BTF"
+
+    def draw(self, context):
+        draw_settings(self.layout, context)
+
+
+CLASSES = (NBTF_PT_material, NBTF_PT_view3d)

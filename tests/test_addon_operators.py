@@ -1,0 +1,409 @@
+"""Every nbtf.* operator on a fresh scene, with the failure paths: each failure is reported and
+leaves the scene unchanged (same objects, materials, images, ... counts)."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+bpy = pytest.importorskip("bpy")
+
+import addon_env  # noqa: E402
+
+pytestmark = pytest.mark.bpy
+ROOT = addon_env.ROOT
+
+
+def trainer_cli(*args, timeout=240):
+    r = subprocess.run([sys.executable, "-m", "trainer", *args], cwd=ROOT, capture_output=True, text=True,
+                       timeout=timeout, env=dict(os.environ, OMP_NUM_THREADS="2"))
+    assert r.returncode == 0, r.stdout + r.stderr
+    return r
+
+
+@pytest.fixture(scope="session")
+def btf_source(tmp_path_factory):
+    """An 8 x 8 synthetic fabric, every 8th UBO2014 configuration, as an image folder."""
+    out = tmp_path_factory.mktemp("btf") / "fabric"
+    trainer_cli("synth", str(out), "--size", "8", "--sampling", "ubo2014:every=8")
+    return out
+
+
+@pytest.fixture(scope="session")
+def neural_asset(btf_source, tmp_path_factory):
+    """A tiny neural asset trained by the real trainer (about 10 s)."""
+    out = tmp_path_factory.mktemp("asset") / "fabric.nbtf"
+    trainer_cli("fit", str(btf_source), str(out), "--method", "neural", "--latent", "4", "--layers", "1",
+                "--width", "8", "--max-minutes", "0.03", "--seed", "0")
+    return out
+
+
+@pytest.fixture
+def scene():
+    addon_env.register()
+    obj = addon_env.fresh_scene()
+    addon_env.enable_preferences()  # factory settings dropped the add-on entry
+    return obj
+
+
+def add_sun(name="Sun", energy=3.0):
+    data = bpy.data.lights.new(name, "SUN")
+    data.energy = energy
+    obj = bpy.data.objects.new(name, data)
+    bpy.context.scene.collection.objects.link(obj)
+    obj.location = (0, 0, 3)
+    return obj
+
+
+def expect_failure(op, match: str, **kwargs):
+    """Run ``op``; it must report an error (RuntimeError from bpy.ops) or return CANCELLED."""
+    before = addon_env.scene_counts()
+    try:
+        result = op(**kwargs)
+    except RuntimeError as exc:
+        assert match in str(exc), str(exc)
+    else:
+        assert result == {"CANCELLED"}
+    assert addon_env.scene_counts() == before
+
+
+def fake_interpreter(tmp_path, body: str) -> str:
+    """An executable that stands in for `python` and runs ``body`` with argv = [-m, trainer, fit, SRC, OUT, ...]."""
+    path = tmp_path / "fake-python"
+    path.write_text(f"#!{sys.executable}\n" + textwrap.dedent(body))
+    path.chmod(0o755)
+    return str(path)
+
+
+def run_timers(material, timeout_s=30.0):
+    """Tick the timer (bpy.app.timers do not fire without an event loop) until the training finished."""
+    import time
+    timers = addon_env.submodule("blender_addon.timers")
+    deadline = time.monotonic() + timeout_s
+    while timers.is_training(material) and time.monotonic() < deadline:
+        timers.tick()
+        time.sleep(0.05)
+    assert not timers.is_training(material)
+    return material.nbtf
+
+
+# -- import_btf ---------------------------------------------------------------------------------
+def test_import_btf_reads_metadata(scene, btf_source):
+    import time
+    t0 = time.monotonic()
+    assert bpy.ops.nbtf.import_btf(filepath=str(btf_source / "btf.json")) == {"FINISHED"}
+    assert time.monotonic() - t0 < 1.0  # never blocks the UI for long
+    mat = scene.active_material
+    assert mat is not None
+    s = mat.nbtf
+    assert s.source_width == 8 and s.source_height == 8
+    assert "8 x 8 texels" in s.source_summary and "configurations" in s.source_summary
+    assert "as float32" in s.source_summary  # memory
+    assert s.status_level == "INFO"
+    # a second import reuses the material
+    n = len(bpy.data.materials)
+    assert bpy.ops.nbtf.import_btf(filepath=str(btf_source)) == {"FINISHED"}
+    assert len(bpy.data.materials) == n
+
+
+def test_import_the_synthetic_default(scene, tmp_path):
+    import time
+    addon_env.enable_preferences(library_path=str(tmp_path / "lib"))
+    t0 = time.monotonic()
+    assert bpy.ops.nbtf.import_btf(synthetic="fabric") == {"FINISHED"}
+    first = time.monotonic() - t0
+    s = scene.active_material.nbtf
+    assert s.source_path.endswith("synthetic_fabric_32.btf") and os.path.isfile(s.source_path)
+    assert s.source_width == 32 and "2,601 configurations" in s.source_summary
+    t0 = time.monotonic()
+    assert bpy.ops.nbtf.import_btf(synthetic="fabric") == {"FINISHED"}  # written once, then reused
+    assert time.monotonic() - t0 < 1.0
+    assert first < 5.0  # about 1 s on 2 shared cores
+
+
+@pytest.mark.parametrize("content, match", [
+    (b"!DFMF08FCgarbage" + bytes(40), ".btf"),
+    (b"", "empty"),
+    (b"\x00\x01not a btf at all", "signature"),
+])
+def test_import_corrupt_btf_reports_and_changes_nothing(scene, tmp_path, content, match):
+    bad = tmp_path / "bad.btf"
+    bad.write_bytes(content)
+    expect_failure(bpy.ops.nbtf.import_btf, match, filepath=str(bad))
+    assert scene.active_material is None
+
+
+def test_import_missing_file(scene, tmp_path):
+    expect_failure(bpy.ops.nbtf.import_btf, "no such file", filepath=str(tmp_path / "nothing.btf"))
+
+
+# -- train and cancel_training ------------------------------------------------------------------
+def _imported(scene, btf_source):
+    assert bpy.ops.nbtf.import_btf(filepath=str(btf_source)) == {"FINISHED"}
+    return scene.active_material
+
+
+def test_train_with_missing_interpreter(scene, btf_source, tmp_path):
+    mat = _imported(scene, btf_source)
+    addon_env.enable_preferences(trainer_python=str(tmp_path / "nowhere" / "python"))
+    expect_failure(bpy.ops.nbtf.train, "interpreter not found")
+    assert mat.nbtf.status_level == "ERROR" and "interpreter not found" in mat.nbtf.status
+    assert mat.nbtf.training_state == "IDLE"
+    assert bpy.ops.nbtf.train.poll()  # can retry after fixing the preference
+
+
+def test_train_crash_mid_run_is_reported(scene, btf_source, tmp_path):
+    mat = _imported(scene, btf_source)
+    addon_env.enable_preferences(trainer_python=fake_interpreter(tmp_path, """
+        import json, sys, time
+        print(json.dumps({"event": "progress", "fraction": 0.3, "loss": 0.5, "eta_s": 9, "message": "training"}),
+              file=sys.stderr, flush=True)
+        time.sleep(0.2)
+        raise MemoryError("out of memory in the decoder")
+    """))
+    before = addon_env.scene_counts()
+    assert bpy.ops.nbtf.train() == {"FINISHED"}  # started: non-blocking
+    assert mat.nbtf.training_state == "RUNNING"
+    assert not bpy.ops.nbtf.train.poll() and bpy.ops.nbtf.cancel_training.poll()
+    s = run_timers(mat)
+    assert s.training_state == "FAILED" and s.status_level == "ERROR"
+    assert "crashed" in s.status and "out of memory in the decoder" in s.status
+    assert "Traceback" in s.training_log or "MemoryError" in s.training_log
+    assert addon_env.scene_counts() == before
+    assert s.asset_path == ""
+
+
+def test_train_user_error_message_reaches_the_ui(scene, btf_source, tmp_path):
+    mat = _imported(scene, btf_source)
+    addon_env.enable_preferences(trainer_python=fake_interpreter(tmp_path, """
+        import sys
+        print("error: crop 0,0,99,99 lies outside the 8 x 8 texture", file=sys.stderr)
+        sys.exit(2)
+    """))
+    assert bpy.ops.nbtf.train() == {"FINISHED"}
+    s = run_timers(mat)
+    assert s.training_state == "FAILED"
+    assert s.status == "Training failed: crop 0,0,99,99 lies outside the 8 x 8 texture"
+
+
+def test_train_success_updates_progress_and_asset(scene, btf_source, neural_asset, tmp_path):
+    mat = _imported(scene, btf_source)
+    mat.nbtf.use_crop = True
+    mat.nbtf.crop_width = mat.nbtf.crop_height = 4
+    log = tmp_path / "argv.txt"
+    addon_env.enable_preferences(trainer_python=fake_interpreter(tmp_path, f"""
+        import json, shutil, sys, time
+        open({str(log)!r}, "w").write("\\n".join(sys.argv[1:]))
+        out = sys.argv[5]
+        for i in range(4):
+            print(json.dumps({{"event": "progress", "fraction": (i + 1) / 4, "loss": 0.1 / (i + 1), "eta_s": 3 - i,
+                              "message": "training neural"}}), file=sys.stderr, flush=True)
+            time.sleep(0.1)
+        shutil.copytree({str(neural_asset)!r}, out, dirs_exist_ok=True)
+        print(json.dumps({{"event": "done", "asset": out}}), file=sys.stderr, flush=True)
+    """))
+    assert bpy.ops.nbtf.train() == {"FINISHED"}
+    s = run_timers(mat)
+    assert s.training_state == "DONE", s.status
+    assert s.training_progress == 1.0 and s.training_loss == pytest.approx(0.025)
+    assert s.asset_path.endswith("fabric_balanced.nbtf") and os.path.isdir(s.asset_path)
+    assert "neural, k = 4" in s.asset_summary
+    argv = log.read_text().split("\n")
+    assert argv[:3] == ["-m", "trainer", "fit"] and argv[3] == str(btf_source)
+    assert argv[argv.index("--crop") + 1] == "0,0,4,4" and "--progress-jsonl" in argv
+    assert argv[argv.index("--layers") + 1] == "2" and argv[argv.index("--width") + 1] == "64"  # Balanced
+
+
+def test_cancel_training(scene, btf_source, tmp_path):
+    mat = _imported(scene, btf_source)
+    addon_env.enable_preferences(trainer_python=fake_interpreter(tmp_path, """
+        import json, sys, time
+        while True:
+            print(json.dumps({"event": "progress", "fraction": 0.1}), file=sys.stderr, flush=True)
+            time.sleep(0.1)
+    """))
+    assert bpy.ops.nbtf.train() == {"FINISHED"}
+    timers = addon_env.submodule("blender_addon.timers")
+    proc = timers.runner_for(mat)._proc
+    assert bpy.ops.nbtf.cancel_training() == {"FINISHED"}
+    s = run_timers(mat, 15)
+    assert s.training_state == "CANCELLED" and s.status_level == "WARNING"
+    assert proc.poll() is not None
+    assert not bpy.ops.nbtf.cancel_training.poll()
+
+
+@pytest.mark.skipif("--progress-jsonl" not in (ROOT / "trainer" / "cli_fit.py").read_text(errors="replace")
+                    if (ROOT / "trainer" / "cli_fit.py").exists() else True,
+                    reason="needs `python -m trainer fit --progress-jsonl` (the lead adds it to trainer/cli_fit.py)")
+def test_train_with_the_real_trainer(scene, btf_source):
+    mat = _imported(scene, btf_source)
+    mat.nbtf.preset = "FAST"
+    mat.nbtf.representation = "PCA"
+    addon_env.enable_preferences(trainer_python=sys.executable)
+    assert bpy.ops.nbtf.train() == {"FINISHED"}
+    s = run_timers(mat, 120)
+    assert s.training_state == "DONE", s.status
+    assert "pca" in s.asset_summary
+
+
+# -- load_asset, build_material, update_lights --------------------------------------------------
+def test_load_asset(scene, neural_asset):
+    assert bpy.ops.nbtf.load_asset(filepath=str(neural_asset / "manifest.json")) == {"FINISHED"}
+    s = scene.active_material.nbtf
+    assert s.asset_path == str(neural_asset) and s.representation == "NEURAL"
+    assert "neural, k = 4, 8 x 8 texels" == s.asset_summary
+
+
+@pytest.fixture
+def broken_asset(neural_asset, tmp_path):
+    broken = tmp_path / "broken.nbtf"
+    shutil.copytree(neural_asset, broken)
+    for exr in broken.glob("latents_*.exr"):
+        exr.unlink()
+    return broken
+
+
+def test_load_asset_with_missing_latents(scene, broken_asset):
+    expect_failure(bpy.ops.nbtf.load_asset, "latents", filepath=str(broken_asset))
+    assert scene.active_material is None
+
+
+def test_build_material_with_missing_latents(scene, neural_asset, broken_asset):
+    add_sun()
+    assert bpy.ops.nbtf.load_asset(filepath=str(neural_asset)) == {"FINISHED"}
+    mat = scene.active_material
+    mat.nbtf.asset_path = str(broken_asset)  # the files went missing after loading
+    expect_failure(bpy.ops.nbtf.build_material, "latents")
+    assert mat.nbtf.status_level == "ERROR"
+
+
+def test_build_material_without_lights_is_reported(scene, neural_asset):
+    assert bpy.ops.nbtf.load_asset(filepath=str(neural_asset)) == {"FINISHED"}
+    expect_failure(bpy.ops.nbtf.build_material, "light")
+
+
+def test_build_update_lights_rerun(scene, neural_asset):
+    sun = add_sun()
+    assert bpy.ops.nbtf.load_asset(filepath=str(neural_asset)) == {"FINISHED"}
+    scene.active_material.nbtf.preset = "FAST"
+    assert bpy.ops.nbtf.build_material() == {"FINISHED"}
+    built = scene.active_material
+    assert built.name == "NBTF fabric"
+    assert built.nbtf.asset_path == str(neural_asset) and built.nbtf.preset == "FAST"  # settings carried over
+    assert any(n.type == "SCRIPT" for n in built.node_tree.nodes)
+    counts = addon_env.scene_counts()
+    assert bpy.ops.nbtf.build_material() == {"FINISHED"}  # re-runnable, nothing accumulates
+    assert addon_env.scene_counts() == counts
+    point = bpy.data.objects.new("Point", bpy.data.lights.new("Point", "POINT"))
+    point.data.energy = 1.0
+    bpy.context.scene.collection.objects.link(point)
+    assert bpy.ops.nbtf.update_lights() == {"FINISHED"}
+    assert "Point" in built.nbtf.status and sun.name in built.nbtf.status
+    built.nbtf.lighting_mode = "KEY_CLOSURE"
+    assert bpy.ops.nbtf.update_lights() == {"FINISHED"}
+    assert built.nbtf.status == f"Lights updated: {sun.name}"  # brightest light is the key
+
+
+def test_update_lights_failure_keeps_the_material(scene, neural_asset):
+    sun = add_sun()
+    assert bpy.ops.nbtf.load_asset(filepath=str(neural_asset)) == {"FINISHED"}
+    assert bpy.ops.nbtf.build_material() == {"FINISHED"}
+    bpy.data.objects.remove(sun)
+    expect_failure(bpy.ops.nbtf.update_lights, "light")
+
+
+@pytest.fixture(scope="session")
+def pca_asset(btf_source, tmp_path_factory):
+    out = tmp_path_factory.mktemp("pca") / "fabric_pca.nbtf"
+    trainer_cli("fit", str(btf_source), str(out), "--method", "pca", "--latent", "4")
+    return out
+
+
+def test_build_pca_fallback(scene, pca_asset):
+    add_sun()
+    assert bpy.ops.nbtf.load_asset(filepath=str(pca_asset)) == {"FINISHED"}
+    s = scene.active_material.nbtf
+    assert s.representation == "PCA" and s.asset_summary.startswith("pca, k = 4")
+    assert bpy.ops.nbtf.build_material() == {"FINISHED"}
+    built = scene.active_material
+    assert built.nbtf.representation == "PCA" and "pca" in built.nbtf.status
+    assert not any(n.type == "SCRIPT" for n in built.node_tree.nodes)  # SVM nodes only
+    # a neural representation of a PCA asset is refused, nothing changes
+    built.nbtf.representation = "NEURAL"
+    expect_failure(bpy.ops.nbtf.build_material, "is a pca asset")
+
+
+def test_training_of_a_deleted_material_is_cancelled(scene, btf_source, tmp_path):
+    mat = _imported(scene, btf_source)
+    addon_env.enable_preferences(trainer_python=fake_interpreter(tmp_path, """
+        import time
+        time.sleep(60)
+    """))
+    assert bpy.ops.nbtf.train() == {"FINISHED"}
+    timers = addon_env.submodule("blender_addon.timers")
+    trainer = timers.runner_for(mat)
+    scene.data.materials.clear()
+    bpy.data.materials.remove(mat)
+    assert timers.tick() is None  # nothing left to follow: the timer removes itself
+    assert trainer.wait(10).state == "cancelled"
+
+
+def test_training_survives_a_new_session_uid(scene, btf_source, tmp_path):
+    """Undo re-creates data-blocks (new session_uid): the training is found again by material name."""
+    mat = _imported(scene, btf_source)
+    addon_env.enable_preferences(trainer_python=fake_interpreter(tmp_path, """
+        import json, sys, time
+        time.sleep(0.3)
+        print(json.dumps({"event": "progress", "fraction": 0.5}), file=sys.stderr, flush=True)
+        sys.exit(3)
+    """))
+    assert bpy.ops.nbtf.train() == {"FINISHED"}
+    timers = addon_env.submodule("blender_addon.timers")
+    uid = mat.session_uid
+    timers._runners[-uid] = timers._runners.pop(uid)  # what an undo step looks like to the timer
+    timers._owners[-uid] = timers._owners.pop(uid)
+    assert timers.is_training(mat)
+    assert not bpy.ops.nbtf.train.poll()
+    s = run_timers(mat)
+    assert s.training_state == "FAILED" and "exit status 3" in s.status
+
+
+def test_train_refuses_a_bad_crop_or_a_vanished_source(scene, btf_source, tmp_path):
+    mat = _imported(scene, btf_source)
+    addon_env.enable_preferences(trainer_python=sys.executable)
+    mat.nbtf.use_crop = True
+    mat.nbtf.crop_x, mat.nbtf.crop_width = 4, 8
+    expect_failure(bpy.ops.nbtf.train, "outside the 8 x 8 source")
+    mat.nbtf.use_crop = False
+    mat.nbtf.source_path = str(tmp_path / "gone")
+    expect_failure(bpy.ops.nbtf.train, "BTF source not found")
+    assert mat.nbtf.training_state == "IDLE"
+
+
+def test_train_command_line_is_accepted_by_the_real_trainer(scene, btf_source, tmp_path):
+    """The operator's `fit` arguments run the real `python -m trainer fit` (PCA, Fast preset, a crop).
+
+    A wrapper drops --progress-jsonl while trainer/cli_fit.py does not know it yet; the runner then
+    finds the asset at the expected path.
+    """
+    mat = _imported(scene, btf_source)
+    mat.nbtf.preset = "FAST"
+    mat.nbtf.representation = "PCA"
+    mat.nbtf.use_crop = True
+    mat.nbtf.crop_x, mat.nbtf.crop_y, mat.nbtf.crop_width, mat.nbtf.crop_height = 2, 2, 6, 6
+    addon_env.enable_preferences(trainer_python=fake_interpreter(tmp_path, f"""
+        import os, subprocess, sys
+        supported = "--progress-jsonl" in open(os.path.join("trainer", "cli_fit.py")).read()
+        args = [a for a in sys.argv[1:] if supported or a != "--progress-jsonl"]
+        sys.exit(subprocess.call([{sys.executable!r}, *args]))
+    """))
+    assert bpy.ops.nbtf.train() == {"FINISHED"}
+    s = run_timers(mat, 120)
+    assert s.training_state == "DONE", (s.status, s.training_log)
+    assert s.asset_summary == "pca, k = 8, 6 x 6 texels"
+    assert bpy.ops.nbtf.load_asset(filepath=s.asset_path) == {"FINISHED"}
