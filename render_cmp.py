@@ -220,6 +220,10 @@ def configure_render(scene, resolution):
     if scene.world is None:
         scene.world = bpy_module().data.worlds.new("World")
     scene.world.color = (0.0, 0.0, 0.0)
+    # a new world is node-based with a grey background: it would light the Lambert render only
+    for node in scene.world.node_tree.nodes if scene.world.node_tree else ():
+        if node.type == "BACKGROUND":
+            node.inputs["Strength"].default_value = 0.0
 
 
 def bpy_module():
@@ -581,7 +585,9 @@ def run(argv: list[str]) -> int:
               "renders": [{"method": i["method"], "label": i["label"], "status": "missing"} for i in items]}
     write_report(out, report)
 
-    # a Blender sun shines along its local -Z: the direction towards it is local +Z
+    # a Blender sun shines along its local -Z: the direction towards it is local +Z.
+    # matrix_world is stale until the view layer is evaluated (it read (0, 0, 1) before this call).
+    bpy.context.view_layer.update()
     sun_dir = np.array(light.matrix_world.to_3x3().col[2], dtype=np.float64)
     sun_dir /= np.linalg.norm(sun_dir)
     strength = float(light.data.energy)
@@ -609,6 +615,9 @@ def run(argv: list[str]) -> int:
             else:
                 if it["method"] == "lambert":
                     mat = lambert_material(bpy, mean_albedo(ds))
+                    # the BTF materials exclude the cloth from the key light (they add it themselves);
+                    # the diffuse BSDF needs Cycles to light it
+                    light.light_linking.receiver_collection = None
                 else:
                     material_mod = material_mod or addon_module("blender_addon.material")
                     # the cloth's UVs already carry the tiling, so the material uses them as they are

@@ -204,13 +204,48 @@ def fit_command(args) -> int:
     out = pathlib.Path(args.out)
     if (out.exists() or out.is_symlink()) and not args.overwrite:
         raise UsageError(f"{out}: already exists; pass --overwrite to replace it")
+    log = progress_jsonl_logger(options.max_minutes) if args.progress_jsonl else None
+    if log is not None:
+        options.neural.setdefault("progress", False)  # the JSON lines replace the tqdm bar
+        log({"event": "stage", "message": "reading the source"})
     dataset = _open(args.src)
-    asset = fit_asset(dataset, args.method, options)
+    asset = fit_asset(dataset, args.method, options, log=log)
+    if log is not None:
+        log({"event": "stage", "message": "writing the asset"})
     path = write_asset(asset, out, overwrite=args.overwrite)
     say(f"wrote {path}")
+    if log is not None:
+        log({"event": "done", "asset": str(path)})
     if args.json:
         _emit(info_document(asset))
     return 0
+
+
+def progress_jsonl_logger(max_minutes: float):
+    """Machine-readable progress for the add-on's runner: one JSON object per stderr line.
+
+    Training events from ``fit_neural`` become ``{"event": "progress", "fraction", "step",
+    "loss", "eta_s", "message"}``; the fraction is the share of the time budget spent
+    (training stops at the budget or earlier, by early stopping).
+    """
+    budget = max(float(max_minutes) * 60.0, 1e-9)
+
+    def write(record: dict) -> None:
+        sys.stderr.write(json.dumps(jsonable(record), allow_nan=False) + "\n")
+        sys.stderr.flush()
+
+    def log(event: dict) -> None:
+        kind = event.get("event")
+        if kind == "progress":
+            write({"event": "progress", "fraction": min(1.0, float(event.get("seconds", 0.0)) / budget),
+                   "step": event.get("step"), "loss": event.get("train_loss"), "eta_s": event.get("eta_s"),
+                   "message": "training neural"})
+        elif kind == "stage" or (kind == "done" and "asset" in event):  # fit_neural's own "done" has none
+            write(event)
+        elif kind == "val":
+            write({"event": "progress", "fraction": min(1.0, float(event.get("seconds", 0.0)) / budget),
+                   "step": event.get("step"), "loss": event.get("train_loss"), "message": "validating"})
+    return log
 
 
 def eval_command(args) -> int:
@@ -297,6 +332,8 @@ def add_subcommands(subparsers) -> None:
     f.add_argument("--sanitize", action="store_true", help="replace NaN/Inf source values by 0 (counted)")
     f.add_argument("--overwrite", action="store_true")
     f.add_argument("--json", action="store_true")
+    f.add_argument("--progress-jsonl", action="store_true",
+                   help="machine-readable progress: one JSON object per stderr line (used by the add-on)")
     f.set_defaults(func=fit_command)
 
     e = subparsers.add_parser("eval", help="evaluate an asset at every sample of a BTF source")
