@@ -109,8 +109,14 @@ def test_half_roundtrip_ok():
     assert exr.half_roundtrip_ok(np.zeros(0), 1e-3, 0)
 
 
-def test_missing_openexr_package(tmp_path, monkeypatch):
+def test_missing_exr_packages(tmp_path, monkeypatch):
     import sys
     monkeypatch.setitem(sys.modules, "OpenEXR", None)      # import now raises ImportError
+    monkeypatch.setitem(sys.modules, "OpenImageIO", None)
+    monkeypatch.delenv("NBTF_EXR_BACKEND", raising=False)
+    assert exr.backend() == "none"
     with pytest.raises(BTFFormatError, match="x.exr.*OpenEXR Python package is not installed"):
+        exr.write_rgba(tmp_path / "x.exr", np.zeros((1, 1, 3)))
+    monkeypatch.setenv("NBTF_EXR_BACKEND", "oiio")
+    with pytest.raises(BTFFormatError, match="x.exr.*neither the OpenEXR nor the OpenImageIO"):
         exr.write_rgba(tmp_path / "x.exr", np.zeros((1, 1, 3)))

@@ -5,10 +5,12 @@ scanlines in, ``INCREASING_Y``). Values are float32 on read whatever the
 stored pixel type (HALF, FLOAT or UINT). Writing uses ZIP compression, float32
 by default, float16 ("half") per channel on request.
 
-The ``OpenEXR`` package (3.x, its ``OpenEXR.File`` API) is imported lazily,
-because Blender does not ship it reliably; without it every call raises a
-``BTFFormatError`` saying so. Every failure is a ``BTFFormatError`` naming the
-file.
+Two backends, chosen once per process: the ``OpenEXR`` package (3.x, its
+``OpenEXR.File`` API; what the trainer installs) and, where that is missing,
+``OpenImageIO`` (what Blender ships: inside Blender the add-on reads and writes
+assets through it). ``NBTF_EXR_BACKEND=openexr|oiio`` forces one. With neither
+every call raises a ``BTFFormatError`` saying so. Every failure is a
+``BTFFormatError`` naming the file.
 """
 
 from __future__ import annotations
@@ -34,6 +36,71 @@ def _openexr(path):
     return OpenEXR
 
 
+def backend() -> str:
+    """'openexr' or 'oiio' (OpenImageIO, bundled with Blender); 'none' when neither imports."""
+    forced = os.environ.get("NBTF_EXR_BACKEND", "").strip().lower()
+    if forced in ("openexr", "oiio"):
+        return forced
+    for name, module in (("openexr", "OpenEXR"), ("oiio", "OpenImageIO")):
+        try:
+            __import__(module)
+            return name
+        except ImportError:
+            continue
+    return "none"
+
+
+def _oiio(path):
+    try:
+        import OpenImageIO  # noqa: PLC0415
+    except ImportError:
+        raise BTFFormatError(path, "neither the OpenEXR nor the OpenImageIO Python package is available; "
+                                   "install OpenEXR (pip install OpenEXR) to read or write .exr files") from None
+    return OpenImageIO
+
+
+def _oiio_write(path, prepared: dict[str, np.ndarray]) -> None:
+    oiio = _oiio(path)
+    names = list(prepared)
+    h, w = next(iter(prepared.values())).shape
+    spec = oiio.ImageSpec(w, h, len(names), "float")
+    spec.channelnames = tuple(names)
+    spec.channelformats = tuple(oiio.TypeDesc("half" if prepared[n].dtype == np.float16 else "float")
+                                for n in names)
+    spec.attribute("compression", "zip")
+    out = oiio.ImageOutput.create(os.fspath(path))
+    if out is None or not out.open(os.fspath(path), spec):
+        raise BTFFormatError(path, f"cannot write EXR: {oiio.geterror() or 'OpenImageIO refused the file'}")
+    pixels = np.stack([prepared[n].astype(np.float32) for n in names], axis=-1)
+    ok = out.write_image(np.ascontiguousarray(pixels))
+    out.close()
+    if not ok:
+        raise BTFFormatError(path, f"cannot write EXR: {out.geterror() or oiio.geterror()}")
+
+
+def _oiio_read(path, header_only: bool):
+    oiio = _oiio(path)
+    p = os.fspath(path)
+    if not os.path.exists(p):
+        raise BTFFormatError(path, "no such EXR file")
+    if not os.path.isfile(p):
+        raise BTFFormatError(path, "not a file")
+    inp = oiio.ImageInput.open(p)
+    if inp is None:
+        raise BTFFormatError(path, f"not a readable OpenEXR file (corrupt or truncated?): {oiio.geterror()}")
+    try:
+        spec = inp.spec()
+        if header_only:
+            return (spec.height, spec.width), None
+        px = inp.read_image(0, 0, 0, spec.nchannels, "float")
+        if px is None:
+            raise BTFFormatError(path, f"cannot read EXR pixels (corrupt or truncated?): {inp.geterror()}")
+        px = np.asarray(px, dtype=np.float32).reshape(spec.height, spec.width, spec.nchannels)
+        return (spec.height, spec.width), {n: px[:, :, i].copy() for i, n in enumerate(spec.channelnames)}
+    finally:
+        inp.close()
+
+
 def write_exr(path: str | os.PathLike, channels: dict[str, np.ndarray], half: bool | dict[str, bool] = False) -> None:
     """Write ``channels`` (name -> (H, W) array, all the same shape) as a scanline EXR.
 
@@ -41,7 +108,8 @@ def write_exr(path: str | os.PathLike, channels: dict[str, np.ndarray], half: bo
     Non-finite values are written as they are (EXR can hold them); callers that
     must not store them check first.
     """
-    OpenEXR = _openexr(path)
+    use_oiio = backend() == "oiio"
+    OpenEXR = None if use_oiio else _openexr(path)
     if not channels:
         raise BTFFormatError(path, "cannot write an EXR with no channels")
     shape = None
@@ -59,6 +127,9 @@ def write_exr(path: str | os.PathLike, channels: dict[str, np.ndarray], half: bo
         use_half = half.get(name, False) if isinstance(half, dict) else bool(half)
         with np.errstate(over="ignore", invalid="ignore"):
             prepared[name] = np.ascontiguousarray(a, dtype=np.float16 if use_half else np.float32)
+    if use_oiio:
+        _oiio_write(path, prepared)
+        return
     header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
     try:
         f = OpenEXR.File(header, prepared)
@@ -82,6 +153,8 @@ def _open(path, header_only: bool):
 
 def exr_size(path: str | os.PathLike) -> tuple[int, int]:
     """(height, width) of an EXR from its header only (cheap)."""
+    if backend() == "oiio":
+        return _oiio_read(path, header_only=True)[0]
     f = _open(path, header_only=True)
     try:
         lo, hi = f.header()["dataWindow"]
@@ -92,6 +165,11 @@ def exr_size(path: str | os.PathLike) -> tuple[int, int]:
 
 def read_exr(path: str | os.PathLike) -> dict[str, np.ndarray]:
     """All channels of the first part: name -> float32 (H, W), row 0 = top."""
+    if backend() == "oiio":
+        out = _oiio_read(path, header_only=False)[1]
+        if not out:
+            raise BTFFormatError(path, "EXR has no channels")
+        return out
     f = _open(path, header_only=False)
     try:
         chans = f.channels()
