@@ -1,7 +1,28 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
 """Asset -> Cycles material: latent images, the generated OSL script node, drivers, light linking.
 
-``build_material(asset, obj, lights=None, mode="key_lights", representation="neural")``
+``build_material(asset, obj, lights=None, mode="key_lights", representation="neural", ...,
+fallback_asset=None, area_samples=2, world_directions=0)``
+
+* ``representation``: ``"neural"`` (the OSL script node), ``"pca"`` (the PCA
+  fallback node group, SVM) or ``"both"``: a neural ``asset`` plus a PCA
+  ``fallback_asset`` of the same texel grid (passing ``fallback_asset`` with
+  ``"neural"`` means ``"both"``). The material then holds the script node and
+  the PCA group, mixed by a Mix Shader whose factor is the Value node
+  ``NBTF Representation``, driven by the material's custom property
+  ``nbtf_pca`` (0 = Neural OSL, 1 = PCA fallback; :func:`set_representation`).
+* Area lights (square, rectangle, disk, ellipse) are modeled as
+  ``area_samples**2`` stratified sample points (``osl.generator.area_offsets``),
+  each a point emitter with the area light's cosine falloff and an equal
+  share of its power; drivers feed the light's position, its local X / Y
+  axes times size_x / size_y, and its -Z axis.
+* ``world_directions=K`` (key_lights only) adds the world as (at most) K
+  suns in fixed world directions with irradiance ``radiance x solid angle``
+  (:func:`world_suns`): a constant world colour uses the cosine-weighted
+  set around +Z of ``osl.generator.world_directions_constant``; an
+  equirectangular Environment Texture is importance-sampled by luminance
+  (``osl.generator.world_directions_image``). These are computed at build
+  time: rebuild after changing the world.
 
 * Validates everything first (asset, object, lights, Simplify, OSL, the OSL
   source compiles) and raises :class:`MaterialError` without touching the
@@ -33,8 +54,10 @@
   gets the object added to it as EXCLUDE (only our own collections are
   cleaned up again on a later rebuild).
 
-Modeled lights are treated as radius 0 (soft sizes and sun angle are
-ignored by the shader); area lights are not supported yet.
+Modeled point, spot and sun lights are treated as radius 0 (soft sizes and
+sun angle are ignored by the shader). The world cannot be light-linked:
+with ``world_directions`` keep ``ambient_strength`` at 0, or the ambient
+closure sees the world a second time.
 """
 
 from __future__ import annotations
@@ -51,8 +74,16 @@ from . import bpy_env
 
 PREFIX = "NBTF"
 RECEIVER_PREFIX = "NBTF receivers"
-REPRESENTATIONS = ("neural", "pca")
-_KIND = {"SUN": "sun", "POINT": "point", "SPOT": "spot"}
+REPRESENTATIONS = ("neural", "pca", "both")
+_KIND = {"SUN": "sun", "POINT": "point", "SPOT": "spot", "AREA": "area"}
+SWITCH_NODE = "NBTF Representation"
+SWITCH_PROP = "nbtf_pca"
+MAX_WORLD_DIRECTIONS = 64
+
+
+def light_kind(light_obj) -> str:
+    """sun | point | spot | area of a light object (KeyError for other types)."""
+    return _KIND[light_obj.data.type]
 
 
 class MaterialError(RuntimeError):
@@ -95,7 +126,7 @@ def _validate_asset(asset, representation: str) -> None:
         asset.validate()
     except Exception as exc:  # AssetError or a plain ValueError from a test double
         raise MaterialError(f"asset {getattr(asset, 'name', '?')!r} is invalid: {exc}") from exc
-    if representation == "neural" and asset.method != "neural":
+    if representation in ("neural", "both") and asset.method != "neural":
         raise MaterialError(f"asset {asset.name!r} is a {asset.method} asset; the neural representation "
                             "needs a neural asset (use representation='pca')")
     if representation == "pca" and asset.method != "pca":
@@ -111,7 +142,7 @@ def scene_lights(scene) -> list:
     return sorted(out, key=lambda o: o.name)
 
 
-def _resolve_lights(scene, lights, mode: str) -> list:
+def _resolve_lights(scene, lights, mode: str, world_directions: int = 0) -> list:
     if lights is None:
         lights = scene_lights(scene)
     lights = list(lights)
@@ -119,11 +150,19 @@ def _resolve_lights(scene, lights, mode: str) -> list:
         if getattr(lo, "type", None) != "LIGHT":
             raise MaterialError(f"{getattr(lo, 'name', lo)!r} is not a light object")
         if lo.data.type not in _KIND:
-            raise MaterialError(f"light {lo.name!r} is a {lo.data.type} light; supported: sun, point, spot")
+            raise MaterialError(f"light {lo.name!r} is a {lo.data.type} light; supported: sun, point, spot, area")
+        if lo.data.type == "AREA":
+            if getattr(lo.data.cycles, "is_portal", False):
+                raise MaterialError(f"area light {lo.name!r} is a portal: portals emit nothing to model; "
+                                    "hide it from renders or pass lights=[...] without it")
+            spread = float(getattr(lo.data, "spread", math.pi))
+            if spread < math.pi - 1e-4:
+                raise MaterialError(f"area light {lo.name!r} has Spread {math.degrees(spread):.1f} degrees; the "
+                                    "sample-point model assumes 180 degrees (a Lambertian emitter)")
     if len({lo.name for lo in lights}) != len(lights):
         raise MaterialError("the same light is given twice")
-    if mode == "key_lights" and not lights:
-        raise MaterialError("key-light mode needs at least one sun, point or spot light in the scene; "
+    if mode == "key_lights" and not lights and not world_directions:
+        raise MaterialError("key-light mode needs at least one sun, point, spot or area light in the scene; "
                             "add a light (or pass lights=[...]) and build again")
     if mode == "key_closure" and len(lights) != 1:
         raise MaterialError(f"key-closure mode models exactly one key light, got {len(lights)}: "
@@ -264,6 +303,15 @@ def _drive_light(node, index: int, light_obj) -> None:
             for i in range(3):
                 _add_driver(sock, "default_value", i,
                             [("c", data, "LIGHT", f"color[{i}]"), ("e", data, "LIGHT", "energy")], "c * e")
+        elif role in ("axis_u", "axis_v"):
+            col = 0 if role == "axis_u" else 1
+            size = "size_y" if role == "axis_v" and data.shape in ("RECTANGLE", "ELLIPSE") else "size"
+            for i in range(3):
+                _add_driver(sock, "default_value", i, [("v", light_obj, "OBJECT", f"matrix_world[{col}][{i}]"),
+                                                       ("s", data, "LIGHT", size)], "v * s")
+        elif role == "area_normal":
+            for i in range(3):
+                _add_driver(sock, "default_value", i, [("v", light_obj, "OBJECT", f"matrix_world[2][{i}]")], "-v")
         elif role == "spot_size":
             _add_driver(sock, "default_value", -1, [("v", data, "LIGHT", "spot_size")], None)
         elif role == "spot_blend":
@@ -306,18 +354,97 @@ def _update_light_linking(scene, obj, modeled: list, mode: str, created: list) -
             _exclude_receiver(lo, obj, created)
 
 
+def world_suns(scene, count: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The world as at most ``count`` suns: [(world direction towards the light, colour x irradiance (3,))].
+
+    Supported: a world whose output is a Background node with an unlinked Strength and either
+
+    * an unlinked Color (constant radiance ``L = colour x strength``): the fixed directions and
+      solid-angle weights ``w_j`` of ``osl.generator.world_directions_constant`` (cosine-weighted
+      around +Z) give suns of irradiance ``L w_j``;
+    * an Environment Texture (equirectangular, its Vector unlinked) feeding Color: the image's
+      luminance is importance-sampled at build time (``osl.generator.world_directions_image``) and
+      each chosen pixel becomes a sun of irradiance ``radiance x strength x w_j``.
+
+    Anything else raises :class:`MaterialError`.
+    """
+    world = scene.world
+    if world is None or world.node_tree is None:
+        raise MaterialError("world_directions needs a world with a Background node (the scene has no world)")
+    nt = world.node_tree
+    outs = [nd for nd in nt.nodes if nd.bl_idname == "ShaderNodeOutputWorld" and nd.inputs["Surface"].is_linked]
+    out = next((nd for nd in outs if nd.is_active_output), outs[0] if outs else None)
+    if out is None:
+        raise MaterialError("world_directions: the world's output is not connected")
+    bg = out.inputs["Surface"].links[0].from_node
+    if bg.bl_idname != "ShaderNodeBackground":
+        raise MaterialError(f"world_directions supports a Background node feeding the world output, "
+                            f"not {bg.bl_idname}")
+    if bg.inputs["Strength"].is_linked:
+        raise MaterialError("world_directions needs the Background Strength unconnected")
+    strength = float(bg.inputs["Strength"].default_value)
+    if not bg.inputs["Color"].is_linked:
+        radiance = np.array(tuple(bg.inputs["Color"].default_value)[:3], np.float64) * strength
+        dirs, weights = generator.world_directions_constant(count)
+        return [(d, radiance * w) for d, w in zip(dirs, weights)]
+    env = bg.inputs["Color"].links[0].from_node
+    if env.bl_idname != "ShaderNodeTexEnvironment" or env.projection != "EQUIRECTANGULAR" \
+            or env.inputs["Vector"].is_linked or env.image is None:
+        raise MaterialError("world_directions supports a constant world colour or an equirectangular "
+                            "Environment Texture (with an image, Vector unconnected) feeding the Background "
+                            f"Color, not {env.bl_idname}")
+    rgb = _image_linear_rgb(env.image)
+    dirs, weights, radiance = generator.world_directions_image(rgb, count)
+    return [(d, r * strength * w) for d, w, r in zip(dirs, weights, radiance)]
+
+
+def _image_linear_rgb(img) -> np.ndarray:
+    """(H, W, 3) float64 pixels of ``img`` (row 0 = bottom), sRGB byte images linearized."""
+    w, h = img.size
+    if w < 1 or h < 1:
+        raise MaterialError(f"environment image {img.name!r} has no pixels (missing file?)")
+    px = np.empty(w * h * img.channels, np.float32)
+    img.pixels.foreach_get(px)
+    px = px.reshape(h, w, img.channels).astype(np.float64)
+    rgb = px[..., :3] if img.channels >= 3 else np.repeat(px[..., :1], 3, axis=2)
+    if not img.is_float and img.colorspace_settings.name in ("sRGB", "sRGB EOTF"):
+        rgb = np.where(rgb <= 0.04045, rgb / 12.92, ((rgb + 0.055) / 1.055) ** 2.4)
+    return rgb
+
+
+def set_representation(mat, value: float) -> None:
+    """The material's switch: 0 = Neural OSL, 1 = PCA fallback (materials built with both)."""
+    if SWITCH_PROP not in mat.keys():
+        raise MaterialError(f"material {mat.name!r} holds one representation only (build it with fallback_asset)")
+    mat[SWITCH_PROP] = float(min(max(value, 0.0), 1.0))
+    mat.node_tree.nodes[SWITCH_NODE].outputs[0].default_value = mat[SWITCH_PROP]  # also without driver update
+
+
+def _clear_switch(mat) -> None:
+    for key in (SWITCH_PROP, "nbtf_fallback_asset", "nbtf_pca_grid"):
+        if key in mat.keys():
+            del mat[key]
+
+
 def build_material(asset, obj, lights=None, mode: str = "key_lights", representation: str = "neural",
                    image_dir=None, *, scene=None, shadows: bool = False, ambient_strength: float = 0.0,
                    rotation: float = 0.0, uv_scale=None, uv_map: str | None = None,
-                   interpolation: str = "Closest") -> bpy.types.Material:
+                   interpolation: str = "Closest", fallback_asset=None, area_samples: int = 2,
+                   world_directions: int = 0, pca_grid: int | None = None) -> bpy.types.Material:
     """Build (or rebuild) the BTF material of ``asset`` on ``obj`` for ``lights`` (default: the scene's).
 
     ``image_dir``: None (default) packs the images into the .blend (exact, as
     float EXR); a folder saves them there as 32-bit float EXR files
-    (``NBTF_<name>_latents0.exr`` ...) referenced by path instead.
+    (``NBTF_<name>_latents0.exr`` ...) referenced by path instead (neural maps only).
+    ``fallback_asset``: a PCA asset of the same texel grid: the material holds both representations
+    and the switch (see the module docstring). ``area_samples``: sample points per side of each
+    area light (1..4). ``world_directions``: K suns for a constant world (0: none).
+    ``pca_grid``: the PCA grid size (None: the asset's stored atlas, else 9).
     Raises :class:`MaterialError` (scene unchanged) on any invalid input.
     """
     scene = scene or bpy.context.scene
+    if fallback_asset is not None and representation == "neural":
+        representation = "both"
     if representation not in REPRESENTATIONS:
         raise MaterialError(f"unknown representation {representation!r}; known: {', '.join(REPRESENTATIONS)}")
     if mode not in generator.MODES:
@@ -325,25 +452,60 @@ def build_material(asset, obj, lights=None, mode: str = "key_lights", representa
     if interpolation not in ("Closest", "Linear"):
         raise MaterialError("interpolation must be 'Closest' or 'Linear'")
     _validate_asset(asset, representation)
+    pca_asset = asset if representation == "pca" else None
+    if representation == "both":
+        if fallback_asset is None:
+            raise MaterialError("representation='both' needs fallback_asset (a PCA asset of the same texels)")
+        _validate_asset(fallback_asset, "pca")
+        if (fallback_asset.height, fallback_asset.width) != (asset.height, asset.width):
+            raise MaterialError(f"the fallback asset's texel grid {fallback_asset.width} x {fallback_asset.height} "
+                                f"differs from the neural asset's {asset.width} x {asset.height}")
+        if bool(fallback_asset.cosine_included) != bool(asset.cosine_included):
+            raise MaterialError("the neural and the fallback asset disagree on cosine_included")
+        pca_asset = fallback_asset
+    elif fallback_asset is not None:
+        raise MaterialError("fallback_asset goes with representation='neural' or 'both', not 'pca'")
     uv_name = _validate_object(obj, uv_map)
     check_simplify(scene)
     if not (math.isfinite(float(ambient_strength)) and math.isfinite(float(rotation))):
         raise MaterialError("ambient_strength and rotation must be finite")
-    lights = _resolve_lights(scene, lights, mode)
+    if not (isinstance(area_samples, int) and 1 <= area_samples <= generator.MAX_AREA_SAMPLES):
+        raise MaterialError(f"area_samples must be an integer 1..{generator.MAX_AREA_SAMPLES}")
+    if not (isinstance(world_directions, int) and 0 <= world_directions <= MAX_WORLD_DIRECTIONS):
+        raise MaterialError(f"world_directions must be an integer 0..{MAX_WORLD_DIRECTIONS}")
+    if world_directions and mode != "key_lights":
+        raise MaterialError("world_directions needs mode='key_lights' (the closure mode models one key light)")
+    lights = _resolve_lights(scene, lights, mode, world_directions)
+    suns = world_suns(scene, world_directions) if world_directions else []
+    if not lights and not suns:
+        raise MaterialError("nothing to model: no lights and the world is black (world_directions found no light)")
     scale = _uv_scale(asset, obj, uv_scale)
     if image_dir is not None:
         image_dir = os.fspath(image_dir)
         if not os.path.isdir(image_dir) or not os.access(image_dir, os.W_OK):
             raise MaterialError(f"image folder {image_dir!r} does not exist or is not writable")
 
-    if representation == "pca":
+    pca = None
+    if pca_asset is not None:
         from . import pca_nodes  # noqa: PLC0415
-        return pca_nodes.build_pca_material(asset, obj, lights, mode=mode, scene=scene, uv_scale=scale,
-                                            uv_map=uv_name, rotation=rotation, ambient_strength=ambient_strength)
+
+        pca_nodes.check_lights(lights)
+        pca = (pca_asset, pca_nodes.basis_grid(pca_asset, pca_grid))
+
+    if representation == "pca":
+        created: list = []
+        try:
+            return pca_nodes.build_pca_material(asset, obj, lights, mode=mode, scene=scene, uv_scale=scale,
+                                                uv_map=uv_name, rotation=rotation, ambient_strength=ambient_strength,
+                                                basis=pca[1], created=created, area_samples=area_samples,
+                                                world=suns)
+        except Exception:
+            _remove_created(created)
+            raise
 
     if not bpy_env.osl_available():
         raise MaterialError("this Blender has no OSL support; use representation='pca'")
-    specs = [generator.LightSpec(_KIND[lo.data.type], lo.name) for lo in lights]
+    specs = _light_specs(lights, area_samples) + [generator.LightSpec("sun", f"World {j}") for j in range(len(suns))]
     options = generator.GeneratorOptions(mode=mode, cosine_included=bool(asset.cosine_included),
                                          shader_name=f"nbtf_{asset.name}", asset_name=asset.name,
                                          ambient_strength=float(ambient_strength))
@@ -359,25 +521,49 @@ def build_material(asset, obj, lights=None, mode: str = "key_lights", representa
     except bpy_env.OSLCompileError as exc:
         raise MaterialError(str(exc)) from exc
 
-    created: list = []
+    created = []
     try:
         return _build_neural(asset, obj, lights, mode, scene, source, scale, uv_name, shadows, ambient_strength,
-                             rotation, interpolation, created, image_dir)
+                             rotation, interpolation, created, image_dir, pca=pca, suns=suns,
+                             area_samples=area_samples)
     except Exception:
-        for block in created:  # best effort: remove what this call created
-            try:
-                for coll_name in ("materials", "images", "texts", "collections"):
-                    coll = getattr(bpy.data, coll_name)
-                    if block.name in coll and coll[block.name] == block:
-                        coll.remove(block)
-                        break
-            except ReferenceError:
-                pass
+        _remove_created(created)
         raise
 
 
+def _light_specs(lights, area_samples: int) -> list:
+    out = []
+    for lo in lights:
+        kind = light_kind(lo)
+        if kind == "area":
+            out.append(generator.LightSpec("area", lo.name, shape=lo.data.shape.lower(), samples=area_samples))
+        else:
+            out.append(generator.LightSpec(kind, lo.name))
+    return out
+
+
+def _set_world_sun(node, index: int, direction, color) -> None:
+    socks = generator.light_sockets(index, "sun")
+    node.inputs[socks["direction"]].default_value = tuple(float(v) for v in direction)
+    sock = node.inputs[socks["color"]]
+    value = tuple(float(v) for v in color)
+    sock.default_value = value + (1.0,) if len(sock.default_value) == 4 else value
+
+
+def _remove_created(created: list) -> None:
+    for block in reversed(created):  # best effort: remove what this call created
+        try:
+            for coll_name in ("materials", "images", "texts", "collections", "node_groups"):
+                coll = getattr(bpy.data, coll_name)
+                if block.name in coll and coll[block.name] == block:
+                    coll.remove(block)
+                    break
+        except ReferenceError:
+            pass
+
+
 def _build_neural(asset, obj, lights, mode, scene, source, scale, uv_name, shadows, ambient_strength, rotation,
-                  interpolation, created, image_dir=None) -> bpy.types.Material:
+                  interpolation, created, image_dir=None, pca=None, suns=(), area_samples=2) -> bpy.types.Material:
     k = asset.latents.shape[2]
     names = image_names(asset)
     latent_images = []
@@ -458,14 +644,50 @@ def _build_neural(asset, obj, lights, mode, scene, source, scale, uv_name, shado
     script.inputs["AmbientStrength"].default_value = float(ambient_strength)
     if "Shadows" in script.inputs:
         script.inputs["Shadows"].default_value = bool(shadows)
-    nt.links.new(script.outputs["BSDF"], out.inputs["Surface"])
-
     for i, lo in enumerate(lights):
         _drive_light(script, i, lo)
+    for j, (direction, color) in enumerate(suns):
+        _set_world_sun(script, len(lights) + j, direction, color)
+
+    if pca is None:
+        nt.links.new(script.outputs["BSDF"], out.inputs["Surface"])
+        _clear_switch(mat)
+        mat["nbtf_representation"] = "neural"
+    else:
+        from . import pca_nodes  # noqa: PLC0415
+
+        pca_asset, (grid, n) = pca
+        group = pca_nodes.build_pca_group(pca_asset, lights, mode, scale, uv_name, rotation, grid, n, created,
+                                          area_samples=area_samples, n_world=len(suns))
+        gnode = pca_nodes.add_group_node(nt, group, lights, rotation, ambient_strength, location=(300, -500))
+        for j, (direction, color) in enumerate(suns):
+            _set_world_sun(gnode, len(lights) + j, direction, color)
+        switch = nt.nodes.new("ShaderNodeValue")
+        switch.name = SWITCH_NODE
+        switch.label = "Representation: 0 Neural OSL, 1 PCA"
+        switch.location = (300, 300)
+        mix = nt.nodes.new("ShaderNodeMixShader")
+        mix.name = "NBTF Mix"
+        mix.location = (650, 0)
+        nt.links.new(switch.outputs[0], mix.inputs["Fac"])
+        nt.links.new(script.outputs["BSDF"], mix.inputs[1])
+        nt.links.new(gnode.outputs["BSDF"], mix.inputs[2])
+        nt.links.new(mix.outputs["Shader"], out.inputs["Surface"])
+        value = float(mat.get(SWITCH_PROP, 0.0))
+        mat[SWITCH_PROP] = value
+        ui = mat.id_properties_ui(SWITCH_PROP)
+        ui.update(min=0.0, max=1.0, soft_min=0.0, soft_max=1.0, step=100,
+                  description="BTF representation: 0 = Neural OSL (CPU), 1 = PCA fallback (GPU, EEVEE)")
+        switch.outputs[0].default_value = value
+        _add_driver(switch.outputs[0], "default_value", -1, [("v", mat, "MATERIAL", f'["{SWITCH_PROP}"]')], None)
+        mat["nbtf_representation"] = "both"
+        mat["nbtf_fallback_asset"] = pca_asset.name
+        mat["nbtf_pca_grid"] = int(n)
 
     mat["nbtf_asset"] = asset.name
     mat["nbtf_mode"] = mode
     mat["nbtf_lights"] = [lo.name for lo in lights]
+    mat["nbtf_world_directions"] = len(suns)
 
     slots = obj.data.materials
     if mat.name not in [m.name for m in slots if m is not None]:

@@ -5,11 +5,16 @@ Representation:
 
 * Coefficient maps: ``ceil(k / 4)`` RGBA float images (coefficients 4g..4g+3),
   Closest, Non-Color, packed; plus the whitening ``stats_mean`` / ``stats_std``.
-* The PCA mean and basis, resampled onto a regular ``n x n`` grid in the
-  stereographic disc for the light direction and the same grid for the view
-  direction (:func:`grid_directions`; grid points outside the unit disc are
-  projected onto the horizon), by the trainer's own interpolation
-  (``trainer.reconstruct.pca_at_directions``). Stored as one float atlas
+* The PCA mean and basis on a regular ``n x n`` grid in the stereographic
+  disc for the light direction and the same grid for the view direction
+  (``trainer.asset.pca_grid_directions``; grid points outside the unit disc
+  are projected onto the horizon). The grid is computed at export time:
+  ``trainer.asset.write_asset`` stores it as the array ``grid`` of
+  ``pca_basis.npz`` (``Asset.pca_grid``), because resampling needs scipy
+  (``trainer.interpolate``), which Blender does not ship. :func:`basis_grid`
+  uses the stored grid; without one it resamples with scipy where that is
+  importable and otherwise raises ``MaterialError`` asking to re-export the
+  asset. Stored as one float atlas
   image (:func:`atlas_pixels`): tile ``j`` (0 = mean, 1..k = basis vectors)
   is ``n^2 x n^2`` pixels, tiles stacked upwards; inside a tile pixel
   ``(x, y) = (lx + n * vx, ly + n * vy)`` holds configuration (light grid point
@@ -20,9 +25,10 @@ Representation:
   directions it equals the numpy PCA reconstruction (``trainer.reconstruct``).
 
 Lighting modes (like the OSL shader; see ``osl.generator``): ``key_lights``
-(sun and point lights, no shadows) -> emission ``sum f_cos E`` plus the ambient
+(sun, point and area lights (through the same sample points as the shader),
+the world directions, no shadows) -> emission ``sum f_cos E`` plus the ambient
 diffuse closure; ``key_closure`` -> ``(pi f(wi_key, wo)) * diffuse`` plus an
-ambient emission. Spot and area lights are not supported by the fallback.
+ambient emission. Spot lights are not supported by the fallback.
 
 The numpy functions here do not need bpy (it is imported inside the builders).
 """
@@ -34,11 +40,15 @@ import math
 import numpy as np
 
 from ..osl import generator
+from ..trainer.asset import PCA_GRID_N, compute_pca_grid, pca_grid_directions, pca_grid_size
 from ..trainer.decoder import horizon_mask, stereographic
 from ..trainer.preprocess import LOG_EPS, LOG_MAX, LOG_MIN, Whitening
 
-DEFAULT_GRID = 9  # odd: the grid holds the normal direction exactly
-PCA_KINDS = ("sun", "point")
+DEFAULT_GRID = PCA_GRID_N  # 9, odd: the grid holds the normal direction exactly
+PCA_KINDS = ("sun", "point", "area")
+REEXPORT_HINT = ("re-export the asset with the trainer of this version (python -m trainer fit ..., or "
+                 "trainer.asset.write_asset, which stores the PCA grid atlas in pca_basis.npz) to render the "
+                 "PCA fallback in Blender")
 
 
 # -- numpy side -------------------------------------------------------------------------------
@@ -49,14 +59,7 @@ def grid_stereo(n: int) -> np.ndarray:
 
 def grid_directions(n: int) -> np.ndarray:
     """(n * n, 3) unit directions of the grid points, index ``iy * n + ix`` (x fastest)."""
-    s = grid_stereo(n)
-    sx, sy = np.meshgrid(s, s, indexing="xy")
-    sx, sy = sx.reshape(-1), sy.reshape(-1)
-    r = np.sqrt(sx ** 2 + sy ** 2)
-    scale = np.where(r > 1.0, 1.0 / np.maximum(r, 1e-12), 1.0)
-    sx, sy = sx * scale, sy * scale
-    r2 = sx ** 2 + sy ** 2
-    return np.stack([2 * sx, 2 * sy, 1.0 - r2], axis=1) / (1.0 + r2)[:, None]
+    return pca_grid_directions(n)
 
 
 def grid_index(dirs: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -68,17 +71,52 @@ def grid_index(dirs: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def resample_basis(asset, n: int = DEFAULT_GRID) -> np.ndarray:
-    """(k + 1, n*n lights, n*n views, 3) float32: [0] the PCA mean, [1:] the basis, on the grid."""
-    # trainer.reconstruct -> trainer.interpolate needs scipy, which Blender does not ship: import late
-    from ..trainer import reconstruct as trainer_reconstruct  # noqa: PLC0415
+    """(k + 1, n*n lights, n*n views, 3) float32: [0] the PCA mean, [1:] the basis, on the grid (needs scipy)."""
+    return compute_pca_grid(asset, n)
 
-    dirs = grid_directions(n)
-    m = dirs.shape[0]
-    wi = np.repeat(dirs, m, axis=0)  # light index major
-    wo = np.tile(dirs, (m, 1))
-    mean, basis = trainer_reconstruct.pca_at_directions(asset, wi, wo)
-    out = np.concatenate([mean[None], basis], axis=0).reshape(-1, m, m, 3)
-    return out.astype(np.float32)
+
+def _material_error(message: str) -> Exception:
+    from . import material  # noqa: PLC0415 (material imports bpy: only where an error is raised)
+
+    return material.MaterialError(message)
+
+
+def basis_grid(asset, n: int | None = None) -> tuple[np.ndarray, int]:
+    """(grid, n): the asset's stored grid atlas (``asset.pca_grid``) if it has one (of size ``n`` if given),
+    else resampled now with scipy; raises ``MaterialError`` if neither is possible (bpy is needed
+    only to raise it)."""
+    stored = getattr(asset, "pca_grid", None)
+    if stored is not None and (n is None or pca_grid_size(stored) == n):
+        grid, n = np.asarray(stored, np.float32), pca_grid_size(stored)
+    else:
+        n = DEFAULT_GRID if n is None else int(n)
+        if n < 2 or n > 33:
+            raise _material_error("PCA grid size must be between 2 and 33")
+        try:
+            grid = resample_basis(asset, n)
+        except ImportError as exc:
+            raise _material_error(
+                f"asset {asset.name!r} holds no PCA grid atlas and resampling the basis here needs "
+                f"{exc.name or 'scipy'}, which this Python lacks: {REEXPORT_HINT}") from exc
+        except Exception as exc:  # noqa: BLE001 (interpolation needs a valid sampling)
+            raise _material_error(f"cannot resample the PCA basis: {exc}") from exc
+    k = asset.pca_coeffs.shape[2]
+    if grid.shape != (k + 1, n * n, n * n, 3):
+        raise _material_error(f"the PCA grid atlas has shape {grid.shape}, expected ({k + 1}, {n * n}, "
+                              f"{n * n}, 3): {REEXPORT_HINT}")
+    if not np.all(np.isfinite(grid)):
+        raise _material_error("the PCA grid atlas holds NaN or Inf")
+    return grid, n
+
+
+def check_lights(lights) -> None:
+    """Raise ``MaterialError`` for a light the fallback cannot model."""
+    from . import material as mat_mod  # noqa: PLC0415
+
+    for lo in lights:
+        if mat_mod.light_kind(lo) not in PCA_KINDS:
+            raise mat_mod.MaterialError(f"light {lo.name!r}: the PCA fallback supports "
+                                        f"{', '.join(PCA_KINDS)} lights, not {lo.data.type.lower()}")
 
 
 def atlas_pixels(grid: np.ndarray, n: int) -> np.ndarray:
@@ -170,8 +208,11 @@ class _Nodes:
         return node
 
 
-def _build_group(asset, lights, mode, uv_scale, uv_map, rotation, images, atlas_img, n, name):
+def _build_group(asset, lights, mode, uv_scale, uv_map, rotation, images, atlas_img, n, name, area_samples=2,
+                 n_world=0):
     import bpy  # noqa: PLC0415
+
+    from . import material as mat_mod  # noqa: PLC0415
 
     ng = bpy.data.node_groups.get(name)
     if ng is None:
@@ -181,10 +222,9 @@ def _build_group(asset, lights, mode, uv_scale, uv_map, rotation, images, atlas_
     ng.interface.new_socket("BSDF", in_out="OUTPUT", socket_type="NodeSocketShader")
     ng.interface.new_socket("Rotation", in_out="INPUT", socket_type="NodeSocketFloat")
     ng.interface.new_socket("AmbientStrength", in_out="INPUT", socket_type="NodeSocketFloat")
-    kinds = []
-    for i, lo in enumerate(lights):
-        kind = {"SUN": "sun", "POINT": "point"}[lo.data.type]
-        kinds.append(kind)
+    kinds = [mat_mod.light_kind(lo) for lo in lights] + ["sun"] * int(n_world)
+    shapes = [lo.data.shape.lower() if kind == "area" else None for lo, kind in zip(lights, kinds)]
+    for i, kind in enumerate(kinds):
         for role, sock_name in generator.light_sockets(i, kind).items():
             stype = "NodeSocketColor" if role == "color" else "NodeSocketVector"
             ng.interface.new_socket(sock_name, in_out="INPUT", socket_type=stype)
@@ -278,21 +318,36 @@ def _build_group(asset, lights, mode, uv_scale, uv_map, rotation, images, atlas_
     for i, kind in enumerate(kinds):
         socks = generator.light_sockets(i, kind)
         color = gin.outputs[socks["color"]]
+        entries = []  # (world direction towards the light, irradiance at normal incidence)
         if kind == "sun":
-            wi_world = nb.vmath("NORMALIZE", gin.outputs[socks["direction"]])
-            e = color
-        else:
+            entries.append((nb.vmath("NORMALIZE", gin.outputs[socks["direction"]]), color))
+        elif kind == "point":
             to_light = nb.vmath("SUBTRACT", gin.outputs[socks["position"]], pos)
-            wi_world = nb.vmath("NORMALIZE", to_light)
             d2 = nb.math("MAXIMUM", nb.vmath("DOT_PRODUCT", to_light, to_light), 1e-20)
-            e = nb.vmath("SCALE", color, scale=nb.math("DIVIDE", generator.POINT_IRRADIANCE_FACTOR, d2))
-        f_cos, wi_z = light_value(wi_world)
-        if mode == "key_closure":
-            key_albedo = nb.vmath("SCALE", f_cos, scale=nb.math(
-                "DIVIDE", math.pi, nb.math("MAXIMUM", wi_z, generator.CLOSURE_COS_FLOOR)))
-        else:
-            contrib = nb.vmath("MULTIPLY", f_cos, e)
-            radiance = contrib if radiance is None else nb.vmath("ADD", radiance, contrib)
+            entries.append((nb.vmath("NORMALIZE", to_light),
+                            nb.vmath("SCALE", color, scale=nb.math("DIVIDE", generator.POINT_IRRADIANCE_FACTOR, d2))))
+        else:  # area: sample points (the centre only in the closure mode), as the OSL shader
+            offsets = generator.area_offsets(shapes[i], area_samples) if mode != "key_closure" else np.zeros((1, 2))
+            area_n = nb.vmath("NORMALIZE", gin.outputs[socks["area_normal"]])
+            for a, b in offsets:
+                sp = nb.vmath("ADD", gin.outputs[socks["position"]], nb.vmath(
+                    "ADD", nb.vmath("SCALE", gin.outputs[socks["axis_u"]], scale=float(a)),
+                    nb.vmath("SCALE", gin.outputs[socks["axis_v"]], scale=float(b))))
+                to_light = nb.vmath("SUBTRACT", sp, pos)
+                d2 = nb.math("MAXIMUM", nb.vmath("DOT_PRODUCT", to_light, to_light), 1e-20)
+                l_dir = nb.vmath("NORMALIZE", to_light)
+                cos_e = nb.math("MAXIMUM", nb.math("MULTIPLY", nb.vmath("DOT_PRODUCT", l_dir, area_n), -1.0), 0.0)
+                factor = nb.math("DIVIDE", nb.math("MULTIPLY", cos_e,
+                                                   generator.AREA_IRRADIANCE_FACTOR / len(offsets)), d2)
+                entries.append((l_dir, nb.vmath("SCALE", color, scale=factor)))
+        for wi_world, e in entries:
+            f_cos, wi_z = light_value(wi_world)
+            if mode == "key_closure":
+                key_albedo = nb.vmath("SCALE", f_cos, scale=nb.math(
+                    "DIVIDE", math.pi, nb.math("MAXIMUM", wi_z, generator.CLOSURE_COS_FLOOR)))
+            else:
+                contrib = nb.vmath("MULTIPLY", f_cos, e)
+                radiance = contrib if radiance is None else nb.vmath("ADD", radiance, contrib)
 
     # ambient albedo from the texel's mean reflectance (as the OSL shader)
     factor = math.pi * (2.0 if asset.cosine_included else 1.0)
@@ -328,46 +383,76 @@ def _build_group(asset, lights, mode, uv_scale, uv_map, rotation, images, atlas_
     return ng
 
 
-def build_pca_material(asset, obj, lights, mode="key_lights", scene=None, uv_scale=(1.0, 1.0), uv_map="UVMap",
-                       rotation=0.0, ambient_strength=0.0, grid: int = DEFAULT_GRID):
-    """The PCA fallback material (validated inputs come from ``material.build_material``)."""
+def group_name(asset) -> str:
+    from . import material as mat_mod  # noqa: PLC0415
+
+    return f"{mat_mod.PREFIX} {asset.name} PCA"
+
+
+def build_pca_group(asset, lights, mode, uv_scale, uv_map, rotation, grid, n, created: list, area_samples=2,
+                    n_world=0):
+    """The PCA images (packed) and node group of ``asset`` (reused and overwritten when they exist)."""
     import bpy  # noqa: PLC0415
 
     from . import material as mat_mod  # noqa: PLC0415
 
-    for lo in lights:
-        if lo.data.type not in ("SUN", "POINT"):
-            raise mat_mod.MaterialError(f"light {lo.name!r}: the PCA fallback supports sun and point lights, "
-                                        f"not {lo.data.type.lower()}")
-    if grid < 2 or grid > 33:
-        raise mat_mod.MaterialError("PCA grid size must be between 2 and 33")
-    try:
-        basis_grid = resample_basis(asset, grid)
-    except ImportError as exc:
-        raise mat_mod.MaterialError(f"resampling the PCA basis needs {exc.name or 'scipy'}, which this Python "
-                                    "lacks: resample with the trainer (python -m trainer) instead") from exc
-    except Exception as exc:  # noqa: BLE001 (interpolation needs a valid sampling)
-        raise mat_mod.MaterialError(f"cannot resample the PCA basis: {exc}") from exc
-    if not np.all(np.isfinite(basis_grid)):
-        raise mat_mod.MaterialError("the resampled PCA basis holds NaN or Inf")
-
-    created: list = []
     k = asset.pca_coeffs.shape[2]
     base = f"{mat_mod.PREFIX} {asset.name}"
     images = {"coeffs": [mat_mod._ensure_image(f"{base} pca_coeffs{g}",
                                                mat_mod._rgba(asset.pca_coeffs[..., 4 * g:4 * g + 4], 0.0), created)
                          for g in range((k + 3) // 4)],
-              "mean": mat_mod._ensure_image(f"{base} stats_mean", mat_mod._rgba(asset.whitening.mean), created),
-              "std": mat_mod._ensure_image(f"{base} stats_std", mat_mod._rgba(asset.whitening.std), created)}
-    atlas = atlas_pixels(basis_grid, grid)
+              # "pca_" names: a neural asset of the same name (representation "both") keeps its own statistics
+              "mean": mat_mod._ensure_image(f"{base} pca_stats_mean", mat_mod._rgba(asset.whitening.mean), created),
+              "std": mat_mod._ensure_image(f"{base} pca_stats_std", mat_mod._rgba(asset.whitening.std), created)}
+    atlas = atlas_pixels(grid, n)
     # the atlas is already in Blender row order: flip so _ensure_image's flip restores it
     atlas_img = mat_mod._ensure_image(f"{base} pca_atlas", np.flipud(atlas), created)
-    group = _build_group(asset, lights, mode, uv_scale, uv_map, rotation, images, atlas_img, grid,
-                         f"{base} PCA")
+    name = group_name(asset)
+    if bpy.data.node_groups.get(name) is None:
+        created.append(bpy.data.node_groups.new(name, "ShaderNodeTree"))
+    return _build_group(asset, lights, mode, uv_scale, uv_map, rotation, images, atlas_img, n, name,
+                        area_samples=area_samples, n_world=n_world)
+
+
+def add_group_node(nt, group, lights, rotation: float, ambient_strength: float, location=(400, 0)):
+    """A group node of ``group`` in the material tree ``nt``, its light inputs driven by the lights."""
+    from . import material as mat_mod  # noqa: PLC0415
+
+    node = nt.nodes.new("ShaderNodeGroup")
+    node.node_tree = group
+    node.name = "NBTF PCA"
+    node.label = "PCA fallback"
+    node.location = location
+    node.inputs["Rotation"].default_value = float(rotation)
+    node.inputs["AmbientStrength"].default_value = float(ambient_strength)
+    for i, lo in enumerate(lights):
+        mat_mod._drive_light(node, i, lo)
+    return node
+
+
+def build_pca_material(asset, obj, lights, mode="key_lights", scene=None, uv_scale=(1.0, 1.0), uv_map="UVMap",
+                       rotation=0.0, ambient_strength=0.0, grid: int | None = None, basis=None, created=None,
+                       area_samples=2, world=()):
+    """The PCA fallback material (validated inputs come from ``material.build_material``).
+
+    ``grid``: the grid size (None: the asset's stored atlas, else DEFAULT_GRID); ``basis``: a
+    ``(grid array, n)`` pair already obtained from :func:`basis_grid`; ``world``: the world suns
+    [(direction, colour x irradiance)] of ``material.world_suns``.
+    """
+    import bpy  # noqa: PLC0415
+
+    from . import material as mat_mod  # noqa: PLC0415
+
+    check_lights(lights)
+    basis_arr, n = basis if basis is not None else basis_grid(asset, grid)
+    created = [] if created is None else created
+    group = build_pca_group(asset, lights, mode, uv_scale, uv_map, rotation, basis_arr, n, created,
+                            area_samples=area_samples, n_world=len(world))
 
     mat = bpy.data.materials.get(mat_mod.material_name(asset))
     if mat is None:
         mat = bpy.data.materials.new(mat_mod.material_name(asset))
+        created.append(mat)
     if mat.node_tree is None:  # Blender < 5
         mat.use_nodes = True
     nt = mat.node_tree
@@ -375,19 +460,18 @@ def build_pca_material(asset, obj, lights, mode="key_lights", scene=None, uv_sca
         nt.animation_data_clear()
     nt.nodes.clear()
     out = nt.nodes.new("ShaderNodeOutputMaterial")
-    out.location = (400, 0)
-    node = nt.nodes.new("ShaderNodeGroup")
-    node.node_tree = group
-    node.name = "NBTF PCA"
-    node.inputs["Rotation"].default_value = float(rotation)
-    node.inputs["AmbientStrength"].default_value = float(ambient_strength)
+    out.location = (700, 0)
+    node = add_group_node(nt, group, lights, rotation, ambient_strength)
+    for j, (direction, color) in enumerate(world):
+        mat_mod._set_world_sun(node, len(lights) + j, direction, color)
     nt.links.new(node.outputs["BSDF"], out.inputs["Surface"])
-    for i, lo in enumerate(lights):
-        mat_mod._drive_light(node, i, lo)
+    mat_mod._clear_switch(mat)
     mat["nbtf_asset"] = asset.name
     mat["nbtf_mode"] = mode
     mat["nbtf_representation"] = "pca"
     mat["nbtf_lights"] = [lo.name for lo in lights]
+    mat["nbtf_pca_grid"] = int(n)
+    mat["nbtf_world_directions"] = len(world)
     slots = obj.data.materials
     if mat.name not in [m.name for m in slots if m is not None]:
         if len(slots):

@@ -24,7 +24,17 @@ Sockets (PascalCase; every parameter has a default and ``help`` metadata):
   ``Light{i}SpotDirection`` (world, the way the spot shines), ``Light{i}SpotSize``
   (full cone angle, radians), ``Light{i}SpotBlend``; all ``Light{i}Color`` =
   light colour x strength (sun: irradiance in W/m^2; point, spot: power in W,
-  irradiance ``P / (4 pi d^2)``, as Cycles does for radius 0).
+  irradiance ``P / (4 pi d^2)``, as Cycles does for radius 0). Area
+  ``Light{i}Position`` (centre), ``Light{i}AxisU`` / ``Light{i}AxisV`` (the
+  local X / Y axes with the object scale, times size_x / size_y),
+  ``Light{i}AreaNormal`` (world, the way it shines), ``Light{i}Color`` =
+  colour x power (W). The area light is ``samples**2`` point emitters at
+  ``Position + a_j AxisU + b_j AxisV`` (:func:`area_offsets`), each with
+  ``1 / samples**2`` of the power and the falloff of a small Lambertian
+  emitter, irradiance ``P / (pi N) * max(cos theta_e, 0) / d^2`` (measured in
+  Cycles); the closure mode uses the centre only.
+* World directions (:func:`world_directions_constant`,
+  :func:`world_directions_image`) are given to the generator as suns.
 * ``Shadows`` (checkbox) and ``ShadowOffset``: a ``trace()`` shadow test from
   ``P + ShadowOffset * Ng`` (key-light mode only; CPU only).
 * ``AmbientStrength``: weight of the ambient term built from the texel's mean
@@ -76,26 +86,161 @@ except ImportError:  # `osl` imported as a top-level package (repository root on
     from trainer.decoder import ACTIVATIONS, LEAKY_SLOPE, DecoderWeights
     from trainer.preprocess import LOG_EPS, LOG_MAX, LOG_MIN
 
-LIGHT_KINDS = ("sun", "point", "spot")
+LIGHT_KINDS = ("sun", "point", "spot", "area")
+AREA_SHAPES = ("square", "rectangle", "disk", "ellipse")
+MAX_AREA_SAMPLES = 4  # per side: at most 4 x 4 sample points per area light
 MODES = ("key_lights", "key_closure")
 # A point or spot light of power P (W) gives irradiance P * POINT_IRRADIANCE_FACTOR / d^2
 # at normal incidence in Cycles (radius 0; measured, 1 / (4 pi)).
 POINT_IRRADIANCE_FACTOR = 1.0 / (4.0 * math.pi)
+# An area light of power P (W) is a one-sided Lambertian emitter: a small one gives irradiance
+# P * AREA_IRRADIANCE_FACTOR * cos(emission angle) * cos(incidence) / d^2 in Cycles (measured, 1 / pi:
+# radiance P / (pi A)).
+AREA_IRRADIANCE_FACTOR = 1.0 / math.pi
 CLOSURE_COS_FLOOR = 1e-4
 MAX_RADIANCE = 1e8
 
 
 @dataclasses.dataclass(frozen=True)
 class LightSpec:
-    """One light the shader models. ``kind``: sun | point | spot; ``name`` is informational."""
+    """One light the shader models. ``kind``: sun | point | spot | area; ``name`` is informational.
+
+    Area lights: ``shape`` (square | rectangle | disk | ellipse) and ``samples`` (per side): the light is
+    modeled as ``samples**2`` stratified points (:func:`area_offsets`), each a point emitter with the
+    area light's cosine falloff and ``1 / samples**2`` of its power.
+    """
 
     kind: str
     name: str = ""
+    shape: str = "square"
+    samples: int = 2
 
     def __post_init__(self) -> None:
         if self.kind not in LIGHT_KINDS:
             raise ValueError(f"light {self.name!r}: unsupported kind {self.kind!r}; "
                              f"supported: {', '.join(LIGHT_KINDS)}")
+        if self.kind == "area":
+            if self.shape not in AREA_SHAPES:
+                raise ValueError(f"area light {self.name!r}: unsupported shape {self.shape!r}; "
+                                 f"supported: {', '.join(AREA_SHAPES)}")
+            if not (isinstance(self.samples, int) and 1 <= self.samples <= MAX_AREA_SAMPLES):
+                raise ValueError(f"area light {self.name!r}: samples per side must be 1..{MAX_AREA_SAMPLES}")
+
+    @property
+    def n_points(self) -> int:
+        """Sample points (virtual point emitters) of this light in key-light mode."""
+        return self.samples ** 2 if self.kind == "area" else 1
+
+
+def area_offsets(shape: str, samples: int) -> np.ndarray:
+    """(samples**2, 2) sample points of an area light, in units of its full size along its local X and Y.
+
+    square / rectangle: the centres of a ``samples x samples`` grid of equal cells over
+    ``[-1/2, 1/2]^2``; disk / ellipse: the same cell centres mapped onto the disc of diameter 1 by
+    Shirley and Chiu's concentric (area-preserving) map, so each point again stands for an equal
+    share of the area. Order: x fastest.
+    """
+    if shape not in AREA_SHAPES:
+        raise ValueError(f"unsupported area shape {shape!r}")
+    n = int(samples)
+    c = (np.arange(n) + 0.5) / n - 0.5
+    ax, ay = np.meshgrid(c, c, indexing="xy")
+    ax, ay = ax.ravel(), ay.ravel()
+    if shape in ("square", "rectangle"):
+        return np.stack([ax, ay], axis=1)
+    a, b = 2 * ax, 2 * ay  # [-1, 1]^2
+    out = np.zeros((a.size, 2))
+    for i, (u, v) in enumerate(zip(a, b)):
+        if u == 0 and v == 0:
+            continue
+        if abs(u) > abs(v):
+            r, phi = u, (math.pi / 4) * (v / u)
+        else:
+            r, phi = v, math.pi / 2 - (math.pi / 4) * (u / v)
+        out[i] = 0.5 * r * math.cos(phi), 0.5 * r * math.sin(phi)
+    return out
+
+
+def area_points(position, axis_u, axis_v, shape: str, samples: int) -> np.ndarray:
+    """World positions (samples**2, 3) of the sample points (numpy twin of the shader):
+    ``position + a * axis_u + b * axis_v`` with (a, b) from :func:`area_offsets`; ``axis_u`` / ``axis_v``
+    are the light's local X / Y axes (world, with the object scale) times its size_x / size_y."""
+    off = area_offsets(shape, samples)
+    return (np.asarray(position, np.float64)[None] + off[:, :1] * np.asarray(axis_u, np.float64)[None]
+            + off[:, 1:] * np.asarray(axis_v, np.float64)[None])
+
+
+def world_directions_constant(count: int) -> tuple[np.ndarray, np.ndarray]:
+    """K fixed world directions around +Z for a constant world: (directions (K, 3), solid-angle weights (K,)).
+
+    Cosine-weighted and stratified: a Fibonacci (golden-angle) spiral of equal-area points on the unit
+    disc, ``r_j = sqrt((j + 1/2) / K)``, lifted to the hemisphere (``z = sqrt(1 - r^2)``, Malley's method).
+    Each direction stands for solid angle ``w_j = pi / (K z_j)`` (one over K times the pdf ``z / pi``);
+    ``sum w_j ~ 2 pi``. Treated as a sun of irradiance ``L * w_j``, the K directions integrate a constant
+    radiance L exactly for a Lambertian surface facing +Z.
+    """
+    k = int(count)
+    if k < 1:
+        raise ValueError("world direction count must be >= 1")
+    j = np.arange(k)
+    r = np.sqrt((j + 0.5) / k)
+    phi = j * math.pi * (3.0 - math.sqrt(5.0))
+    z = np.sqrt(np.maximum(1.0 - r * r, 0.0))
+    dirs = np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
+    return dirs, math.pi / (k * z)
+
+
+LUMINANCE = (0.2126, 0.7152, 0.0722)  # Rec. 709 / linear sRGB
+
+
+def equirect_directions(height: int, width: int) -> np.ndarray:
+    """(H, W, 3) world directions of the pixel centres of an equirectangular image, row 0 = bottom.
+
+    Cycles' mapping (``direction_to_equirectangular``): ``u = (pi - atan2(y, x)) / (2 pi)``,
+    ``v = 1 - acos(z) / pi``; so pixel (row r, column c) looks along theta = pi (1 - v),
+    phi = pi - 2 pi u with u = (c + 1/2) / W, v = (r + 1/2) / H.
+    """
+    u = (np.arange(width) + 0.5) / width
+    v = (np.arange(height) + 0.5) / height
+    phi = math.pi - 2 * math.pi * u
+    theta = math.pi * (1.0 - v)
+    st, ct = np.sin(theta)[:, None], np.cos(theta)[:, None]
+    return np.stack(np.broadcast_arrays(st * np.cos(phi)[None], st * np.sin(phi)[None], ct), axis=-1)
+
+
+def world_directions_image(rgb: np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """K importance-sampled directions of an equirectangular environment: (dirs (m, 3), weights (m,), radiance (m, 3)).
+
+    ``rgb``: (H, W, 3) linear radiance, row 0 = bottom (Blender pixel order). Pixels are chosen with
+    probability ``P_i`` proportional to luminance x pixel solid angle (``lum_i sin(theta_i)``) by
+    stratified inversion of the discrete CDF at ``(j + 1/2) / K``; a pixel chosen ``c_i`` times is one
+    direction (its centre) with solid-angle weight ``c_i dOmega_i / (K P_i)`` (an unbiased estimate
+    of the integral over the sphere; ``m <= K``). A black image gives no directions.
+    """
+    rgb = np.asarray(rgb, np.float64)
+    if rgb.ndim != 3 or rgb.shape[2] < 3:
+        raise ValueError(f"expected an (H, W, 3) image, got shape {rgb.shape}")
+    k = int(count)
+    if k < 1:
+        raise ValueError("world direction count must be >= 1")
+    rgb = np.nan_to_num(np.maximum(rgb[..., :3], 0.0), nan=0.0, posinf=0.0)
+    h, w = rgb.shape[:2]
+    theta = math.pi * (1.0 - (np.arange(h) + 0.5) / h)
+    d_omega = (2 * math.pi / w) * (math.pi / h) * np.sin(theta)  # per row
+    lum = rgb @ np.asarray(LUMINANCE)
+    power = (lum * d_omega[:, None]).ravel()
+    total = power.sum()
+    if not total > 0:
+        return np.zeros((0, 3)), np.zeros(0), np.zeros((0, 3))
+    cdf = np.cumsum(power) / total
+    picks = np.searchsorted(cdf, (np.arange(k) + 0.5) / k, side="right")
+    picks = np.minimum(picks, power.size - 1)
+    idx, counts = np.unique(picks, return_counts=True)
+    prob = power[idx] / total
+    rows = idx // w
+    weights = counts * d_omega[rows] / (k * prob)
+    dirs = equirect_directions(h, w).reshape(-1, 3)[idx]
+    return dirs, weights, rgb.reshape(-1, 3)[idx]
 
 
 @dataclasses.dataclass
@@ -147,7 +292,7 @@ def latent_sockets(latent_dim: int) -> list[tuple[str, str, list[int]]]:
 def light_sockets(index: int, kind: str) -> dict[str, str]:
     """Role -> socket name of light ``index``.
 
-    Roles: direction, position, color, spot_direction, spot_size, spot_blend.
+    Roles: direction, position, color, spot_direction, spot_size, spot_blend, axis_u, axis_v, area_normal.
     """
     p = f"Light{index}"
     if kind == "sun":
@@ -157,6 +302,9 @@ def light_sockets(index: int, kind: str) -> dict[str, str]:
     if kind == "spot":
         return {"position": f"{p}Position", "color": f"{p}Color", "spot_direction": f"{p}SpotDirection",
                 "spot_size": f"{p}SpotSize", "spot_blend": f"{p}SpotBlend"}
+    if kind == "area":
+        return {"position": f"{p}Position", "color": f"{p}Color", "axis_u": f"{p}AxisU", "axis_v": f"{p}AxisV",
+                "area_normal": f"{p}AreaNormal"}
     raise ValueError(f"unsupported light kind {kind!r}")
 
 
@@ -270,6 +418,7 @@ def generate_osl(decoder: DecoderWeights, lights: list[LightSpec], options: Gene
 
     k = decoder.latent_dim
     n_layers = len(decoder.weights)
+    n_entries = sum(1 if options.mode == "key_closure" else light.n_points for light in lights)
     max_width = max([k + 4] + [w.shape[0] for w in decoder.weights])
     shader = sanitize_identifier(options.shader_name)
     closure = options.mode == "key_closure"
@@ -310,6 +459,13 @@ def generate_osl(decoder: DecoderWeights, lights: list[LightSpec], options: Gene
             params.append(_param(f"float {socks['spot_size']} = {_f(math.radians(45))}",
                                  f"{who}: full cone angle (radians)", 'string unit = "radians"'))
             params.append(_param(f"float {socks['spot_blend']} = 0.15", f"{who}: cone edge softness"))
+        if "axis_u" in socks:
+            params.append(_param(f"vector {socks['axis_u']} = vector(1.0, 0.0, 0.0)",
+                                 f"{who}: local X axis (world, with scale) x size_x"))
+            params.append(_param(f"vector {socks['axis_v']} = vector(0.0, 1.0, 0.0)",
+                                 f"{who}: local Y axis (world, with scale) x size_y"))
+            params.append(_param(f"vector {socks['area_normal']} = vector(0.0, 0.0, -1.0)",
+                                 f"{who}: world direction the area light shines in"))
         unit = "irradiance (W/m^2)" if light.kind == "sun" else "power (W)"
         params.append(_param(f"color {socks['color']} = color(1.0)", f"{who}: colour x {unit}"))
     params.append("    output closure color BSDF = 0")
@@ -320,7 +476,8 @@ def generate_osl(decoder: DecoderWeights, lights: list[LightSpec], options: Gene
     out.append(f" * Asset: {sanitize_text(options.asset_name) or '(unnamed)'}")
     out.append(f" * Decoder: {k + 4} -> {' -> '.join(str(w) for w in decoder.hidden_widths)} -> 3, "
                f"activation {decoder.activation}, {decoder.n_parameters} parameters")
-    out.append(f" * Mode: {options.mode}; lights: {', '.join(l.kind for l in lights)}; "
+    out.append(f" * Mode: {options.mode}; lights: "
+               f"{', '.join(l.kind + (f' {l.shape} {l.n_points} points' if l.kind == 'area' else '') for l in lights)}; "
                f"cosine included: {'yes' if options.cosine_included else 'no'} */")
     out.append("")
     out.append(_HELPERS % {"act": _activation_body(decoder.activation), "log_min": _f(LOG_MIN),
@@ -370,12 +527,43 @@ def generate_osl(decoder: DecoderWeights, lights: list[LightSpec], options: Gene
     body.append(f"""    float so0, so1;
     nbtf_stereographic(wo, so0, so1);
 
-    /* Lights: tangent-space direction towards each light and its irradiance at normal incidence. */
-    vector light_wi[{len(lights)}];
-    color light_e[{len(lights)}];""")
+    /* Lights: tangent-space direction towards each light (sample point) and its irradiance at normal
+       incidence; an area light fills one entry per sample point. */
+    vector light_wi[{n_entries}];
+    color light_e[{n_entries}];""")
+    base = 0
     for i, light in enumerate(lights):
         s = light_sockets(i, light.kind)
         body.append(f"    {{ /* light {i}: {light.kind} {sanitize_text(light.name, 40)} */")
+        if light.kind == "area":
+            off = area_offsets(light.shape, light.samples) if not closure else np.zeros((1, 2))
+            npts = off.shape[0]
+            body.append("    " + _array("area_a", off[:, 0]).replace("\n", "\n    "))
+            body.append("    " + _array("area_b", off[:, 1]).replace("\n", "\n    "))
+            body.append(f"        vector area_n = nbtf_normalize({s['area_normal']});")
+            body.append(f"        for (int si = 0; si < {npts}; ++si) {{")
+            body.append(f"            point sp = {s['position']} + area_a[si] * {s['axis_u']} "
+                        f"+ area_b[si] * {s['axis_v']};")
+            body.append("            vector to_light = sp - P;")
+            body.append("            float d2 = dot(to_light, to_light);")
+            body.append("            vector l = nbtf_normalize(to_light);")
+            body.append("            float cos_e = max(-dot(l, area_n), 0.0);")
+            body.append(f"            color e = d2 > 1e-20 ? {s['color']} * ({_f(AREA_IRRADIANCE_FACTOR / npts)} "
+                        "* cos_e / d2) : color(0.0);")
+            body.append("            float maxdist = sqrt(d2);")
+            if not closure:
+                body.append("            if (Shadows && (e[0] != 0.0 || e[1] != 0.0 || e[2] != 0.0) "
+                            "&& dot(l, Ng) > 0.0) {")
+                body.append("                point origin = P + ShadowOffset * nbtf_normalize(Ng);")
+                body.append("                if (trace(origin, l, \"maxdist\", max(maxdist - ShadowOffset, 0.0)))")
+                body.append("                    e = color(0.0);")
+                body.append("            }")
+            body.append(f"            light_wi[{base} + si] = vector(dot(l, t), dot(l, bt), dot(l, n));")
+            body.append(f"            light_e[{base} + si] = e;")
+            body.append("        }")
+            body.append("    }")
+            base += npts
+            continue
         if light.kind == "sun":
             body.append(f"        vector l = nbtf_normalize({s['direction']});")
             body.append(f"        color e = {s['color']};")
@@ -396,13 +584,14 @@ def generate_osl(decoder: DecoderWeights, lights: list[LightSpec], options: Gene
             body.append("            if (trace(origin, l, \"maxdist\", max(maxdist - ShadowOffset, 0.0)))")
             body.append("                e = color(0.0);")
             body.append("        }")
-        body.append(f"        light_wi[{i}] = vector(dot(l, t), dot(l, bt), dot(l, n));")
-        body.append(f"        light_e[{i}] = e;")
+        body.append(f"        light_wi[{base}] = vector(dot(l, t), dot(l, bt), dot(l, n));")
+        body.append(f"        light_e[{base}] = e;")
         body.append("    }")
+        base += 1
     body.append(f"""
     color radiance = color(0.0);
     color key_albedo = color(0.0);
-    for (int li = 0; li < {len(lights)}; ++li) {{
+    for (int li = 0; li < {n_entries}; ++li) {{
         vector wi = light_wi[li];
         if (!(wi[2] > 0.0 && wo[2] > 0.0))
             continue;

@@ -240,7 +240,7 @@ def _snapshot(plane):
     return (_counts(), [m.name if m else None for m in plane.data.materials])
 
 
-@pytest.mark.parametrize("case", ["no_lights", "simplify", "bad_asset", "closure_two_lights", "area_light",
+@pytest.mark.parametrize("case", ["no_lights", "simplify", "bad_asset", "closure_two_lights", "area_portal",
                                   "no_uv", "bad_mode"])
 def test_errors_leave_the_scene_unchanged(material, case):
     import bpy
@@ -258,8 +258,9 @@ def test_errors_leave_the_scene_unchanged(material, case):
     elif case == "closure_two_lights":
         bs.add_sun(scene, WO_TOP, name="SunB")
         kwargs["mode"] = "key_closure"
-    elif case == "area_light":
+    elif case == "area_portal":
         data = bpy.data.lights.new("Area", "AREA")
+        data.cycles.is_portal = True
         obj = bpy.data.objects.new("Area", data)
         scene.collection.objects.link(obj)
     elif case == "no_uv":

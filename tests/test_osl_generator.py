@@ -117,7 +117,93 @@ def test_bad_inputs_raise():
     with pytest.raises(ValueError):
         generate_osl(dec, [LightSpec("sun")], GeneratorOptions(mode="lobes"))
     with pytest.raises(ValueError):
-        LightSpec("area")
+        LightSpec("lamp")
+    with pytest.raises(ValueError):
+        LightSpec("area", shape="star")
+    with pytest.raises(ValueError):
+        LightSpec("area", samples=5)
+
+
+@pytest.mark.parametrize("shape", generator.AREA_SHAPES)
+@pytest.mark.parametrize("samples", [1, 2, 3])
+def test_area_offsets_are_stratified_inside_the_shape(shape, samples):
+    off = generator.area_offsets(shape, samples)
+    assert off.shape == (samples ** 2, 2)
+    np.testing.assert_allclose(off.mean(axis=0), 0.0, atol=1e-12)  # symmetric about the centre
+    if shape in ("square", "rectangle"):
+        assert np.all(np.abs(off) < 0.5)
+    else:
+        assert np.all(np.hypot(off[:, 0], off[:, 1]) < 0.5)
+    assert len({tuple(np.round(o, 9)) for o in off}) == samples ** 2
+    pts = generator.area_points([1.0, 2.0, 3.0], [2.0, 0.0, 0.0], [0.0, 0.0, 0.5], shape, samples)
+    np.testing.assert_allclose(pts[:, 1], 2.0)
+    np.testing.assert_allclose(pts[:, 0], 1.0 + 2.0 * off[:, 0])
+    np.testing.assert_allclose(pts[:, 2], 3.0 + 0.5 * off[:, 1])
+
+
+@pytest.mark.parametrize("count", [1, 4, 16, 64])
+def test_world_directions_constant_integrate_a_lambertian_exactly(count):
+    dirs, w = generator.world_directions_constant(count)
+    assert dirs.shape == (count, 3) and w.shape == (count,)
+    np.testing.assert_allclose(np.linalg.norm(dirs, axis=1), 1.0, rtol=1e-12)
+    assert np.all(dirs[:, 2] > 0) and np.all(w > 0)
+    assert np.sum(w * dirs[:, 2]) == pytest.approx(np.pi, rel=1e-12)  # int cos dw over the hemisphere
+    if count >= 16:
+        assert np.sum(w) == pytest.approx(2 * np.pi, rel=0.15)  # solid angle of the hemisphere
+        assert abs(np.mean(dirs[:, 0])) < 0.1 and abs(np.mean(dirs[:, 1])) < 0.1
+    with pytest.raises(ValueError):
+        generator.world_directions_constant(0)
+
+
+def test_equirect_directions_follow_cycles_mapping():
+    h, w = 8, 16
+    d = generator.equirect_directions(h, w)
+    np.testing.assert_allclose(np.linalg.norm(d, axis=-1), 1.0, rtol=1e-12)
+    u = (np.arange(w) + 0.5) / w
+    v = (np.arange(h) + 0.5) / h
+    # Cycles: u = (atan2(y, x) - pi) / (-2 pi), v = (acos(z) - pi) / (-pi)
+    np.testing.assert_allclose((np.arctan2(d[..., 1], d[..., 0]) - np.pi) / (-2 * np.pi) % 1.0,
+                               np.broadcast_to(u[None], (h, w)), atol=1e-12)
+    np.testing.assert_allclose((np.arccos(d[..., 2]) - np.pi) / (-np.pi), np.broadcast_to(v[:, None], (h, w)),
+                               atol=1e-12)
+    assert d[-1, 0, 2] > 0.98 and d[0, 0, 2] < -0.98  # row 0 = bottom
+
+
+def test_world_directions_image_importance_sampling():
+    h, w = 16, 32
+    rgb = np.zeros((h, w, 3))
+    rgb[12, 5] = (2.0, 1.0, 0.5)
+    dirs, weights, radiance = generator.world_directions_image(rgb, 16)
+    assert dirs.shape == (1, 3)  # one bright pixel: one direction, all 16 strata merged
+    theta = np.pi * (1 - (12 + 0.5) / h)
+    d_omega = (2 * np.pi / w) * (np.pi / h) * np.sin(theta)
+    assert weights[0] == pytest.approx(d_omega)
+    np.testing.assert_allclose(radiance[0], (2.0, 1.0, 0.5))
+    np.testing.assert_allclose(dirs[0], generator.equirect_directions(h, w)[12, 5])
+    # a smooth sky: the estimate of the irradiance on +Z converges to the pixel quadrature
+    rows = np.linspace(0, 1, h)[:, None, None]
+    sky = np.broadcast_to(0.2 + rows * np.array([0.5, 0.7, 1.0]), (h, w, 3)).copy()
+    d = generator.equirect_directions(h, w)
+    th = np.pi * (1 - (np.arange(h) + 0.5) / h)
+    dom = (2 * np.pi / w) * (np.pi / h) * np.sin(th)
+    exact = (sky * np.maximum(d[..., 2], 0)[..., None] * dom[:, None, None]).sum(axis=(0, 1))
+    dirs, weights, radiance = generator.world_directions_image(sky, 64)
+    est = (radiance * weights[:, None] * np.maximum(dirs[:, 2:3], 0)).sum(axis=0)
+    np.testing.assert_allclose(est, exact, rtol=0.05)
+    assert generator.world_directions_image(np.zeros((4, 8, 3)), 8)[0].shape == (0, 3)
+    with pytest.raises(ValueError):
+        generator.world_directions_image(sky, 0)
+
+
+def test_area_light_code_has_one_entry_per_sample_point():
+    dec = _decoder(4, (16,), "relu")
+    src = generate_osl(dec, [LightSpec("area", "A", "rectangle", 3), LightSpec("sun")])
+    assert "vector light_wi[10];" in src and "for (int li = 0; li < 10; ++li)" in src
+    assert "float area_a[9]" in src and "Light0AxisU" in src and "Light0AreaNormal" in src
+    assert src.count("if (trace(") == 2  # one per light block (the area block loops over its points)
+    closure = generate_osl(dec, [LightSpec("area", "A", "disk", 3)], GeneratorOptions(mode="key_closure"))
+    assert "vector light_wi[1];" in closure and "float area_a[1]" in closure
+    assert LightSpec("area", samples=3).n_points == 9 and LightSpec("point").n_points == 1
 
 
 # -- compilation with Cycles' own compiler (bpy) ---------------------------------------------------
@@ -125,10 +211,13 @@ def test_bad_inputs_raise():
 @pytest.mark.bpy
 @pytest.mark.skipif(not bs.have_bpy_osl(), reason="needs bpy with Cycles OSL")
 @pytest.mark.parametrize("k,hidden,act", ARCHS)
-@pytest.mark.parametrize("mode,kinds", [("key_lights", ("sun", "point", "spot")), ("key_closure", ("spot",))])
+@pytest.mark.parametrize("mode,kinds", [("key_lights", ("sun", "point", "spot", "area")), ("key_closure", ("spot",)),
+                                        ("key_closure", ("area",))])
 def test_compiles_with_cycles_oslc(k, hidden, act, mode, kinds):
     bpy_env = bs.load("blender_addon.bpy_env")
-    src = generate_osl(_decoder(k, hidden, act), [LightSpec(kind, f"L{i}") for i, kind in enumerate(kinds)],
+    src = generate_osl(_decoder(k, hidden, act), [LightSpec(kind, f"L{i}", shape="disk", samples=2)
+                                                  if kind == "area" else LightSpec(kind, f"L{i}")
+                                                  for i, kind in enumerate(kinds)],
                        GeneratorOptions(mode=mode, cosine_included=(act != "tanh"), asset_name="arch test"))
     ok, messages = bpy_env.compile_osl_source(src)
     assert ok, messages

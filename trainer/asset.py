@@ -6,11 +6,14 @@
         pca_basis, pca_mean, manifest, path
     write_asset(asset, path, overwrite=False, half="auto") -> pathlib.Path   # atomic
     read_asset(path) -> Asset                                              # validates, AssetError
+    PCA_GRID_N, pca_grid_directions(n), compute_pca_grid(asset, n)          # the PCA grid atlas
 
 Layout: ``manifest.json``; ``stats_mean.exr`` and ``stats_std.exr`` (RGB, the
 per-texel whitening); ``latents_<i>.exr`` (neural) or ``pca_coeffs_<i>.exr``
 (PCA) holding maps 4i..4i+3 as R, G, B, A (zero padded); ``decoder.npz``
-(neural: W0, b0, W1, ...) or ``pca_basis.npz`` (PCA: basis, mean). Each EXR
+(neural: W0, b0, W1, ...) or ``pca_basis.npz`` (PCA: basis, mean and, optional,
+``grid``: the basis resampled onto the regular grid of light and view
+directions the Blender PCA fallback reads, so Blender needs no scipy). Each EXR
 is half float when its round trip stays within the tolerance recorded next to
 it in the manifest, float otherwise.
 
@@ -72,6 +75,9 @@ class Asset:
     pca_mean: np.ndarray | None = None    # (n_configs, 3) float32
     manifest: dict = dataclasses.field(default_factory=dict)
     path: pathlib.Path | None = None
+    # PCA only, optional: mean and basis on the regular direction grid (see compute_pca_grid),
+    # (k + 1, n*n, n*n, 3) float32; written by write_asset, read if present.
+    pca_grid: np.ndarray | None = None
 
     @property
     def k(self) -> int:
@@ -117,6 +123,66 @@ class Asset:
                 raise AssetError(where, f"PCA mean has shape {np.shape(self.pca_mean)}, expected ({C}, 3)")
             if not (np.all(np.isfinite(self.pca_basis)) and np.all(np.isfinite(self.pca_mean))):
                 raise AssetError(where, "PCA basis or mean holds NaN or Inf")
+        if self.pca_grid is not None:
+            if self.method != "pca":
+                raise AssetError(where, "a PCA grid atlas belongs to a PCA asset only")
+            _check_pca_grid(self.pca_grid, k, where)
+
+
+# -- the PCA grid atlas (what the Blender PCA fallback reads) -------------------------------------
+PCA_GRID_N = 9  # odd: the grid holds the normal direction exactly
+
+
+def pca_grid_directions(n: int = PCA_GRID_N) -> np.ndarray:
+    """(n * n, 3) unit tangent-space directions of the grid points, index ``iy * n + ix`` (x fastest).
+
+    Grid point (ix, iy) is the stereographic point ``s = (-1 + 2 ix / (n - 1), -1 + 2 iy / (n - 1))``
+    (``s = (x, y) / (1 + z)``); points outside the unit disc are first pulled onto its rim
+    (the horizon), then projected back to the hemisphere.
+    """
+    n = int(n)
+    s = np.linspace(-1.0, 1.0, n)
+    sx, sy = np.meshgrid(s, s, indexing="xy")
+    sx, sy = sx.reshape(-1), sy.reshape(-1)
+    r = np.sqrt(sx ** 2 + sy ** 2)
+    scale = np.where(r > 1.0, 1.0 / np.maximum(r, 1e-12), 1.0)
+    sx, sy = sx * scale, sy * scale
+    r2 = sx ** 2 + sy ** 2
+    return np.stack([2 * sx, 2 * sy, 1.0 - r2], axis=1) / (1.0 + r2)[:, None]
+
+
+def compute_pca_grid(asset: "Asset", n: int = PCA_GRID_N) -> np.ndarray:
+    """(k + 1, n*n lights, n*n views, 3) float32: [0] the PCA mean, [1:] the basis, at the grid directions.
+
+    Interpolated exactly as ``trainer.reconstruct`` does (``trainer.interpolate``: needs scipy,
+    imported here only); light index major: ``grid[j, li, vi]`` with ``li``, ``vi`` grid indices of
+    :func:`pca_grid_directions`.
+    """
+    from .reconstruct import pca_at_directions  # noqa: PLC0415 (scipy)
+
+    dirs = pca_grid_directions(n)
+    m = dirs.shape[0]
+    wi = np.repeat(dirs, m, axis=0)
+    wo = np.tile(dirs, (m, 1))
+    mean, basis = pca_at_directions(asset, wi, wo)
+    return np.concatenate([mean[None], basis], axis=0).reshape(-1, m, m, 3).astype(np.float32)
+
+
+def pca_grid_size(grid: np.ndarray) -> int:
+    """n of a grid array (k + 1, n*n, n*n, 3); 0 if its shape is not one."""
+    shape = np.shape(grid)
+    if len(shape) != 4 or shape[3] != 3 or shape[1] != shape[2]:
+        return 0
+    n = int(round(math.sqrt(shape[1])))
+    return n if n >= 2 and n * n == shape[1] else 0
+
+
+def _check_pca_grid(grid, k: int, where) -> None:
+    n = pca_grid_size(grid)
+    if not n or np.shape(grid)[0] != k + 1:
+        raise AssetError(where, f"PCA grid atlas has shape {np.shape(grid)}, expected ({k + 1}, n*n, n*n, 3)")
+    if not np.all(np.isfinite(grid)):
+        raise AssetError(where, "PCA grid atlas holds NaN or Inf")
 
 
 # -- counting and fingerprints ------------------------------------------------------------------
@@ -323,10 +389,32 @@ def _write_contents(asset: Asset, root: pathlib.Path, half) -> dict:
         files["decoder"] = {"file": "decoder.npz", "arrays": [f"W{i}, b{i}" for i in range(len(asset.decoder.weights))],
                             "layout": "W{i}: (out, in) as torch.nn.Linear, b{i}: (out,), float32"}
     else:
-        _write_npz(root / "pca_basis.npz", {"basis": asset.pca_basis, "mean": asset.pca_mean})
-        files["pca_basis"] = {"file": "pca_basis.npz", "arrays": ["basis", "mean"],
+        arrays = {"basis": asset.pca_basis, "mean": asset.pca_mean}
+        grid = _grid_for_export(asset)
+        if grid is not None:
+            arrays["grid"] = grid
+            asset.pca_grid = grid
+        _write_npz(root / "pca_basis.npz", arrays)
+        files["pca_basis"] = {"file": "pca_basis.npz", "arrays": list(arrays),
                               "layout": "basis: (k, n_configs, 3), mean: (n_configs, 3), float32, whitened log"}
+        if grid is not None:
+            n = pca_grid_size(grid)
+            files["pca_basis"]["grid"] = {
+                "array": "grid", "n": n, "shape": [int(v) for v in grid.shape],
+                "layout": "grid[j, iy_l * n + ix_l, iy_v * n + ix_v, c]: j = 0 the PCA mean, 1..k the basis, "
+                          "at light grid point (ix_l, iy_l) and view grid point (ix_v, iy_v), whitened log",
+                "directions": "stereographic s = -1 + 2 i / (n - 1) per axis, pulled onto the unit circle "
+                              "where |s| > 1, d = (2 sx, 2 sy, 1 - |s|^2) / (1 + |s|^2)",
+                "interpolation": "trainer.interpolate (as trainer.reconstruct)"}
     return files
+
+
+def _grid_for_export(asset: Asset):
+    """The PCA grid atlas to store: recomputed (scipy), else the asset's own, else None (not stored)."""
+    try:
+        return compute_pca_grid(asset, pca_grid_size(asset.pca_grid) or PCA_GRID_N)
+    except ImportError:
+        return asset.pca_grid
 
 
 def _umask() -> int:
@@ -576,7 +664,12 @@ def read_asset(path) -> Asset:
             raise AssetError(ppath, f"mean has shape {pmean.shape}, manifest implies ({C}, 3)")
         if not (np.all(np.isfinite(basis)) and np.all(np.isfinite(pmean))):
             raise AssetError(ppath, "holds NaN or Inf")
-        asset = Asset(pca_coeffs=coeffs, pca_basis=basis.astype(np.float32), pca_mean=pmean.astype(np.float32), **kw)
+        grid = arrays.get("grid")
+        if grid is not None:
+            _check_pca_grid(grid, k, ppath)
+            grid = grid.astype(np.float32)
+        asset = Asset(pca_coeffs=coeffs, pca_basis=basis.astype(np.float32), pca_mean=pmean.astype(np.float32),
+                      pca_grid=grid, **kw)
     try:
         asset.validate(root)
     except NBTFError:
