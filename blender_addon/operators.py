@@ -148,16 +148,77 @@ def _uv_scale(material_mod, asset, obj, scale: float):
     return (base[0] / scale, base[1] / scale)
 
 
+def describe_fallback_into(settings, path: str):
+    """Read the PCA asset at ``path`` and record it as the settings' fallback (GPU / EEVEE) asset."""
+    asset = read_asset(path)
+    if asset.method != "pca":
+        raise ValueError(f"asset {asset.name!r} is a {asset.method} asset; the fallback must be a PCA asset "
+                         "(load a neural asset with Load Asset, and its PCA twin with Load PCA Fallback)")
+    settings.fallback_asset_path = asset_folder(path)
+    settings.fallback_asset_summary = f"{asset.method}, k = {asset.k}, {asset.width} x {asset.height} texels"
+    return asset
+
+
+def resolve_assets(settings):
+    """(asset, fallback_asset or None, representation argument) that Build Material passes on.
+
+    * a neural asset and a PCA fallback: both (the live switch), whatever Representation says;
+    * one asset: Representation picks it; PCA with no PCA asset (or Neural with no neural asset) is
+      refused with a clear message (ValueError).
+    A PCA asset loaded as the main asset is used as is; a neural representation of it is refused by
+    material.build_material ("is a pca asset").
+    """
+    primary = read_asset(settings.asset_path) if settings.asset_path else None
+    fallback = None
+    if settings.fallback_asset_path:
+        fallback = read_asset(settings.fallback_asset_path)
+        if fallback.method != "pca":
+            raise ValueError(f"the fallback asset {fallback.name!r} is a {fallback.method} asset; the fallback "
+                             "must be a PCA asset")
+    representation = properties.REPRESENTATION_ARGUMENT[settings.representation]
+    if primary is None and fallback is None:
+        raise ValueError("no asset: train one, or load one with Load Asset")
+    if primary is not None and primary.method == "neural" and fallback is not None:
+        return primary, fallback, "both"
+    if representation == "pca":
+        if primary is not None and primary.method == "pca":
+            return primary, None, "pca"
+        if fallback is not None:  # only the fallback was loaded
+            return fallback, None, "pca"
+        raise ValueError("the PCA representation needs a PCA asset: load one as the fallback (Load PCA Fallback), "
+                         "load or train a PCA asset, or set Representation to Neural OSL")
+    if primary is None:
+        raise ValueError("the neural representation needs a neural asset (only a PCA fallback is loaded): load one "
+                         "with Load Asset, or set Representation to PCA Fallback")
+    return primary, None, representation
+
+
 def build_for(context, obj, settings):
-    """Read the settings' asset and build its material on ``obj``; return the material."""
+    """Read the settings' asset(s) and build the material on ``obj``; return the material.
+
+    With a neural asset and a PCA fallback the material holds both, and its switch (``nbtf_pca``) is set
+    from ``settings.representation``.
+    """
     from . import material as material_mod  # noqa: PLC0415
-    asset = read_asset(settings.asset_path)
+    asset, fallback, representation = resolve_assets(settings)
     lights = modeled_lights(context.scene, settings)
     mode = properties.MODE_ARGUMENT[settings.lighting_mode]
-    representation = properties.REPRESENTATION_ARGUMENT[settings.representation]
-    return material_mod.build_material(asset, obj, lights=lights, mode=mode, representation=representation,
-                                       scene=context.scene,
-                                       uv_scale=_uv_scale(material_mod, asset, obj, settings.mapping_scale))
+    world = settings.world_directions if settings.lighting_mode == "KEY_LIGHTS" else 0
+    mat = material_mod.build_material(asset, obj, lights=lights, mode=mode, representation=representation,
+                                      scene=context.scene, fallback_asset=fallback,
+                                      area_samples=settings.area_samples, world_directions=world,
+                                      uv_scale=_uv_scale(material_mod, asset, obj, settings.mapping_scale))
+    properties.apply_representation(mat, settings.representation)
+    return mat
+
+
+def describe_build(material) -> str:
+    """'neural', 'pca' or 'neural + PCA fallback, showing PCA' for the status line."""
+    s = material.nbtf
+    if properties.has_switch(material):
+        shown = "PCA" if s.representation == "PCA" else "neural"
+        return f"neural + PCA fallback, showing {shown}"
+    return str(material.get("nbtf_representation", s.representation.lower()))
 
 
 def _new_settings_material(context, name: str):
@@ -298,7 +359,7 @@ class NBTF_OT_cancel_training(bpy.types.Operator):
 
 
 class NBTF_OT_load_asset(bpy.types.Operator, ImportHelper):
-    """Load an already trained neural BTF or PCA asset (a NAME.nbtf folder)"""
+    """Load an already trained neural BTF or PCA asset (a NAME.nbtf folder), or a PCA asset as the fallback"""
     bl_idname = "nbtf.load_asset"
     bl_label = "Load Asset"
     bl_options = {"REGISTER", "UNDO"}
@@ -306,6 +367,17 @@ class NBTF_OT_load_asset(bpy.types.Operator, ImportHelper):
     filename_ext = ""
     filter_glob: bpy.props.StringProperty(default="manifest.json;*.nbtf", options={"HIDDEN"})
     directory: bpy.props.StringProperty(subtype="DIR_PATH", options={"HIDDEN", "SKIP_SAVE"})
+    as_fallback: bpy.props.BoolProperty(
+        name="As PCA Fallback", default=False, options={"SKIP_SAVE"},
+        description="Load a PCA asset as the GPU / EEVEE fallback beside the neural asset (the material then holds "
+                    "both, and Representation switches between them without a rebuild)")
+
+    @classmethod
+    def description(cls, _context, props):
+        if props is not None and props.as_fallback:
+            return ("Load a PCA asset (a NAME.nbtf folder of the same texels) as the GPU / EEVEE fallback beside the "
+                    "neural asset")
+        return None  # the docstring
 
     @classmethod
     def poll(cls, context):
@@ -319,14 +391,39 @@ class NBTF_OT_load_asset(bpy.types.Operator, ImportHelper):
         if os.path.isdir(bpy.path.abspath(self.directory)) and not os.path.exists(bpy.path.abspath(self.filepath)):
             path = self.directory
         try:
-            read_asset(path)  # validate before touching anything
+            asset = read_asset(path)  # validate before touching anything
+            if self.as_fallback:
+                self._check_fallback(context, asset)
         except USER_ERRORS as exc:
             return _fail(self, str(exc))
         material = settings_material(context) or _new_settings_material(
             context, f"NBTF {pathlib.Path(asset_folder(path)).stem}")
-        asset = describe_asset_into(material.nbtf, path)
-        material.nbtf.set_status(f"Loaded asset {asset.name}: {material.nbtf.asset_summary}")
+        s = material.nbtf
+        if self.as_fallback:
+            describe_fallback_into(s, path)
+            s.set_status(f"Loaded PCA fallback {asset.name}: {s.fallback_asset_summary}; Build Material to hold "
+                         "both representations")
+            return {"FINISHED"}
+        asset = describe_asset_into(s, path)
+        s.set_status(f"Loaded asset {asset.name}: {s.asset_summary}")
         return {"FINISHED"}
+
+    @staticmethod
+    def _check_fallback(context, asset) -> None:
+        """The fallback is a PCA asset of the main asset's texel grid (when that one is readable)."""
+        if asset.method != "pca":
+            raise ValueError(f"asset {asset.name!r} is a {asset.method} asset; the fallback must be a PCA asset "
+                             "(load a neural asset with Load Asset)")
+        material = settings_material(context)
+        if material is None or not material.nbtf.asset_path:
+            return
+        try:
+            main = read_asset(material.nbtf.asset_path)
+        except USER_ERRORS:  # the build reports it
+            return
+        if (main.height, main.width) != (asset.height, asset.width):
+            raise ValueError(f"the PCA fallback's texel grid {asset.width} x {asset.height} differs from the asset's "
+                             f"{main.width} x {main.height}")
 
 
 class NBTF_OT_build_material(bpy.types.Operator):
@@ -341,7 +438,7 @@ class NBTF_OT_build_material(bpy.types.Operator):
         if _mesh_object(context) is None:
             cls.poll_message_set("Select a mesh object")
             return False
-        if material is None or not material.nbtf.asset_path:
+        if material is None or not (material.nbtf.asset_path or material.nbtf.fallback_asset_path):
             cls.poll_message_set("Train or load an asset first")
             return False
         return True
@@ -356,7 +453,7 @@ class NBTF_OT_build_material(bpy.types.Operator):
         if built != source:
             properties.copy_settings(source.nbtf, built.nbtf)
         n = len(modeled_lights(context.scene, built.nbtf))
-        built.nbtf.set_status(f"Built {built.name} ({built.nbtf.representation.lower()}, {n} modeled light"
+        built.nbtf.set_status(f"Built {built.name} ({describe_build(built)}, {n} modeled light"
                               f"{'s' if n != 1 else ''})")
         self.report({"INFO"}, built.nbtf.status)
         return {"FINISHED"}

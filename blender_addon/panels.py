@@ -44,6 +44,14 @@ def draw_settings(layout, context) -> None:
         box.label(text=bpy.path.basename(s.asset_path.rstrip("/\\")), icon="PACKAGE")
         if s.asset_summary:
             box.label(text=s.asset_summary)
+    row = box.row(align=True)
+    row.enabled = not training
+    fallback_op(row, text="Load PCA Fallback" if not s.fallback_asset_path else "Replace PCA Fallback")
+    if s.fallback_asset_path:
+        name = bpy.path.basename(s.fallback_asset_path.rstrip("/\\"))
+        box.label(text=f"{name} (PCA fallback)", icon="PACKAGE")
+        if s.fallback_asset_summary:
+            box.label(text=s.fallback_asset_summary)
 
     # training
     box = col.box()
@@ -54,7 +62,8 @@ def draw_settings(layout, context) -> None:
     p = presets.PRESETS[s.preset]
     sub.label(text=f"{p['latent']} latents, {p['layers']} x {p['width']}, <= {p['max_minutes']:g} min, "
                    f"~{p['osl_us_per_eval']:g} us/eval")
-    sub.prop(s, "representation")
+    sub.label(text=f"Fits a {'PCA' if s.representation == 'PCA' else 'neural'} asset (Representation, "
+                   "under Material)")
     row = sub.row(align=True)
     row.prop(s, "use_crop")
     if s.source_width:
@@ -85,11 +94,23 @@ def draw_settings(layout, context) -> None:
     # material
     box = col.box()
     box.label(text="Material", icon="MATERIAL")
+    draw_representation(box, material)
     box.prop(s, "lighting_mode")
     box.prop(s, "key_light")
     if s.lighting_mode == "KEY_LIGHTS":
         box.prop(s, "light_collection")
         box.prop(s, "max_lights")
+    if any(o.data.type == "AREA" for o in operators.modeled_lights(context.scene, s)):
+        row = box.row()
+        row.enabled = s.lighting_mode == "KEY_LIGHTS"  # the closure mode evaluates an area key light at its centre
+        row.prop(s, "area_samples")
+    row = box.row()
+    row.enabled = s.lighting_mode == "KEY_LIGHTS" and context.scene.world is not None
+    row.prop(s, "world_directions")
+    if s.lighting_mode != "KEY_LIGHTS":
+        box.label(text="World directions: Key Lights mode only")
+    elif context.scene.world is None:
+        box.label(text="World directions: the scene has no world")
     box.prop(s, "mapping_scale")
     if s.texel_size_mm > 0 and s.source_width:
         w_mm = s.source_width * s.texel_size_mm * s.mapping_scale
@@ -114,6 +135,32 @@ def draw_settings(layout, context) -> None:
 
     if s.status:
         col.label(text=s.status, icon=STATUS_ICONS.get(s.status_level, "INFO"))
+
+
+def fallback_op(layout, text: str) -> None:
+    """The Load Asset button that loads a PCA asset as the fallback (``as_fallback``)."""
+    props = layout.operator(operators.NBTF_OT_load_asset.bl_idname, text=text, icon="FILE_FOLDER")
+    if props is not None:  # a real UILayout returns the operator's properties (a test's recording layout: None)
+        props.as_fallback = True
+
+
+def draw_representation(layout, material) -> None:
+    """The Neural / PCA switch, and why it switches live, applies at the next build, or cannot apply."""
+    s = material.nbtf
+    layout.prop(s, "representation")
+    has_pca = s.asset_summary.startswith("pca") or bool(s.fallback_asset_path)
+    has_neural = s.asset_summary.startswith("neural")
+    if properties.has_switch(material):
+        layout.label(text="Switches live: Neural OSL (CPU) or PCA fallback (GPU, EEVEE)", icon="INFO")
+    elif s.representation == "PCA" and not has_pca and (s.asset_path or s.fallback_asset_path):
+        layout.label(text="PCA needs a PCA asset: Load PCA Fallback", icon="ERROR")
+    elif s.representation == "NEURAL" and not has_neural and (s.asset_path or s.fallback_asset_path):
+        layout.label(text="Neural OSL needs a neural asset", icon="ERROR")
+    elif has_neural and s.fallback_asset_path:
+        layout.label(text="Build Material to hold both (then the switch is live)", icon="INFO")
+    elif "nbtf_representation" in material.keys() and \
+            material["nbtf_representation"] != properties.REPRESENTATION_ARGUMENT[s.representation]:
+        layout.label(text="Build Material to apply", icon="INFO")
 
 
 class NBTF_PT_material(bpy.types.Panel):

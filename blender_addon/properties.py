@@ -1,8 +1,8 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
 """Per-material settings of a Neural BTF material: ``material.nbtf`` (a PropertyGroup).
 
-Source and asset, preset, representation, lighting, modeled lights, crop,
-mapping scale, status and training progress. The training fields are written
+Source and asset (and a PCA fallback asset), preset, representation, lighting, modeled lights,
+area-light samples, world directions, crop, mapping scale, status and training progress. The training fields are written
 by timers.py from the trainer runner's state; the panel only reads them.
 """
 
@@ -36,6 +36,28 @@ def _is_light(_self, obj) -> bool:
     return obj.type == "LIGHT"
 
 
+def _representation_changed(self, _context) -> None:
+    """A material built with both representations switches live (``nbtf_pca``), without a rebuild.
+
+    A material holding one representation keeps it: the choice applies at the next build.
+    """
+    apply_representation(self.id_data, self.representation)
+
+
+def apply_representation(material, representation: str) -> bool:
+    """Set the material's Neural/PCA switch to ``representation``; False if it holds one representation only."""
+    from . import material as material_mod  # noqa: PLC0415
+    if material is None or material_mod.SWITCH_PROP not in material.keys() or material.node_tree is None \
+            or material_mod.SWITCH_NODE not in material.node_tree.nodes:
+        return False
+    material_mod.set_representation(material, 1.0 if representation == "PCA" else 0.0)
+    return True
+
+
+def has_switch(material) -> bool:
+    """Whether ``material`` was built with both representations (the live Neural/PCA switch)."""
+    from . import material as material_mod  # noqa: PLC0415
+    return material is not None and material_mod.SWITCH_PROP in material.keys()
 
 
 class NBTF_MaterialSettings(bpy.types.PropertyGroup):
@@ -50,6 +72,12 @@ class NBTF_MaterialSettings(bpy.types.PropertyGroup):
         name="Neural BTF Asset", subtype="DIR_PATH",
         description="Trained asset folder NAME.nbtf (written by Train, or loaded)")
     asset_summary: bpy.props.StringProperty(name="Asset", description="Method, latents and size of the asset")
+    fallback_asset_path: bpy.props.StringProperty(
+        name="PCA Fallback Asset", subtype="DIR_PATH",
+        description="A PCA asset NAME.nbtf of the same texels, built beside the neural asset as the GPU / EEVEE "
+                    "fallback: the material then holds both and Representation switches between them live")
+    fallback_asset_summary: bpy.props.StringProperty(name="Fallback",
+                                                     description="Method, coefficients and size of the fallback")
     texel_size_mm: bpy.props.FloatProperty(
         name="Texel Size", description="Physical size of one texel, from the source or asset (0: unknown)",
         default=0.0, min=0.0, precision=4)
@@ -59,8 +87,10 @@ class NBTF_MaterialSettings(bpy.types.PropertyGroup):
         name="Preset", description="Speed / accuracy trade of the training (numbers in each tooltip)",
         items=presets.enum_items(), default=presets.DEFAULT_PRESET)
     representation: bpy.props.EnumProperty(
-        name="Representation", items=REPRESENTATIONS, default="NEURAL",
-        description="What the material evaluates: the neural decoder (OSL) or the PCA fallback (nodes)")
+        name="Representation", items=REPRESENTATIONS, default="NEURAL", update=_representation_changed,
+        description="What the material evaluates: the neural decoder (OSL) or the PCA fallback (nodes). A material "
+                    "built with a neural asset and a PCA fallback switches at once; otherwise it picks the asset "
+                    "used at the next build (and the method Train fits)")
     use_crop: bpy.props.BoolProperty(name="Crop", description="Train on a rectangle of the source only")
     crop_x: bpy.props.IntProperty(name="X", description="Left texel of the crop", min=0, subtype="PIXEL")
     crop_y: bpy.props.IntProperty(name="Y", description="Top texel of the crop", min=0, subtype="PIXEL")
@@ -82,6 +112,13 @@ class NBTF_MaterialSettings(bpy.types.PropertyGroup):
         description="The light modeled first, and the one of the Key Light Closure mode (empty: the brightest)")
     max_lights: bpy.props.IntProperty(name="Max Lights", description="At most this many lights are modeled",
                                       default=4, min=1, max=16)
+    area_samples: bpy.props.IntProperty(
+        name="Area Samples", default=2, min=1, max=4,
+        description="Sample points per side of an area light (n x n points; more is smoother and slower)")
+    world_directions: bpy.props.IntProperty(
+        name="World Directions", default=0, min=0, max=64,
+        description="The world modeled through K fixed directions (suns; computed at build time, rebuild after "
+                    "changing the world); 0 = off. Key Lights mode only")
     mapping_scale: bpy.props.FloatProperty(
         name="Scale", default=1.0, min=1e-4, soft_max=100.0,
         description="Multiplier on the texture's physical size (texels x texel size); 1 = as measured")
@@ -108,8 +145,9 @@ class NBTF_MaterialSettings(bpy.types.PropertyGroup):
 
 
 COPIED_FIELDS = ("source_path", "source_summary", "source_width", "source_height", "asset_path", "asset_summary",
-                 "texel_size_mm", "preset", "representation", "use_crop", "crop_x", "crop_y", "crop_width",
-                 "crop_height", "seed", "lighting_mode", "light_collection", "key_light", "max_lights",
+                 "fallback_asset_path", "fallback_asset_summary", "texel_size_mm", "preset", "representation",
+                 "use_crop", "crop_x", "crop_y", "crop_width", "crop_height", "seed", "lighting_mode",
+                 "light_collection", "key_light", "max_lights", "area_samples", "world_directions",
                  "mapping_scale", "status", "status_level")
 
 
