@@ -468,6 +468,9 @@ def write_report(out: pathlib.Path, report: dict) -> None:
              f"{report['resolution'][0]} x {report['resolution'][1]} px, {report['samples']} samples, "
              f"key sun at theta {report['light']['theta_deg']} deg, strength {report['light']['strength']}; "
              "direct light only.", "",
+             f"RMSE over the {report.get('reference_pixels', '?')} pixels that see one surface; "
+             f"{report.get('excluded_pixels', '?')} pixels mixing several surfaces (silhouettes, folds) are left "
+             "out of the reference and of every RMSE.", "",
              "| method | status | render s | s / sample | RMSE vs reference | stored coefficients | bytes on disk |",
              "|---|---|---:|---:|---:|---:|---:|"]
     for r in report["renders"]:
@@ -601,6 +604,8 @@ def run(argv: list[str]) -> int:
     aov = read_multilayer(out / "aov_pass.exr")
     reference = reference_image(aov, sun_dir, strength, cfg["source"]["ground_truth"], ds)
     mask = reference[..., 3] > 0.5
+    report["reference_pixels"] = int(mask.sum())
+    report["excluded_pixels"] = int(((aov["uv"][..., 3] > 0.5) & ~mask).sum())
     peak = float(np.percentile(reference[..., :3][mask], 99)) if mask.any() else 1.0
 
     material_mod = None

@@ -1,12 +1,15 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
 """Training presets Fast / Balanced / Accurate and the measured numbers behind them (bpy-free).
 
-The numbers come from the sweep benchmark (render cost per decoder evaluation:
-the OSL measurements in docs cycles-osl.md, 256x256 plane, 2 CPU threads;
-accuracy and training time: the trainer's architecture sweep on the synthetic
-default fabric). A value of None means the sweep has not measured it yet; the
-tooltip then says so instead of inventing a number. Update the dict, not the UI:
-``tooltip()`` and the panel read it.
+The numbers come from the sweep benchmark (``benchmarks/sweep.py --minutes 1.0``,
+docs/sweep.md): synthetic fabric 32 x 32 texels at 51 x 51 UBO2014 directions,
+20 % of the configurations held out, one minute of training each, 2 CPU cores.
+``psnr_db`` is the held-out PSNR; ``osl_us_per_eval`` the render cost per camera
+sample of the real asset's OSL material on a plane with one sun (one decoder
+evaluation per sample), measured in the same run as a Principled BSDF (1.47 us).
+All three lie on the sweep's Pareto front of render cost against held-out error;
+Balanced is the default: within 1 dB of Accurate at a third of its render cost,
+2.5 dB above Fast. Update the dict, not the UI: ``tooltip()`` and the panel read it.
 """
 
 from __future__ import annotations
@@ -15,23 +18,17 @@ PRESETS: dict[str, dict] = {
     "FAST": {
         "label": "Fast",
         "latent": 8, "layers": 2, "width": 32, "max_minutes": 2.0,
-        # measured: decoder 12 -> 32 -> 32 -> 3 (~1.6k weights) in an OSL emission shader
-        "osl_us_per_eval": 1.4,
-        "psnr_db": None, "train_minutes": None,  # from the sweep benchmark once it ran
+        "osl_us_per_eval": 1.09, "psnr_db": 25.20, "train_minutes": 1.0,   # sweep: N(8) 2x32
     },
     "BALANCED": {
         "label": "Balanced",
-        "latent": 10, "layers": 2, "width": 64, "max_minutes": 10.0,
-        # measured: decoder 14 -> 64 -> 64 -> 3 (~5.3k weights)
-        "osl_us_per_eval": 4.0,
-        "psnr_db": None, "train_minutes": None,
+        "latent": 8, "layers": 3, "width": 64, "max_minutes": 10.0,
+        "osl_us_per_eval": 5.42, "psnr_db": 27.70, "train_minutes": 1.0,   # sweep: N(8) 3x64
     },
     "ACCURATE": {
         "label": "Accurate",
         "latent": 8, "layers": 4, "width": 106, "max_minutes": 30.0,
-        # measured: decoder 12 -> 106 x4 -> 3 (~35.7k weights, the paper's size)
-        "osl_us_per_eval": 13.0,
-        "psnr_db": None, "train_minutes": None,
+        "osl_us_per_eval": 17.29, "psnr_db": 28.67, "train_minutes": 1.0,  # sweep: N(8) 4x106, the paper's size
     },
 }
 DEFAULT_PRESET = "BALANCED"
@@ -52,9 +49,9 @@ def tooltip(key: str) -> str:
     parts.append(f"render ~{p['osl_us_per_eval']:g} us per decoder evaluation (OSL, 2 threads)"
                  if p.get("osl_us_per_eval") is not None else "render cost not measured yet")
     if p.get("psnr_db") is not None:
-        parts.append(f"{p['psnr_db']:.1f} dB PSNR on the default fabric")
+        parts.append(f"{p['psnr_db']:.1f} dB held-out PSNR on the default fabric")
     if p.get("train_minutes") is not None:
-        parts.append(f"trained in {p['train_minutes']:.1f} min")
+        parts.append(f"after {p['train_minutes']:.1f} min of training")
     if p.get("psnr_db") is None:
         parts.append("accuracy not measured yet by the sweep")
     return "; ".join(parts)

@@ -44,23 +44,9 @@ FULL_READ_BYTES = 16 * 2 ** 20
 HUGE = (0xFFFFFFFF, 0x7FFFFFFF, 0x80000000, 0x01000000, 0xFFFFFFFE, 0x40000000, 0x00010000)
 TEST_CASES_PER_FORMAT = 200
 
-# Bugs found by this fuzzer, reproduced exactly by the strict-xfail tests at the end of this file. The fuzz
-# runs count them as "known:<type>" instead of failing, so that every *other* escape still fails the
-# subset tests; remove an entry once its xfail test starts passing (strict: it then fails and says so).
-KNOWN_BUGS = (
-    ("zip", "IndexError", "string index out of range"),      # archive.list_angle_members: empty member name
-    ("zip", "NotImplementedError", "zip file version"),      # archive._open_zip: unsupported extract version
-    ("asset", "TypeError", "unhashable"),      # asset._read_map_group: non-string channel name (test_security)
-    ("asset", "OSError", "File name too long"),  # asset._safe_file: name longer than NAME_MAX (test_security)
-    ("asset", "error", "while decompressing data"),  # asset._load_npz: zlib.error (test_corrupt_npz_...)
-    ("asset", "NotImplementedError", ""),   # asset._load_npz: compression method / zip version (test_npz_...)
-    ("asset", "RuntimeError", "encrypted"),  # asset._load_npz: encrypted-flag member (test_npz_...)
-)
-# archive._read_member: f.read(bound + 1) allocates min(bound + 1, compress_size) bytes up front (CPython's
-# buffered read), so a member whose header claims a huge compress_size costs MAX_FIRST_MEMBER_BYTES (256 MB)
-# of allocation for a 2.5 KB file (test_zip_claimed_size_does_not_allocate_256_mb). Until it is fixed, zip
-# cases may reach this bound instead of MEMORY_BOUND; they are counted as "known:alloc" (not as passing).
-ZIP_KNOWN_ALLOC_BOUND = 256 * 2 ** 20 + 2 ** 20
+# Bugs this fuzzer found, now fixed; each has an exact reproducer at the end of this file. An escape the
+# fuzz runs should tolerate goes here as (format prefix, exception type name, message part): none now.
+KNOWN_BUGS: tuple[tuple[str, str, str], ...] = ()
 
 
 # -- valid seeds -------------------------------------------------------------------------------------
@@ -471,19 +457,12 @@ def fuzz_format(fmt: str, n: int, workdir, seed: int = 0, on_case=None) -> dict:
             kind, path = fz.case(i)
             outcome, dt, peak, msg = run_case(path)
             outcome = classify(fmt, outcome, msg)
-            if fmt.startswith("zip") and fz.memory_bound < peak <= ZIP_KNOWN_ALLOC_BOUND and not outcome.startswith(
-                    "known:"):
-                outcome = "known:alloc"
-            if fmt == "asset" and kind.startswith("exr_") and peak > fz.memory_bound and outcome in (
-                    "ok", "AssetError"):
-                outcome = "known:exr_alloc"     # test_exr_header_size_is_checked_before_pixels
             counts[outcome] = counts.get(outcome, 0) + 1
             max_t, max_mem = max(max_t, dt), max(max_mem, peak)
             allowed = ("ok", "AssetError") if fmt == "asset" else ("ok", "BTFFormatError",
                                                                    "nonfinite->prepare:BTFFormatError")
             bad = (outcome not in allowed
-                   and not outcome.startswith("known:")) or dt > TIME_BOUND_S or (
-                peak > fz.memory_bound and outcome not in ("known:alloc", "known:exr_alloc"))
+                   and not outcome.startswith("known:")) or dt > TIME_BOUND_S or peak > fz.memory_bound
             if bad and len(failures) < 20:
                 kept = pathlib.Path(workdir) / f"failure_{fmt}_{i}{pathlib.Path(path).suffix}"
                 if pathlib.Path(path).is_dir():
@@ -537,7 +516,7 @@ def test_fuzz_subset_merl(tmp_path):
     assert res["counts"].get("ok", 0) >= 1 and res["counts"].get("BTFFormatError", 0) > 20
 
 
-# -- the bugs the fuzzer found (exact reproducers) -------------------------------------------------
+# -- the bugs the fuzzer found, fixed (exact reproducers) -------------------------------------------------
 def _zip_with_empty_member_name() -> bytes:
     import zlib
     data = b"x"
@@ -548,9 +527,6 @@ def _zip_with_empty_member_name() -> bytes:
     return local + cd + eocd
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: trainer/formats/archive.py list_angle_members: a zip whose central "
-                   "directory has a member with an empty file name makes zipfile.ZipInfo.is_dir() raise "
-                   "IndexError ('string index out of range'), which escapes open_btf")
 def test_zip_with_empty_member_name_is_a_format_error(tmp_path):
     p = tmp_path / "empty_name.zip"
     p.write_bytes(_zip_with_empty_member_name())
@@ -558,9 +534,6 @@ def test_zip_with_empty_member_name_is_a_format_error(tmp_path):
         open_btf(p)
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: trainer/formats/archive.py _open_zip: zipfile.ZipFile raises "
-                   "NotImplementedError('zip file version 14.8') for a central-directory 'version needed to "
-                   "extract' above 6.3; _open_zip catches only BadZipFile, OSError, ValueError")
 def test_zip_with_unsupported_version_is_a_format_error(tmp_path):
     buf = io.BytesIO()
     with zipfile.ZipFile(buf, "w") as zf:
@@ -573,10 +546,6 @@ def test_zip_with_unsupported_version_is_a_format_error(tmp_path):
         open_btf(p)
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: trainer/formats/archive.py _read_member: `f.read(bound + 1)` with "
-                   "bound = MAX_FIRST_MEMBER_BYTES allocates min(bound + 1, compress_size) bytes at once, so a "
-                   "2.5 KB archive whose central directory claims compress_size 0x7FFFFFFF allocates 256 MB "
-                   "(tracemalloc peak; read in chunks or bound by the file's size instead)")
 def test_zip_claimed_size_does_not_allocate_256_mb(tmp_path):
     data = bytearray(zip_bytes("jpg"))
     i = data.find(b"PK\x01\x02")
@@ -598,10 +567,6 @@ def _traced(p):
         tracemalloc.stop()
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: trainer/asset.py _load_npz: a corrupt deflate stream in decoder.npz "
-                   "(or pca_basis.npz) raises zlib.error ('Error -3 while decompressing data: invalid block "
-                   "type'), which is not among the caught (OSError, ValueError, BadZipFile, EOFError, KeyError) "
-                   "and escapes read_asset instead of an AssetError")
 def test_corrupt_npz_stream_is_an_asset_error(tmp_path):
     from trainer.asset import read_asset
     files = asset_files()
@@ -617,11 +582,6 @@ def test_corrupt_npz_stream_is_an_asset_error(tmp_path):
         read_asset(folder)
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: trainer/exr.py read_exr (via trainer/asset.py _read_rgb and "
-                   "_read_map_group): pixels are decoded for whatever data window the EXR header declares, "
-                   "before the size is compared with the manifest's height x width; a 394-byte stats_mean.exr "
-                   "declaring a 4096 x 4096 window allocates 96 MB (the fuzzer saw 1 GB) before the AssetError. "
-                   "Check the header (exr_size) against the expected size first")
 def test_exr_header_size_is_checked_before_pixels(tmp_path):
     files = asset_files()
     data = bytearray(files["stats_mean.exr"])
@@ -637,11 +597,6 @@ def test_exr_header_size_is_checked_before_pixels(tmp_path):
     assert peak < MEMORY_BOUND, f"{peak / 2 ** 20:.0f} MB for a {len(data)} byte EXR"
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: trainer/asset.py _load_npz: a decoder.npz member whose zip header "
-                   "names an unknown compression method (99) raises NotImplementedError('That compression method "
-                   "is not supported') from zipfile, which escapes read_asset instead of an AssetError (the "
-                   "fuzzer also found NotImplementedError('zip file version 12.2') and RuntimeError(\"File "
-                   "'b0.npy' is encrypted, password required\") escaping the same way)")
 def test_npz_unknown_compression_method_is_an_asset_error(tmp_path):
     from trainer.asset import read_asset
     files = asset_files()

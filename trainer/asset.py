@@ -35,6 +35,7 @@ import re
 import shutil
 import tempfile
 import zipfile
+import zlib
 
 import numpy as np
 
@@ -56,6 +57,7 @@ HALF_LOG_ABS_TOL = 1e-3        # stats_mean (log units): 1e-3 there is 0.1 % rel
 HALF_STD_REL_TOL = 1e-3        # stats_std: relative, element-wise (it scales every output)
 
 _SAFE_NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$")
+MAX_FILE_NAME = 128  # our own names are short; a longer one is corrupt (and may exceed NAME_MAX)
 
 
 @dataclasses.dataclass
@@ -476,15 +478,20 @@ def _safe_file(root: pathlib.Path, name, what: str) -> pathlib.Path:
         raise AssetError(root, f"manifest: {what} file name must be a non-empty string, got {name!r}")
     if os.path.isabs(name) or "/" in name or "\\" in name or ".." in name or not _SAFE_NAME.match(name):
         raise AssetError(root, f"manifest: {what} file name {name!r} is not a plain file name inside the asset")
+    if len(name) > MAX_FILE_NAME:
+        raise AssetError(root, f"manifest: {what} file name is {len(name)} characters long (at most {MAX_FILE_NAME})")
     p = root / name
-    if p.is_symlink():
-        target = p.resolve()
-        try:
-            target.relative_to(root.resolve())
-        except ValueError:
-            raise AssetError(p, f"{what} file is a symbolic link out of the asset folder") from None
-    if not p.is_file():
-        raise AssetError(p, f"{what} file is missing")
+    try:
+        if p.is_symlink():
+            target = p.resolve()
+            try:
+                target.relative_to(root.resolve())
+            except ValueError:
+                raise AssetError(p, f"{what} file is a symbolic link out of the asset folder") from None
+        if not p.is_file():
+            raise AssetError(p, f"{what} file is missing")
+    except OSError as exc:
+        raise AssetError(p, f"{what} file cannot be checked: {exc.strerror or exc}") from None
     return p
 
 
@@ -515,7 +522,9 @@ def _read_map_group(root: pathlib.Path, entries, H: int, W: int, k: int, what: s
         chans = e.get("channels", list(CHANNELS))
         if not isinstance(idx, list) or not isinstance(chans, list) or len(idx) != len(chans):
             raise AssetError(p, "manifest entry needs 'channels' and 'maps' lists of equal length")
-        data = _read_exr_checked(p)
+        if not all(isinstance(c, str) for c in chans):
+            raise AssetError(p, f"manifest entry: channel names must be strings, got {chans!r}")
+        data = _read_exr_checked(p, H, W)
         for c, i in zip(chans, idx):
             if i is None:
                 continue
@@ -535,8 +544,13 @@ def _read_map_group(root: pathlib.Path, entries, H: int, W: int, k: int, what: s
     return maps
 
 
-def _read_exr_checked(p: pathlib.Path) -> dict:
+def _read_exr_checked(p: pathlib.Path, H: int, W: int) -> dict:
+    """Read a map after checking its header's size: a corrupt header must not make the reader allocate."""
+    from .exr import exr_size
     try:
+        size = exr_size(p)
+        if size != (H, W):
+            raise AssetError(p, f"image is {size[1]} x {size[0]}, expected {W} x {H} (width x height)")
         return _read_exr(p)
     except BTFFormatError as exc:
         raise AssetError(p, exc.problem) from None
@@ -546,7 +560,7 @@ def _read_rgb(root: pathlib.Path, entry, H: int, W: int, what: str) -> np.ndarra
     if not isinstance(entry, dict):
         raise AssetError(root / MANIFEST, f"files.{what} must be an object")
     p = _safe_file(root, entry.get("file"), what)
-    data = _read_exr_checked(p)
+    data = _read_exr_checked(p, H, W)
     out = np.empty((H, W, 3), dtype=np.float32)
     for i, c in enumerate("RGB"):
         if c not in data:
@@ -564,7 +578,8 @@ def _load_npz(p: pathlib.Path) -> dict:
     try:
         with np.load(p, allow_pickle=False) as z:
             return {k: np.asarray(z[k]) for k in z.files}
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError, KeyError) as exc:
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError, KeyError, zlib.error, NotImplementedError,
+            RuntimeError) as exc:  # RuntimeError: an encrypted member; NotImplementedError: unknown compression
         raise AssetError(p, f"not a readable .npz (corrupt, truncated or pickled?): {exc}") from None
 
 

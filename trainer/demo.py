@@ -36,7 +36,8 @@ def _run(cmd: list[str], log: pathlib.Path) -> str:
     return proc.stdout
 
 
-def run_demo(out: pathlib.Path, size: int, sampling: str, minutes: float, render: bool, samples: int) -> dict:
+def run_demo(out: pathlib.Path, size: int, sampling: str, minutes: float, render: bool, samples: int,
+             resolution: str = "256x192") -> dict:
     out.mkdir(parents=True, exist_ok=True)
     log = out / "demo.log"
     log.write_text("")
@@ -63,7 +64,7 @@ def run_demo(out: pathlib.Path, size: int, sampling: str, minutes: float, render
         render_dir = out / "render"
         _run([py, str(ROOT / "render_cmp.py"), "--", "--src", str(src),
               *[a for p in assets.values() for a in ("--asset", str(p))],
-              "--samples", str(samples), "--out", str(render_dir)], log)
+              "--samples", str(samples), "--resolution", resolution, "--out", str(render_dir)], log)
         report["render_report"] = str(render_dir / "report.md")
     (out / "demo.json").write_text(json.dumps(report, indent=2))
     return report
@@ -75,7 +76,7 @@ def cmd_demo(args) -> int:
         say("render_cmp.py not found: skipping the render comparison")
         render = False
     report = run_demo(pathlib.Path(args.out).resolve(), args.size, args.sampling, args.minutes, render,
-                      args.samples)
+                      args.samples, args.resolution)
     say("")
     say(open(report["table"], encoding="utf-8").read())
     where = report.get("render_report", report["table"])
@@ -90,5 +91,6 @@ def add_subcommand(sub) -> None:
     d.add_argument("--sampling", default="ubo2014:every=3", help="angular sampling spec of the synthetic BTF")
     d.add_argument("--minutes", type=float, default=3.0, help="neural training budget")
     d.add_argument("--samples", type=int, default=16, help="render samples per pixel")
+    d.add_argument("--resolution", default="256x192", help="render size WxH")
     d.add_argument("--no-render", action="store_true", help="skip the Blender render comparison")
     d.set_defaults(func=cmd_demo)

@@ -22,6 +22,7 @@ import numpy as np
 from .errors import BTFFormatError
 
 HALF_MAX = 65504.0
+MAX_PIXELS = 1 << 28  # 16k x 16k: beyond any texture this project reads
 # float16 has a 10-bit mantissa: relative rounding error at most 2**-11 for normal numbers.
 HALF_REL_EPS = 2.0 ** -11
 HALF_MIN_NORMAL = 2.0 ** -14
@@ -165,6 +166,9 @@ def exr_size(path: str | os.PathLike) -> tuple[int, int]:
 
 def read_exr(path: str | os.PathLike) -> dict[str, np.ndarray]:
     """All channels of the first part: name -> float32 (H, W), row 0 = top."""
+    h, w = exr_size(path)  # header first: a corrupt data window must not turn into an allocation
+    if h < 1 or w < 1 or h * w > MAX_PIXELS:
+        raise BTFFormatError(path, f"EXR header claims {w} x {h} pixels (at most {MAX_PIXELS:,}): corrupt header?")
     if backend() == "oiio":
         out = _oiio_read(path, header_only=False)[1]
         if not out:

@@ -201,7 +201,7 @@ def _open_zip(path) -> zipfile.ZipFile:
         return zipfile.ZipFile(path)
     except FileNotFoundError:
         raise BTFFormatError(path, "no such archive") from None
-    except (zipfile.BadZipFile, OSError, ValueError) as exc:
+    except (zipfile.BadZipFile, OSError, ValueError, NotImplementedError, EOFError) as exc:
         raise BTFFormatError(path, f"not a readable zip archive: {exc}") from None
 
 
@@ -210,9 +210,21 @@ def _read_member(path, zf: zipfile.ZipFile, info: zipfile.ZipInfo, bound: int) -
     if info.file_size > bound:
         raise BTFFormatError(name, f"member claims {info.file_size} bytes, more than the {bound} bytes an image "
                                    "of this size can need (corrupt archive or zip bomb)")
+    archive_size = os.path.getsize(path) if os.path.isfile(path) else None
+    if archive_size is not None and info.compress_size > archive_size:
+        raise BTFFormatError(name, f"member claims {info.compress_size} compressed bytes in a {archive_size}-byte "
+                                   "archive (corrupt archive)")
     try:
         with zf.open(info) as f:
-            data = f.read(bound + 1)
+            # small reads: one read(bound) would make the file layer allocate the whole bound up front
+            parts, total = [], 0
+            while total <= bound:
+                chunk = f.read(min(1 << 20, bound + 1 - total))
+                if not chunk:
+                    break
+                parts.append(chunk)
+                total += len(chunk)
+            data = b"".join(parts)
     except (zipfile.BadZipFile, OSError, EOFError, RuntimeError, NotImplementedError, zipfile.LargeZipFile) as exc:
         raise BTFFormatError(name, f"cannot extract: {exc}") from None
     except Exception as exc:  # zlib.error, bz2/lzma errors
@@ -258,7 +270,7 @@ def list_angle_members(path, zf: zipfile.ZipFile) -> list[tuple[tuple[int, int, 
     found = []
     seen: dict[tuple[int, int, int, int], str] = {}
     for info in zf.infolist():
-        if info.is_dir():
+        if not info.filename or info.is_dir():  # an empty name makes is_dir() raise IndexError
             continue
         pp = pathlib.PurePosixPath(info.filename)
         if "__MACOSX" in pp.parts or pp.name.startswith("._"):
