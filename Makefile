@@ -19,6 +19,7 @@ demo: setup
 	$(PY) -m trainer demo --out demo_out
 
 test: setup
+	$(PY) -m ruff check .
 	$(PY) -m pytest -q
 
 lint: setup
@@ -26,6 +27,9 @@ lint: setup
 
 bench: setup
 	$(PY) benchmarks/bench_dfmf_sampling.py
+	$(PY) benchmarks/bench_neural.py
+	$(PY) benchmarks/bench_render.py --resolution 64 --samples 4 36 --repeats 2
+	$(PY) benchmarks/sweep.py --minutes 1.0
 
 clean:
 	rm -rf demo_out build dist *.egg-info

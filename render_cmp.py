@@ -639,7 +639,8 @@ def run(argv: list[str]) -> int:
             entry.update(info)
             entry["exr"] = exr.name
             entry["png"] = f"{it['file']}.png"
-            srgb_png(out / entry["png"], img[..., :3] / max(peak, 1e-6) * 0.8, img[..., 3] if img.shape[-1] > 3 else None)
+            alpha = img[..., 3] if img.shape[-1] > 3 else None
+            srgb_png(out / entry["png"], img[..., :3] / max(peak, 1e-6) * 0.8, alpha)
             if it["method"] != "reference":
                 err = img[..., :3] - reference[..., :3]
                 write_rgb_exr(out / f"{it['file']}_error.exr", err)

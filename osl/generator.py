@@ -476,8 +476,9 @@ def generate_osl(decoder: DecoderWeights, lights: list[LightSpec], options: Gene
     out.append(f" * Asset: {sanitize_text(options.asset_name) or '(unnamed)'}")
     out.append(f" * Decoder: {k + 4} -> {' -> '.join(str(w) for w in decoder.hidden_widths)} -> 3, "
                f"activation {decoder.activation}, {decoder.n_parameters} parameters")
-    out.append(f" * Mode: {options.mode}; lights: "
-               f"{', '.join(l.kind + (f' {l.shape} {l.n_points} points' if l.kind == 'area' else '') for l in lights)}; "
+    light_text = ", ".join(l.kind + (f" {l.shape} {l.n_points} points" if l.kind == "area" else "")
+                           for l in lights)
+    out.append(f" * Mode: {options.mode}; lights: {light_text}; "
                f"cosine included: {'yes' if options.cosine_included else 'no'} */")
     out.append("")
     out.append(_HELPERS % {"act": _activation_body(decoder.activation), "log_min": _f(LOG_MIN),

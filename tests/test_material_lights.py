@@ -181,8 +181,6 @@ def test_area_sample_model_against_cycles_area_light(material, tmp_path):
     error of the image mean / of the worst pixel): 1 x 1: 9.9 % / 84 %; 2 x 2: 2.8 % / 9.8 %;
     3 x 3: 1.3 % / 3.4 %.
     """
-    import bpy
-
     albedo = 0.6
     scene, plane, _ = bs.reset_scene(8)
     scene.cycles.shading_system = False

@@ -153,7 +153,7 @@ def pca_grid_directions(n: int = PCA_GRID_N) -> np.ndarray:
     return np.stack([2 * sx, 2 * sy, 1.0 - r2], axis=1) / (1.0 + r2)[:, None]
 
 
-def compute_pca_grid(asset: "Asset", n: int = PCA_GRID_N) -> np.ndarray:
+def compute_pca_grid(asset: Asset, n: int = PCA_GRID_N) -> np.ndarray:
     """(k + 1, n*n lights, n*n views, 3) float32: [0] the PCA mean, [1:] the basis, at the grid directions.
 
     Interpolated exactly as ``trainer.reconstruct`` does (``trainer.interpolate``: needs scipy,
