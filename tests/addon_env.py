@@ -1,37 +1,16 @@
-"""Import the repository root as the package ``neural_btf`` (as Blender imports the extension).
+"""Add-on test helpers; the package alias ``neural_btf`` comes from ``bpy_scene`` (see its docstring).
 
-The extension uses relative imports (``from ..trainer ...``), so its modules must be imported
-as submodules of a package. ``package()`` registers the root ``__init__.py`` under the name
-``neural_btf`` once; then ``importlib.import_module("neural_btf.blender_addon.runner")`` works.
+``submodule("blender_addon.runner")`` -> the module ``neural_btf.blender_addon.runner``.
 """
 
 from __future__ import annotations
 
-import importlib
-import importlib.util
 import pathlib
-import sys
+
+from bpy_scene import PACKAGE, package  # noqa: F401  (one package alias for every test helper)
+from bpy_scene import load as submodule  # noqa: F401
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
-PACKAGE = "neural_btf"
-
-
-def package():
-    if PACKAGE in sys.modules:
-        return sys.modules[PACKAGE]
-    spec = importlib.util.spec_from_file_location(PACKAGE, ROOT / "__init__.py",
-                                                  submodule_search_locations=[str(ROOT)])
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[PACKAGE] = module
-    spec.loader.exec_module(module)
-    return module
-
-
-def submodule(name: str):
-    """``submodule("blender_addon.runner")`` -> the module ``neural_btf.blender_addon.runner``."""
-    package()
-    return importlib.import_module(f"{PACKAGE}.{name}")
-
 
 # -- bpy helpers (import bpy lazily: the runner tests run without it) ---------------------------
 def register():

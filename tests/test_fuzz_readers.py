@@ -57,29 +57,10 @@ def _dataset(h=3, w=4, nl=3, nv=2, seed=0):
     return DenseDataset(rng.uniform(0.1, 1, (h, w, nl * nv, 3)).astype(np.float32), s)
 
 
-def _prefix(signature: bytes, nl=2, nv=2, w=2, h=3, rotations=True) -> bytes:
-    from trainer.formats.bonn_header import pack_meta, pack_sampling
-    t = np.linspace(0.1, 1.0, max(nl, nv))
-    out = signature + pack_meta(version=2) + pack_sampling(t[:nl], -t[:nl], t[:nv], t[:nv]) + struct.pack("<II", w, h)
-    return out + (struct.pack("<I", 0) if rotations else b"")
-
-
-def fmf12_bytes(nl=2, nv=2, w=2, h=3) -> bytes:
-    rng = np.random.default_rng(3)
-    k, rows, cols = 2, 3 * nl * nv, w * h
-    body = struct.pack("<BI", 2, 1) + struct.pack("<II", 2, 2) + np.zeros(4, "<f2").tobytes()
-    body += struct.pack("<IBIII", k, 4, k, rows, cols) + np.ones(k, "<f4").tobytes()
-    body += rng.uniform(-1, 1, rows * k).astype("<f4").tobytes() + rng.uniform(-1, 1, cols * k).astype("<f4").tobytes()
-    return _prefix(b"!FMF12FCER", nl, nv, w, h) + body
-
-
-def pvf_bytes(nl=2, nv=2, w=2, h=3) -> bytes:
-    rng = np.random.default_rng(4)
-    body = struct.pack("<II", 1, nv)
-    for _ in range(nv):
-        body += struct.pack("<BIII", 4, 1, w * h, 3 * nl) + rng.uniform(-1, 1, 1 + 3 * nl + 3 * nl + w * h).astype(
-            "<f4").tobytes()
-    return _prefix(b"!PVF06FCR", nl, nv, w, h) + body
+# the hand-built Bonn bodies of the bad-input tests are the fuzzer's seeds too
+from test_bonn_bad_input import _fmf12 as fmf12_bytes  # noqa: E402
+from test_bonn_bad_input import _prefix  # noqa: E402
+from test_bonn_bad_input import _pvf as pvf_bytes  # noqa: E402
 
 
 def bdi_bytes(compression, nl=2, nv=2, w=2, h=3, mask=None) -> bytes:
