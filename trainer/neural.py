@@ -100,7 +100,9 @@ class NeuralConfig:
     hidden: list[int] = dataclasses.field(default_factory=lambda: [106, 106, 106, 106])
     activation: str = "relu"
     mode: str = "autodecoder"
-    batch_size: int = 16384
+    # 32768: 0.53 of the fp32 GEMM rate on 2 quiet cores (16384: 0.47, 65536: 0.46) at the same held-out
+    # RMSE after 36 s (benchmarks/bench_neural.py --batch-size B --minutes 0.6)
+    batch_size: int = 32768
     lr: float = 2e-2
     latent_lr_scale: float = 3.0      # latents learn at lr * this (each gets few samples per step)
     warmup_steps: int = 100
