@@ -25,10 +25,12 @@ Representation:
   directions it equals the numpy PCA reconstruction (``trainer.reconstruct``).
 
 Lighting modes (like the OSL shader; see ``osl.generator``): ``key_lights``
-(sun, point and area lights (through the same sample points as the shader),
-the world directions, no shadows) -> emission ``sum f_cos E`` plus the ambient
-diffuse closure; ``key_closure`` -> ``(pi f(wi_key, wo)) * diffuse`` plus an
-ambient emission. Spot lights are not supported by the fallback.
+(sun, point, spot and area lights (through the same sample points as the
+shader), the world directions, no shadows) -> emission ``sum f_cos E`` plus the
+ambient diffuse closure; ``key_closure`` -> ``(pi f(wi_key, wo)) * diffuse`` plus
+an ambient emission. A spot is a point light times the shader's cone factor
+(``nbtf_spot_attenuation``, Cycles' smoothstep blend; numpy twin
+:func:`spot_attenuation`) in math nodes.
 
 The numpy functions here do not need bpy (it is imported inside the builders).
 """
@@ -45,7 +47,7 @@ from ..trainer.decoder import horizon_mask, stereographic
 from ..trainer.preprocess import LOG_EPS, LOG_MAX, LOG_MIN, Whitening
 
 DEFAULT_GRID = PCA_GRID_N  # 9, odd: the grid holds the normal direction exactly
-PCA_KINDS = ("sun", "point", "area")
+PCA_KINDS = ("sun", "point", "spot", "area")
 REEXPORT_HINT = ("re-export the asset with the trainer of this version (python -m trainer fit ..., or "
                  "trainer.asset.write_asset, which stores the PCA grid atlas in pca_basis.npz) to render the "
                  "PCA fallback in Blender")
@@ -117,6 +119,21 @@ def check_lights(lights) -> None:
         if mat_mod.light_kind(lo) not in PCA_KINDS:
             raise mat_mod.MaterialError(f"light {lo.name!r}: the PCA fallback supports "
                                         f"{', '.join(PCA_KINDS)} lights, not {lo.data.type.lower()}")
+
+
+def spot_attenuation(to_surface, spot_direction, spot_size: float, spot_blend: float) -> np.ndarray:
+    """The spot cone factor (...,) of ``osl.generator``'s ``nbtf_spot_attenuation`` (Cycles' smoothstep blend):
+    ``to_surface`` (..., 3) from the light to the shading point, ``spot_direction`` (3,) the way it shines,
+    ``spot_size`` the full cone angle (radians), ``spot_blend`` the edge softness; the node group's twin."""
+    v = np.asarray(to_surface, np.float64)
+    a = np.asarray(spot_direction, np.float64)
+    c = np.sum(v * a, axis=-1) / np.maximum(np.linalg.norm(v, axis=-1) * np.linalg.norm(a), 1e-300)
+    cos_half = math.cos(0.5 * min(max(float(spot_size), 0.0), math.pi))
+    width = (1.0 - cos_half) * max(float(spot_blend), 0.0)
+    if width <= 0.0:
+        return np.where(c > cos_half, 1.0, 0.0)
+    x = np.clip((c - cos_half) / width, 0.0, 1.0)
+    return np.where(c > cos_half, x * x * (3.0 - 2.0 * x), 0.0)
 
 
 def atlas_pixels(grid: np.ndarray, n: int) -> np.ndarray:
@@ -226,7 +243,8 @@ def _build_group(asset, lights, mode, uv_scale, uv_map, rotation, images, atlas_
     shapes = [lo.data.shape.lower() if kind == "area" else None for lo, kind in zip(lights, kinds)]
     for i, kind in enumerate(kinds):
         for role, sock_name in generator.light_sockets(i, kind).items():
-            stype = "NodeSocketColor" if role == "color" else "NodeSocketVector"
+            stype = {"color": "NodeSocketColor", "spot_size": "NodeSocketFloat",
+                     "spot_blend": "NodeSocketFloat"}.get(role, "NodeSocketVector")
             ng.interface.new_socket(sock_name, in_out="INPUT", socket_type=stype)
     nb = _Nodes(ng)
     gin = nb.new("NodeGroupInput")
@@ -312,6 +330,20 @@ def _build_group(asset, lights, mode, uv_scale, uv_map, rotation, images, atlas_
         f_cos = value if asset.cosine_included else nb.vmath("SCALE", value, scale=nb.math("MAXIMUM", wi_z, 0.0))
         return f_cos, wi_z
 
+    def spot_factor(to_light, socks):
+        """Cycles' spot cone (as the shader's nbtf_spot_attenuation): hard edge for blend 0."""
+        size = nb.math("MINIMUM", nb.math("MAXIMUM", gin.outputs[socks["spot_size"]], 0.0), math.pi)
+        cos_half = nb.math("COSINE", nb.math("MULTIPLY", size, 0.5))
+        to_surface = nb.vmath("NORMALIZE", nb.vmath("SCALE", to_light, scale=-1.0))
+        c = nb.vmath("DOT_PRODUCT", to_surface, nb.vmath("NORMALIZE", gin.outputs[socks["spot_direction"]]))
+        width = nb.math("MULTIPLY", nb.math("SUBTRACT", 1.0, cos_half),
+                        nb.math("MAXIMUM", gin.outputs[socks["spot_blend"]], 0.0))
+        # width 0: the tiny divisor sends any c > cos_half to x = 1 (a hard edge)
+        x = nb.math("DIVIDE", nb.math("SUBTRACT", c, cos_half), nb.math("MAXIMUM", width, 1e-30))
+        x = nb.math("MINIMUM", nb.math("MAXIMUM", x, 0.0), 1.0)
+        smooth = nb.math("MULTIPLY", nb.math("MULTIPLY", x, x), nb.math("SUBTRACT", 3.0, nb.math("MULTIPLY", x, 2.0)))
+        return nb.math("MULTIPLY", nb.math("GREATER_THAN", c, cos_half), smooth)
+
     pos = geo.outputs["Position"]
     radiance = None
     key_albedo = None
@@ -321,11 +353,13 @@ def _build_group(asset, lights, mode, uv_scale, uv_map, rotation, images, atlas_
         entries = []  # (world direction towards the light, irradiance at normal incidence)
         if kind == "sun":
             entries.append((nb.vmath("NORMALIZE", gin.outputs[socks["direction"]]), color))
-        elif kind == "point":
+        elif kind in ("point", "spot"):
             to_light = nb.vmath("SUBTRACT", gin.outputs[socks["position"]], pos)
             d2 = nb.math("MAXIMUM", nb.vmath("DOT_PRODUCT", to_light, to_light), 1e-20)
-            entries.append((nb.vmath("NORMALIZE", to_light),
-                            nb.vmath("SCALE", color, scale=nb.math("DIVIDE", generator.POINT_IRRADIANCE_FACTOR, d2))))
+            factor = nb.math("DIVIDE", generator.POINT_IRRADIANCE_FACTOR, d2)
+            if kind == "spot":
+                factor = nb.math("MULTIPLY", factor, spot_factor(to_light, socks))
+            entries.append((nb.vmath("NORMALIZE", to_light), nb.vmath("SCALE", color, scale=factor)))
         else:  # area: sample points (the centre only in the closure mode), as the OSL shader
             offsets = generator.area_offsets(shapes[i], area_samples) if mode != "key_closure" else np.zeros((1, 2))
             area_n = nb.vmath("NORMALIZE", gin.outputs[socks["area_normal"]])

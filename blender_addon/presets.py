@@ -6,10 +6,10 @@ docs/sweep.md): synthetic fabric 32 x 32 texels at 51 x 51 UBO2014 directions,
 20 % of the configurations held out, one minute of training each, 2 CPU cores.
 ``psnr_db`` is the held-out PSNR; ``osl_us_per_eval`` the render cost per camera
 sample of the real asset's OSL material on a plane with one sun (one decoder
-evaluation per sample), measured in the same run as a Principled BSDF (1.47 us).
-All three lie on the sweep's Pareto front of render cost against held-out error;
-Balanced is the default: within 1 dB of Accurate at a third of its render cost,
-2.5 dB above Fast. Update the dict, not the UI: ``tooltip()`` and the panel read it.
+evaluation per sample), measured in the same run as a Principled BSDF (1.26 us);
+render figures vary about +-30 % between runs. All three lie on the sweep's Pareto
+front of render cost against held-out error; Balanced is the default: within
+1.1 dB of Accurate at about a quarter of its render cost, 2.1 dB above Fast. Update the dict, not the UI: ``tooltip()`` and the panel read it.
 """
 
 from __future__ import annotations
@@ -18,17 +18,17 @@ PRESETS: dict[str, dict] = {
     "FAST": {
         "label": "Fast",
         "latent": 8, "layers": 2, "width": 32, "max_minutes": 2.0,
-        "osl_us_per_eval": 1.09, "psnr_db": 25.20, "train_minutes": 1.0,   # sweep: N(8) 2x32
+        "osl_us_per_eval": 0.41, "psnr_db": 24.43, "train_minutes": 1.0,   # sweep: N(8) 2x32
     },
     "BALANCED": {
         "label": "Balanced",
         "latent": 8, "layers": 3, "width": 64, "max_minutes": 10.0,
-        "osl_us_per_eval": 5.42, "psnr_db": 27.70, "train_minutes": 1.0,   # sweep: N(8) 3x64
+        "osl_us_per_eval": 4.75, "psnr_db": 26.54, "train_minutes": 1.0,   # sweep: N(8) 3x64
     },
     "ACCURATE": {
         "label": "Accurate",
         "latent": 8, "layers": 4, "width": 106, "max_minutes": 30.0,
-        "osl_us_per_eval": 17.29, "psnr_db": 28.67, "train_minutes": 1.0,  # sweep: N(8) 4x106, the paper's size
+        "osl_us_per_eval": 17.56, "psnr_db": 27.66, "train_minutes": 1.0,  # sweep: N(8) 4x106, the paper's size
     },
 }
 DEFAULT_PRESET = "BALANCED"

@@ -402,7 +402,7 @@ def _render_with(material, scene, plane, tmp_path, name, asset, **kwargs):
     return _render(scene, tmp_path, name)
 
 
-@pytest.mark.parametrize("case", ["grid_mismatch", "spot_light", "not_pca", "both_without_fallback"])
+@pytest.mark.parametrize("case", ["grid_mismatch", "not_pca", "both_without_fallback"])
 def test_both_refusals_leave_the_scene_unchanged(material, case):
     import bpy
 
@@ -411,11 +411,7 @@ def test_both_refusals_leave_the_scene_unchanged(material, case):
     scene, plane, _ = bs.reset_scene(8)
     bs.add_sun(scene, WO_TOP)
     kwargs = {"fallback_asset": pca}
-    if case == "spot_light":
-        data = bpy.data.lights.new("Spot", "SPOT")
-        spot = bpy.data.objects.new("Spot", data)
-        scene.collection.objects.link(spot)
-    elif case == "not_pca":
+    if case == "not_pca":
         kwargs["fallback_asset"] = bs.random_asset(8, latent_dim=4, hidden=(16,), seed=49)
     elif case == "both_without_fallback":
         kwargs = {"representation": "both"}
