@@ -9,7 +9,8 @@ sample of the real asset's OSL material on a plane with one sun (one decoder
 evaluation per sample), measured in the same run as a Principled BSDF (1.26 us);
 render figures vary about +-30 % between runs. All three lie on the sweep's Pareto
 front of render cost against held-out error; Balanced is the default: within
-1.1 dB of Accurate at about a quarter of its render cost, 2.1 dB above Fast. Update the dict, not the UI: ``tooltip()`` and the panel read it.
+1.1 dB of Accurate at about a quarter of its render cost, 2.1 dB above Fast.
+Update the dict, not the UI: ``tooltip()`` and the panel read it.
 """
 
 from __future__ import annotations

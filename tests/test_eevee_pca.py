@@ -1,0 +1,21 @@
+"""The PCA fallback node group renders in EEVEE as in Cycles (the point of a fallback without OSL)."""
+
+from __future__ import annotations
+
+import pathlib
+import subprocess
+import sys
+
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+
+pytest.importorskip("bpy")
+
+
+def test_pca_fallback_renders_the_same_in_eevee():
+    # a subprocess: EEVEE makes its own GPU (here software) context, kept out of the test process
+    r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "check_eevee_pca.py"), "--tolerance", "2e-3"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    assert "EEVEE finite: True" in r.stdout
