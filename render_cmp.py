@@ -484,7 +484,9 @@ def write_report(out: pathlib.Path, report: dict) -> None:
     for key, title in (("contact_sheet", "Contact sheet"), ("pareto", "Speed / accuracy")):
         if report.get(key):
             lines += [f"![{title}]({os.path.basename(report[key])})", ""]
-    (out / "report.md").write_text("\n".join(lines))
+    tmp = out / "report.md.tmp"  # atomic like report.json: a kill never leaves a half report
+    tmp.write_text("\n".join(lines))
+    os.replace(tmp, out / "report.md")
 
 
 def contact_sheet(out: pathlib.Path, renders: list[dict]) -> str | None:

@@ -8,15 +8,13 @@ import pytest
 from trainer.errors import UsageError
 from trainer.sampling import AngularSampling, directions_from_angles, parse_spec, ubo2014_angles, wrap_phi
 
-SHARED_TABLE = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data",
-                            "ubo2014_dome1_151_directions.csv")
+# a copy of the published UBO2014 direction list (shared/data), kept with the tests
+SHARED_TABLE = os.path.join(os.path.dirname(__file__), "data", "ubo2014_dome1_151_directions.csv")
 
 
 def test_ubo2014_ring_table_matches_the_published_direction_list():
     t, p = ubo2014_angles()
     assert t.size == 151
-    if not os.path.exists(SHARED_TABLE):
-        pytest.skip("shared direction table not present")
     rows = np.loadtxt(SHARED_TABLE, delimiter=",", skiprows=1)
     np.testing.assert_allclose(np.degrees(t), rows[:, 1], atol=1e-9)
     np.testing.assert_allclose(np.degrees(p), rows[:, 2], atol=1e-9)
