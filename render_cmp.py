@@ -67,6 +67,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--light-phi", type=float, default=30.0)
     p.add_argument("--strength", type=float, default=3.0, help="sun strength (irradiance)")
     p.add_argument("--tiles", type=float, default=3.0, help="texture repeats across the cloth")
+    p.add_argument("--env", type=float, default=0.0, metavar="STRENGTH",
+                   help="a constant white environment of this radiance (0: none)")
+    p.add_argument("--env-directions", type=int, default=16, metavar="K",
+                   help="directions the BTF materials model the environment with (the reference uses 512)")
     return p
 
 
@@ -106,6 +110,8 @@ def validate(args) -> dict:
         raise CmpError(f"unknown method(s) {', '.join(unknown)}; known: {', '.join(METHODS)}")
     if args.samples < 1:
         raise CmpError("--samples must be at least 1")
+    if not (args.env >= 0.0 and math.isfinite(args.env)) or not 1 <= args.env_directions <= 64:
+        raise CmpError("--env must be >= 0 and --env-directions between 1 and 64")
     res = parse_resolution(args.resolution)
     asset_mod = addon_module("trainer.asset")
     errors_mod = addon_module("trainer.errors")
@@ -198,11 +204,11 @@ def build_default_scene(bpy, args, resolution):
     cam.rotation_euler = (math.radians(52), 0.0, 0.0)
     scene.collection.objects.link(cam)
     scene.camera = cam
-    configure_render(scene, resolution)
+    configure_render(scene, resolution, args.env)
     return cloth, sun
 
 
-def configure_render(scene, resolution):
+def configure_render(scene, resolution, env: float = 0.0):
     scene.render.engine = "CYCLES"
     scene.cycles.device = "CPU"
     scene.cycles.shading_system = True           # OSL
@@ -220,10 +226,11 @@ def configure_render(scene, resolution):
     if scene.world is None:
         scene.world = bpy_module().data.worlds.new("World")
     scene.world.color = (0.0, 0.0, 0.0)
-    # a new world is node-based with a grey background: it would light the Lambert render only
+    # a new world is node-based with a grey background: black, or the constant white --env
     for node in scene.world.node_tree.nodes if scene.world.node_tree else ():
         if node.type == "BACKGROUND":
-            node.inputs["Strength"].default_value = 0.0
+            node.inputs["Color"].default_value = (1.0, 1.0, 1.0, 1.0)
+            node.inputs["Strength"].default_value = float(env)
 
 
 def bpy_module():
@@ -416,8 +423,12 @@ def to_tangent(v, t, b, n):
     return np.stack([np.sum(v * t, -1), np.sum(v * b, -1), np.sum(v * n, -1)], axis=-1)
 
 
-def reference_image(aov, sun_dir_world: np.ndarray, strength: float, truth, dataset) -> np.ndarray:
-    """Radiance at each pixel from the closed-form BTF (or interpolated measurement) under the key sun."""
+def reference_image(aov, lights: list[tuple[np.ndarray, np.ndarray]], truth, dataset) -> np.ndarray:
+    """Radiance at each pixel from the closed-form BTF (or interpolated measurement).
+
+    ``lights``: (world direction towards the light, RGB irradiance at normal incidence) pairs: the
+    key sun, plus, with an environment, many fixed directions standing for it.
+    """
     # Cycles accumulates AOV colour and alpha per contribution (alpha reached 9 at 1 sample on folds):
     # the per-pixel mean is colour / alpha; pixels mixing several surfaces are left out.
     alpha = aov["uv"][..., 3]
@@ -425,33 +436,51 @@ def reference_image(aov, sun_dir_world: np.ndarray, strength: float, truth, data
     t, b, n = tangent_frames(aov)
     covered = (alpha > 0.5) & (np.linalg.norm(aov["normal"][..., :3], axis=-1) > 0.99) & (
         np.linalg.norm(aov["tangent"][..., :3], axis=-1) > 0.99)
-    wo = to_tangent(aov["incoming"][..., :3].astype(np.float64), t, b, n)
-    wi = to_tangent(np.broadcast_to(sun_dir_world, wo.shape), t, b, n)
+    sel = covered
+    wo = to_tangent(aov["incoming"][..., :3].astype(np.float64), t, b, n)[sel]
+    tsel, bsel, nsel = t[sel], b[sel], n[sel]
     uv = aov["uv"][..., :2].astype(np.float64)
-    u = np.mod(uv[..., 0], 1.0)
-    v = np.mod(uv[..., 1], 1.0)
+    u = np.mod(uv[..., 0], 1.0)[sel]
+    v = np.mod(uv[..., 1], 1.0)[sel]
     # texel (0, 0) is the top-left of the map; UV v = 1 is the top of an image in Blender
     tx = np.clip((u * dataset.width).astype(int), 0, dataset.width - 1)
     ty = np.clip(((1.0 - v) * dataset.height).astype(int), 0, dataset.height - 1)
-    img = np.zeros(wo.shape, dtype=np.float64)
-    sel = covered
-    if truth is not None:
-        vals = truth.evaluate_uv(u[sel], v[sel], wi[sel], wo[sel])
-    else:
-        interp_mod = addon_module("trainer.interpolate")
-        it = interp_mod.Interpolator(dataset.sampling)
-        cfg, wts = it.weights(wi[sel], wo[sel])
-        flat = (ty[sel] * dataset.width + tx[sel])
-        vals = np.zeros((flat.size, 3))
-        for j in range(cfg.shape[1]):
-            vals += wts[:, j:j + 1] * dataset.values(flat, cfg[:, j])
-        up = (wi[sel][:, 2] > 0) & (wo[sel][:, 2] > 0)
-        vals *= up[:, None]
-    vals = np.asarray(vals, dtype=np.float64)
-    if not dataset.cosine_included and truth is None:
-        vals = vals * np.maximum(wi[sel][:, 2:3], 0.0)
-    img[sel] = vals * strength
+    interp = None if truth is not None else addon_module("trainer.interpolate").Interpolator(dataset.sampling)
+    total = np.zeros((int(sel.sum()), 3))
+    for direction, irradiance in lights:
+        wi = to_tangent(np.broadcast_to(np.asarray(direction, np.float64), wo.shape), tsel, bsel, nsel)
+        up = (wi[:, 2] > 0) & (wo[:, 2] > 0)
+        if not up.any():
+            continue
+        if truth is not None:
+            vals = np.zeros_like(total)
+            vals[up] = truth.evaluate_uv(u[up], v[up], wi[up], wo[up])
+        else:
+            cfg, wts = interp.weights(wi, wo)
+            flat = ty * dataset.width + tx
+            vals = np.zeros_like(total)
+            for j in range(cfg.shape[1]):
+                vals += wts[:, j:j + 1] * dataset.values(flat, cfg[:, j])
+            vals *= up[:, None]
+            if not dataset.cosine_included:
+                vals *= np.maximum(wi[:, 2:3], 0.0)
+        total += np.asarray(vals, np.float64) * np.asarray(irradiance, np.float64)[None, :]
+    img = np.zeros(covered.shape + (3,), dtype=np.float64)
+    img[sel] = total
     return np.concatenate([img, covered[..., None].astype(np.float64)], axis=-1).astype(np.float32)
+
+
+def environment_lights(strength: float, count: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """A constant white world of radiance ``strength`` as ``2 * count`` directions over the whole sphere.
+
+    ``count`` cosine-weighted directions around +Z and their mirror images around -Z: a tilted
+    surface also sees the world below the horizon (the BTF materials' own K directions cover only
+    the upper hemisphere, an approximation this reference measures).
+    """
+    gen = addon_module("osl.generator")
+    dirs, weights = gen.world_directions_constant(count)
+    lower = dirs * np.array([1.0, 1.0, -1.0])
+    return [(d, np.full(3, strength * w)) for d, w in zip(np.concatenate([dirs, lower]), np.tile(weights, 2))]
 
 
 # -- report -----------------------------------------------------------------------------------------
@@ -464,10 +493,13 @@ def write_report(out: pathlib.Path, report: dict) -> None:
     tmp = out / "report.json.tmp"
     tmp.write_text(json.dumps(report, indent=2))
     os.replace(tmp, out / "report.json")
+    env = report.get("env")
+    env_text = (f", constant white environment {env['strength']} (BTF materials: {env['directions']} directions; "
+                "reference: 512 over the sphere)") if env else ""
     lines = [f"# Render comparison: {report['source']}", "",
              f"{report['resolution'][0]} x {report['resolution'][1]} px, {report['samples']} samples, "
-             f"key sun at theta {report['light']['theta_deg']} deg, strength {report['light']['strength']}; "
-             "direct light only.", "",
+             f"key sun at theta {report['light']['theta_deg']} deg, strength {report['light']['strength']}"
+             + env_text + "; direct light only.", "",
              f"RMSE over the {report.get('reference_pixels', '?')} pixels that see one surface; "
              f"{report.get('excluded_pixels', '?')} pixels mixing several surfaces (silhouettes, folds) are left "
              "out of the reference and of every RMSE.", "",
@@ -580,13 +612,14 @@ def run(argv: list[str]) -> int:
         except CmpError as exc:
             print(f"error: {exc}", file=sys.stderr)
             return 2
-        configure_render(bpy.context.scene, res)
+        configure_render(bpy.context.scene, res, args.env)
     else:
         obj, light = build_default_scene(bpy, args, res)
     scene = bpy.context.scene
     items = plan(cfg)
     report = {"source": cfg["source"]["label"], "resolution": list(res), "samples": args.samples,
               "light": {"theta_deg": args.light_theta, "phi_deg": args.light_phi, "strength": light.data.energy},
+              "env": {"strength": args.env, "directions": args.env_directions} if args.env > 0 else None,
               "renders": [{"method": i["method"], "label": i["label"], "status": "missing"} for i in items]}
     write_report(out, report)
 
@@ -604,7 +637,10 @@ def run(argv: list[str]) -> int:
     aov_info = render_to_exr(bpy, scene, out / "aov_pass.exr", 1, multilayer=True)
     scene.cycles.shading_system = True
     aov = read_multilayer(out / "aov_pass.exr")
-    reference = reference_image(aov, sun_dir, strength, cfg["source"]["ground_truth"], ds)
+    lights = [(sun_dir, np.full(3, strength))]
+    if args.env > 0:
+        lights += environment_lights(args.env, 256)  # 512 directions over the sphere
+    reference = reference_image(aov, lights, cfg["source"]["ground_truth"], ds)
     mask = reference[..., 3] > 0.5
     report["reference_pixels"] = int(mask.sum())
     report["excluded_pixels"] = int(((aov["uv"][..., 3] > 0.5) & ~mask).sum())
@@ -629,7 +665,8 @@ def run(argv: list[str]) -> int:
                     material_mod = material_mod or addon_module("blender_addon.material")
                     # the cloth's UVs already carry the tiling, so the material uses them as they are
                     mat = material_mod.build_material(it["asset"], obj, lights=[light], mode="key_lights",
-                                                      representation=it["method"], uv_scale=1.0)
+                                                      representation=it["method"], uv_scale=1.0,
+                                                      world_directions=args.env_directions if args.env > 0 else 0)
                 assign(obj, mat)
                 info = render_to_exr(bpy, scene, exr, args.samples)
                 img = read_rgba(exr)

@@ -78,6 +78,21 @@ def test_reference_is_the_closed_form_ground_truth(small, tmp_path):
     assert lam["rmse"] < 0.02
 
 
+def test_environment_light_reference_matches_cycles_on_lambert(tmp_path):
+    """--env: the reference integrates a constant world with 256 directions; Cycles integrates it itself."""
+    src = tmp_path / "lam"
+    assert run([PY, "-m", "trainer", "synth", str(src), "--material", "lambert", "--size", "8",
+                "--sampling", "ubo2014:every=8"]).returncode == 0
+    out = tmp_path / "out"
+    r = run([PY, "render_cmp.py", "--", "--src", str(src), "--methods", "reference,lambert", "--samples", "64",
+             "--resolution", "40x30", "--env", "0.8", "--out", str(out)])
+    assert r.returncode == 0, r.stderr[-2000:]
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["env"] == {"strength": 0.8, "directions": 16}
+    lam = next(x for x in rep["renders"] if x["method"] == "lambert")
+    assert lam["rmse"] < 0.025  # measured 0.017: what is left is Cycles' world sampling noise at 64 samples
+
+
 @pytest.mark.parametrize("extra,needle", [
     (["--methods", "reference,voxels"], "unknown method"),
     (["--asset", "/nonexistent/x.nbtf"], "x.nbtf"),
