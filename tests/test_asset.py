@@ -280,3 +280,40 @@ def test_written_folder_has_ordinary_permissions(tmp_path, rng):
     finally:
         os.umask(old)
     assert (p.stat().st_mode & 0o777) == 0o755
+
+
+def test_leftovers_of_a_killed_writer_are_recovered(tmp_path):
+    """A kill between 'old asset aside' and 'new asset in' must not lose the old asset."""
+    import os
+    import time as _time
+
+    from trainer.asset import STALE_TMP_SECONDS, read_asset, recover_leftovers, write_asset
+    src = _small_asset_for_leftovers()
+    dest = tmp_path / "a.nbtf"
+    write_asset(src, dest)
+    os.replace(dest, tmp_path / ".a.nbtf.old-xyz")          # what the kill leaves behind
+    stale = tmp_path / ".a.nbtf.tmp-dead"
+    stale.mkdir()
+    (stale / "half.exr").write_bytes(b"partial")
+    past = _time.time() - STALE_TMP_SECONDS - 5
+    os.utime(stale, (past, past))
+    fresh = tmp_path / ".a.nbtf.tmp-running"                # a writer still at work: left alone
+    fresh.mkdir()
+    recover_leftovers(dest)
+    assert read_asset(dest).name == src.name
+    assert not (tmp_path / ".a.nbtf.old-xyz").exists() and not stale.exists() and fresh.exists()
+
+
+def _small_asset_for_leftovers():
+    import numpy as np
+
+    from trainer.asset import Asset
+    from trainer.preprocess import Whitening
+    from trainer.sampling import AngularSampling
+    s = AngularSampling.product([0.1, 0.5], [0.0, 1.0], [0.2], [0.3])
+    rng = np.random.default_rng(0)
+    return Asset(name="a", method="pca", height=2, width=3, sampling=s, cosine_included=True, texel_size_mm=0.1,
+                 whitening=Whitening(np.zeros((2, 3, 3), np.float32), np.ones((2, 3, 3), np.float32)),
+                 latents=None, decoder=None, pca_coeffs=rng.normal(size=(2, 3, 2)).astype(np.float32),
+                 pca_basis=rng.normal(size=(2, 2, 3)).astype(np.float32),
+                 pca_mean=np.zeros((2, 3), np.float32), manifest={}, path=None)

@@ -34,6 +34,7 @@ import pathlib
 import re
 import shutil
 import tempfile
+import time
 import zipfile
 import zlib
 
@@ -425,6 +426,33 @@ def _umask() -> int:
     return mask
 
 
+STALE_TMP_SECONDS = 600.0  # a temp folder this old belongs to a killed writer, not a running one
+
+
+def recover_leftovers(dest) -> None:
+    """Clean up after a writer of ``dest`` that was killed.
+
+    A kill between moving the old asset aside and moving the new one in leaves
+    ``.NAME.old-*`` and no ``NAME``: the old asset is put back (nothing is lost).
+    Other ``.NAME.old-*`` folders and ``.NAME.tmp-*`` folders older than
+    ``STALE_TMP_SECONDS`` are removed.
+    """
+    dest = pathlib.Path(dest)
+    parent = dest.parent if str(dest.parent) else pathlib.Path(".")
+    olds = sorted(parent.glob(f".{glob_escape(dest.name)}.old-*"), key=lambda p: p.stat().st_mtime)
+    if olds and not dest.exists() and (olds[-1] / MANIFEST).is_file():
+        os.replace(olds.pop(), dest)
+    now = time.time()
+    stale = olds + [p for p in parent.glob(f".{glob_escape(dest.name)}.tmp-*")
+                    if now - p.stat().st_mtime > STALE_TMP_SECONDS]
+    for p in stale:
+        shutil.rmtree(p, ignore_errors=True)
+
+
+def glob_escape(name: str) -> str:
+    return re.sub(r"([*?\[])", r"[\1]", name)
+
+
 def write_asset(asset: Asset, path, overwrite: bool = False, half="auto") -> pathlib.Path:
     """Write ``asset`` as the folder ``path`` atomically; returns the path.
 
@@ -442,6 +470,7 @@ def write_asset(asset: Asset, path, overwrite: bool = False, half="auto") -> pat
     parent = dest.parent if str(dest.parent) else pathlib.Path(".")
     if not parent.is_dir():
         raise AssetError(dest, f"parent folder {parent} does not exist")
+    recover_leftovers(dest)
     tmp = pathlib.Path(tempfile.mkdtemp(prefix=f".{dest.name}.tmp-", dir=parent))
     old = None
     try:
