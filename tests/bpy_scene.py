@@ -173,6 +173,23 @@ def rgb(channels: dict[str, np.ndarray]) -> np.ndarray:
     return np.stack([channels["R"], channels["G"], channels["B"]], axis=-1)
 
 
+def render_rgb(scene, tmp_path, name: str = "r") -> np.ndarray:
+    """Render ``scene`` to ``tmp_path/name.exr``: float32 (H, W, 3)."""
+    return rgb(render(scene, os.path.join(str(tmp_path), f"{name}.exr")))
+
+
+def assert_close(img, ref, rel: float, abs_: float) -> None:
+    """Every pixel within ``rel * |ref| + abs_``; NBTF_PRINT_ERRORS=1 prints the errors reached."""
+    err = np.abs(img - ref)
+    bound = rel * np.abs(ref) + abs_
+    worst = np.unravel_index(np.argmax(err - bound), err.shape)
+    if os.environ.get("NBTF_PRINT_ERRORS"):
+        print(f"\n[parity] max |ref| {np.max(np.abs(ref)):.4g}, max rel err "
+              f"{np.max(err / (np.abs(ref) + 1e-12)):.3g}, max abs err {np.max(err):.3g}")
+    assert np.all(err <= bound), (f"max excess at {worst}: render {img[worst]} ref {ref[worst]}; "
+                                  f"max rel {np.max(err / (np.abs(ref) + 1e-12)):.3g}")
+
+
 def random_decoder(latent_dim: int, hidden: list[int], activation: str = "relu", seed: int = 0,
                    weight_scale: float = 1.0, cls=None):
     """A random DecoderWeights (He-like scale), from ``neural_btf.trainer.decoder`` unless ``cls`` is given."""

@@ -8,8 +8,6 @@ refusal is reported and leaves the scene unchanged.
 
 from __future__ import annotations
 
-import os
-
 import numpy as np
 import pytest
 
@@ -55,8 +53,7 @@ def expect_failure(op, match: str, **kwargs):
     assert addon_env.scene_counts() == before
 
 
-def _render(sc, tmp_path, name):
-    return bs.rgb(bs.render(sc, os.path.join(str(tmp_path), f"{name}.exr")))
+_render = bs.render_rgb
 
 
 def _add_area(sc, size=0.5, power=20.0):

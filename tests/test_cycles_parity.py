@@ -15,6 +15,7 @@ unchanged, drivers follow the light, light linking, Simplify refusal, shadows.
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 
@@ -34,19 +35,10 @@ def material():
     return bs.load("blender_addon.material")
 
 
-def _render(scene, tmp_path, name="r"):
-    return bs.rgb(bs.render(scene, os.path.join(str(tmp_path), f"{name}.exr")))
+_render = bs.render_rgb
 
 
-def _assert_close(img, ref, rel=REL, abs_=ABS):
-    err = np.abs(img - ref)
-    bound = rel * np.abs(ref) + abs_
-    worst = np.unravel_index(np.argmax(err - bound), err.shape)
-    if os.environ.get("NBTF_PRINT_ERRORS"):
-        print(f"\n[parity] max |ref| {np.max(np.abs(ref)):.4g}, max rel err "
-              f"{np.max(err / (np.abs(ref) + 1e-12)):.3g}, max abs err {np.max(err):.3g}")
-    assert np.all(err <= bound), (f"max excess at {worst}: render {img[worst]} ref {ref[worst]}; "
-                                  f"max rel {np.max(err / (np.abs(ref) + 1e-12)):.3g}")
+_assert_close = functools.partial(bs.assert_close, rel=REL, abs_=ABS)
 
 
 @pytest.mark.parametrize("theta,phi", [(0.0, 0.0), (45.0, 30.0), (80.0, -120.0), (89.9, 200.0)])

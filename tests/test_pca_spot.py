@@ -10,8 +10,8 @@ position, as the PCA point-light test) and ABS 1e-4 (the blend ramp).
 
 from __future__ import annotations
 
+import functools
 import math
-import os
 
 import bpy_scene as bs
 import numpy as np
@@ -34,19 +34,10 @@ def pca_nodes():
     return bs.load("blender_addon.pca_nodes")
 
 
-def _render(scene, tmp_path, name="r"):
-    return bs.rgb(bs.render(scene, os.path.join(str(tmp_path), f"{name}.exr")))
+_render = bs.render_rgb
 
 
-def _assert_close(img, ref, rel=REL, abs_=ABS):
-    err = np.abs(img - ref)
-    bound = rel * np.abs(ref) + abs_
-    worst = np.unravel_index(np.argmax(err - bound), err.shape)
-    if os.environ.get("NBTF_PRINT_ERRORS"):
-        print(f"\n[spot] max |ref| {np.max(np.abs(ref)):.4g}, max rel err "
-              f"{np.max(err / (np.abs(ref) + 1e-12)):.3g}, max abs err {np.max(err):.3g}")
-    assert np.all(err <= bound), (f"max excess at {worst}: render {img[worst]} ref {ref[worst]}; "
-                                  f"max rel {np.max(err / (np.abs(ref) + 1e-12)):.3g}")
+_assert_close = functools.partial(bs.assert_close, rel=REL, abs_=ABS)
 
 
 def _add_spot(scene, location, rotation=(0.0, 0.0, 0.0), power=60.0, size_deg=50.0, blend=0.5,
