@@ -110,6 +110,24 @@ def _maps(asset):
 
 # -- validation (no side effects) ---------------------------------------------------------------
 
+def fresh_material(asset, created: list):
+    """The asset's material (made and recorded in ``created`` if new) with an empty node tree and no drivers.
+
+    Rebuilding reuses the material, so nothing accumulates across builds.
+    """
+    mat = bpy.data.materials.get(material_name(asset))
+    if mat is None:
+        mat = bpy.data.materials.new(material_name(asset))
+        created.append(mat)
+    if mat.node_tree is None:  # Blender < 5 (5.x: always nodes; use_nodes is deprecated)
+        mat.use_nodes = True
+    nt = mat.node_tree
+    if nt.animation_data is not None:
+        nt.animation_data_clear()
+    nt.nodes.clear()
+    return mat, nt
+
+
 def check_simplify(scene) -> None:
     if scene.render.use_simplify:
         limit = getattr(scene.cycles, "texture_limit_render", "OFF")
@@ -580,16 +598,7 @@ def _build_neural(asset, obj, lights, mode, scene, source, scale, uv_name, shado
     text.clear()
     text.write(source)
 
-    mat = bpy.data.materials.get(material_name(asset))
-    if mat is None:
-        mat = bpy.data.materials.new(material_name(asset))
-        created.append(mat)
-    if mat.node_tree is None:  # Blender < 5 (5.x: always nodes; use_nodes is deprecated)
-        mat.use_nodes = True
-    nt = mat.node_tree
-    if nt.animation_data is not None:
-        nt.animation_data_clear()
-    nt.nodes.clear()
+    mat, nt = fresh_material(asset, created)
 
     out = nt.nodes.new("ShaderNodeOutputMaterial")
     out.location = (900, 0)

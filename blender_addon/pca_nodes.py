@@ -483,16 +483,7 @@ def build_pca_material(asset, obj, lights, mode="key_lights", scene=None, uv_sca
     group = build_pca_group(asset, lights, mode, uv_scale, uv_map, rotation, basis_arr, n, created,
                             area_samples=area_samples, n_world=len(world))
 
-    mat = bpy.data.materials.get(mat_mod.material_name(asset))
-    if mat is None:
-        mat = bpy.data.materials.new(mat_mod.material_name(asset))
-        created.append(mat)
-    if mat.node_tree is None:  # Blender < 5
-        mat.use_nodes = True
-    nt = mat.node_tree
-    if nt.animation_data is not None:
-        nt.animation_data_clear()
-    nt.nodes.clear()
+    mat, nt = mat_mod.fresh_material(asset, created)
     out = nt.nodes.new("ShaderNodeOutputMaterial")
     out.location = (700, 0)
     node = add_group_node(nt, group, lights, rotation, ambient_strength)
