@@ -102,7 +102,7 @@ def run(argv: list[str] | None = None) -> int:
     for label, hidden in NEURAL:
         scene, plane = scene_with(True)
         asset = bs.random_asset(r, latent_dim=args.latents, hidden=hidden, seed=1, name=f"bench {label}")
-        material.build_material(asset, plane)
+        material.build_material(asset, plane, mode="key_lights")
         n_par = asset.decoder.n_parameters
         cost = _per_sample(scene, s1, s2, args.repeats, pixels) * 1e6
         rows.append((f"OSL decoder {label} ({n_par} weights)", "OSL", cost, baselines[True]))
@@ -110,7 +110,7 @@ def run(argv: list[str] | None = None) -> int:
         for k in PCA_K:
             scene, plane = scene_with(False)
             asset = bs.random_pca_asset(r, k=k, seed=k, name=f"bench pca {k}")
-            material.build_material(asset, plane, representation="pca")
+            material.build_material(asset, plane, representation="pca", mode="key_lights")
             cost = _per_sample(scene, s1, s2, args.repeats, pixels) * 1e6
             rows.append((f"PCA node group k = {k}", "SVM", cost, baselines[False]))
 

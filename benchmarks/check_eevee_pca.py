@@ -36,7 +36,7 @@ def main(argv=None) -> int:
     scene.cycles.shading_system = False
     bs.add_sun(scene, bs.direction(35.0, 20.0), strength=2.0)
     asset = bs.random_pca_asset(args.resolution, k=8, seed=3)
-    material.build_material(asset, plane, representation="pca")
+    material.build_material(asset, plane, representation="pca", mode="key_lights")
     out = {}
     with tempfile.TemporaryDirectory() as tmp:
         for engine in ("CYCLES", "BLENDER_EEVEE"):

@@ -112,7 +112,7 @@ def render_costs(args, rows: list[dict]) -> dict:
         scene, plane = scene_with(osl)
         asset = asset_mod.read_asset(row["asset"])
         # the asset's own maps, tiled over the plane: the inputs vary per pixel, as in a real render
-        material.build_material(asset, plane, representation=row["method"], uv_scale=1.0)
+        material.build_material(asset, plane, representation=row["method"], uv_scale=1.0, mode="key_lights")
         row["shading"] = "OSL" if osl else "SVM"
         row["render_us_per_sample"] = br._per_sample(scene, s1, s2, 1, r * r) * 1e6
         row["render_vs_principled"] = row["render_us_per_sample"] / max(base[row["shading"]], 1e-9)

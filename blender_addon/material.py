@@ -1,8 +1,21 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
 """Asset -> Cycles material: latent images, the generated OSL script node, drivers, light linking.
 
-``build_material(asset, obj, lights=None, mode="key_lights", representation="neural", ...,
-fallback_asset=None, area_samples=2, world_directions=0)``
+``build_material(asset, obj, lights=None, mode=None, representation="neural", ...,
+fallback_asset=None, area_samples=2, world_directions=0, slot=None)``
+
+* ``mode="closure"`` (:data:`CLOSURE_MODE`; the default for a neural asset without a PCA
+  fallback, else ``"key_lights"``): the lobe decoder's
+  shader (``osl.closure_shader``) returns closures that Cycles lights like any
+  material: every light, the world, emissive meshes and bounce light, with
+  its own shadows, passes and light groups. The builder reads no light and
+  touches no light linking (it only removes the object from receiver
+  collections it made itself in an earlier key-light build), and writes only
+  the chosen material slot. The asset needs a lobe decoder.
+* ``mode="key_lights"`` ("Exact key lights") and ``"key_closure"``: the
+  paper's decoder evaluated per modeled light (``osl.generator``), below.
+* ``slot``: the material slot to write; None = the active slot
+  (``obj.active_material_index``) of an object with several slots, else slot 0.
 
 * ``representation``: ``"neural"`` (the OSL script node), ``"pca"`` (the PCA
   fallback node group, SVM) or ``"both"``: a neural ``asset`` plus a PCA
@@ -69,7 +82,7 @@ from typing import Any
 import bpy
 import numpy as np
 
-from ..osl import generator
+from ..osl import closure_shader, generator
 from . import bpy_env
 
 PREFIX = "NBTF"
@@ -79,6 +92,8 @@ _KIND = {"SUN": "sun", "POINT": "point", "SPOT": "spot", "AREA": "area"}
 SWITCH_NODE = "NBTF Representation"
 SWITCH_PROP = "nbtf_pca"
 MAX_WORLD_DIRECTIONS = 64
+CLOSURE_MODE = "closure"
+MODES = (CLOSURE_MODE, *generator.MODES)
 
 
 def light_kind(light_obj) -> str:
@@ -444,11 +459,43 @@ def _clear_switch(mat) -> None:
             del mat[key]
 
 
-def build_material(asset, obj, lights=None, mode: str = "key_lights", representation: str = "neural",
+def _closure_shader_source(asset) -> str:
+    if getattr(asset, "lobe_decoder", None) is None:
+        raise MaterialError(f"asset {asset.name!r} has no lobe decoder, which closure mode needs: fit one "
+                            "(Train, or `python -m trainer fit`, which adds it by default), or choose the lighting "
+                            "mode Exact Key Lights")
+    try:
+        return closure_shader.generate_closure_shader(
+            asset.lobe_decoder, closure_shader.ClosureShaderOptions(shader_name=f"nbtf_{asset.name}_closures",
+                                                                    asset_name=asset.name))
+    except ValueError as exc:
+        raise MaterialError(f"cannot generate the closure shader: {exc}") from exc
+
+
+def _check_slot(obj, slot) -> int:
+    n = len(obj.data.materials)
+    if slot is None:
+        return int(obj.active_material_index) if n > 1 else 0
+    if isinstance(slot, bool) or not isinstance(slot, int) or slot < 0 or (n and slot >= n) or (not n and slot):
+        raise MaterialError(f"material slot {slot!r} does not exist on {obj.name!r} ({n} slots)")
+    return slot
+
+
+def _assign_slot(obj, mat, slot: int) -> None:
+    slots = obj.data.materials
+    if len(slots):
+        if slots[slot] is None or slots[slot].name != mat.name:
+            slots[slot] = mat
+    else:
+        slots.append(mat)
+
+
+def build_material(asset, obj, lights=None, mode: str | None = None, representation: str = "neural",
                    image_dir=None, *, scene=None, shadows: bool = False, ambient_strength: float = 0.0,
                    rotation: float = 0.0, uv_scale=None, uv_map: str | None = None,
                    interpolation: str = "Closest", fallback_asset=None, area_samples: int = 2,
-                   world_directions: int = 0, pca_grid: int | None = None) -> bpy.types.Material:
+                   world_directions: int = 0, pca_grid: int | None = None, slot: int | None = None
+                   ) -> bpy.types.Material:
     """Build (or rebuild) the BTF material of ``asset`` on ``obj`` for ``lights`` (default: the scene's).
 
     ``image_dir``: None (default) packs the images into the .blend (exact, as
@@ -461,14 +508,19 @@ def build_material(asset, obj, lights=None, mode: str = "key_lights", representa
     Raises :class:`MaterialError` (scene unchanged) on any invalid input.
     """
     scene = scene or bpy.context.scene
+    if mode is None:   # closures for a neural asset; the PCA group and the switch are emission-based
+        mode = CLOSURE_MODE if representation == "neural" and fallback_asset is None else "key_lights"
     if fallback_asset is not None and representation == "neural":
         representation = "both"
     if representation not in REPRESENTATIONS:
         raise MaterialError(f"unknown representation {representation!r}; known: {', '.join(REPRESENTATIONS)}")
-    if mode not in generator.MODES:
-        raise MaterialError(f"unknown mode {mode!r}; known: {', '.join(generator.MODES)}")
+    if mode not in MODES:
+        raise MaterialError(f"unknown mode {mode!r}; known: {', '.join(MODES)}")
     if interpolation not in ("Closest", "Linear"):
         raise MaterialError("interpolation must be 'Closest' or 'Linear'")
+    if mode == CLOSURE_MODE:
+        return _build_closure_material(asset, obj, representation, fallback_asset, scene, rotation, uv_scale,
+                                       uv_map, interpolation, image_dir, slot)
     _validate_asset(asset, representation)
     pca_asset = asset if representation == "pca" else None
     if representation == "both":
@@ -484,6 +536,7 @@ def build_material(asset, obj, lights=None, mode: str = "key_lights", representa
     elif fallback_asset is not None:
         raise MaterialError("fallback_asset goes with representation='neural' or 'both', not 'pca'")
     uv_name = _validate_object(obj, uv_map)
+    slot = _check_slot(obj, slot)
     check_simplify(scene)
     if not (math.isfinite(float(ambient_strength)) and math.isfinite(float(rotation))):
         raise MaterialError("ambient_strength and rotation must be finite")
@@ -543,10 +596,123 @@ def build_material(asset, obj, lights=None, mode: str = "key_lights", representa
     try:
         return _build_neural(asset, obj, lights, mode, scene, source, scale, uv_name, shadows, ambient_strength,
                              rotation, interpolation, created, image_dir, pca=pca, suns=suns,
-                             area_samples=area_samples)
+                             area_samples=area_samples, slot=slot)
     except Exception:
         _remove_created(created)
         raise
+
+
+def _build_closure_material(asset, obj, representation, fallback_asset, scene, rotation, uv_scale, uv_map,
+                            interpolation, image_dir, slot) -> bpy.types.Material:
+    """Closure mode: validate everything, then build (see the module docstring)."""
+    if representation != "neural" or fallback_asset is not None:
+        raise MaterialError("closure mode renders the neural asset's lobe decoder; the PCA fallback node group "
+                            "is emission-based and goes with the Exact Key Lights mode")
+    _validate_asset(asset, "neural")
+    source = _closure_shader_source(asset)
+    uv_name = _validate_object(obj, uv_map)
+    slot = _check_slot(obj, slot)
+    check_simplify(scene)
+    if not math.isfinite(float(rotation)):
+        raise MaterialError("rotation must be finite")
+    scale = _uv_scale(asset, obj, uv_scale)
+    if image_dir is not None:
+        image_dir = os.fspath(image_dir)
+        if not os.path.isdir(image_dir) or not os.access(image_dir, os.W_OK):
+            raise MaterialError(f"image folder {image_dir!r} does not exist or is not writable")
+    if not bpy_env.osl_available():
+        raise MaterialError("this Blender has no OSL support; closure mode needs Cycles with OSL (CPU)")
+    ok, messages = bpy_env.compile_osl_source(source)
+    if not ok:
+        raise MaterialError(f"the generated OSL shader does not compile:\n{messages}")
+    try:
+        bpy_env.ensure_oslquery()
+    except bpy_env.OSLCompileError as exc:
+        raise MaterialError(str(exc)) from exc
+    created: list = []
+    try:
+        mat = _build_closure_nodes(asset, source, scale, uv_name, rotation, interpolation, created, image_dir)
+        mat["nbtf_asset"] = asset.name
+        mat["nbtf_mode"] = CLOSURE_MODE
+        mat["nbtf_lights"] = []
+        mat["nbtf_world_directions"] = 0
+        mat["nbtf_representation"] = "neural"
+        _clear_switch(mat)
+        _assign_slot(obj, mat, slot)
+        # Our own receiver collections from an earlier key-light build would still exclude the object.
+        _update_light_linking(scene, obj, [], CLOSURE_MODE, created)
+        scene.cycles.shading_system = True  # script nodes need OSL; the device is left as it is
+        return mat
+    except Exception:
+        _remove_created(created)
+        raise
+
+
+def _build_closure_nodes(asset, source, scale, uv_name, rotation, interpolation, created, image_dir):
+    k = asset.latents.shape[2]
+    names = image_names(asset)
+    latent_images = [_ensure_image(names[g], _rgba(asset.latents[..., 4 * g:4 * g + 4], 0.0), created, image_dir)
+                     for g in range((k + 3) // 4)]
+    mean_img = _ensure_image(names[-2], _rgba(asset.whitening.mean), created, image_dir)
+    text = bpy.data.texts.get(text_name(asset))
+    if text is None:
+        text = bpy.data.texts.new(text_name(asset))
+        created.append(text)
+    text.clear()
+    text.write(source)
+    mat, nt = fresh_material(asset, created)
+    out = nt.nodes.new("ShaderNodeOutputMaterial")
+    out.location = (900, 0)
+    out.target = "ALL"
+    uv = nt.nodes.new("ShaderNodeUVMap")
+    uv.uv_map = uv_name
+    uv.location = (-900, 0)
+    mapping = nt.nodes.new("ShaderNodeMapping")
+    mapping.vector_type = "POINT"
+    mapping.inputs["Scale"].default_value = (scale[0], scale[1], 1.0)
+    mapping.inputs["Rotation"].default_value = (0.0, 0.0, float(rotation))
+    mapping.location = (-700, 0)
+    nt.links.new(uv.outputs["UV"], mapping.inputs["Vector"])
+    tangent = nt.nodes.new("ShaderNodeTangent")
+    tangent.direction_type = "UV_MAP"
+    tangent.uv_map = uv_name
+    tangent.location = (-300, -600)
+    # The signed UV bitangent: a tangent-space Normal Map of (0, 1, 0) is sign * (n x t), Cycles' own sign.
+    bitangent = nt.nodes.new("ShaderNodeNormalMap")
+    bitangent.name = "NBTF Bitangent"
+    bitangent.space = "TANGENT"
+    bitangent.uv_map = uv_name
+    bitangent.inputs["Color"].default_value = (0.5, 1.0, 0.5, 1.0)
+    bitangent.location = (-300, -800)
+    script = nt.nodes.new("ShaderNodeScript")
+    script.name = "NBTF Closures"
+    script.label = f"Neural BTF {asset.name} (closures)"
+    script.location = (300, 0)
+    script.mode = "INTERNAL"
+    script.script = text
+    bpy_env.compile_script_node(script)
+    y = 300
+    for g, img in enumerate(latent_images + [mean_img]):
+        node = nt.nodes.new("ShaderNodeTexImage")
+        node.image = img
+        node.interpolation = interpolation
+        node.extension = "REPEAT"
+        node.location = (-400, y)
+        y -= 280
+        nt.links.new(mapping.outputs["Vector"], node.inputs["Vector"])
+        if img is mean_img:
+            node.name = "NBTF StatsMean"
+            nt.links.new(node.outputs["Color"], script.inputs["StatsMean"])
+            continue
+        node.name = f"NBTF Latents{g}"
+        nt.links.new(node.outputs["Color"], script.inputs[f"Latents{g}"])
+        if f"Latents{g}Alpha" in script.inputs:
+            nt.links.new(node.outputs["Alpha"], script.inputs[f"Latents{g}Alpha"])
+    nt.links.new(tangent.outputs["Tangent"], script.inputs["Tangent"])
+    nt.links.new(bitangent.outputs["Normal"], script.inputs["Bitangent"])
+    script.inputs["Rotation"].default_value = float(rotation)
+    nt.links.new(script.outputs["BSDF"], out.inputs["Surface"])
+    return mat
 
 
 def _light_specs(lights, area_samples: int) -> list:
@@ -581,7 +747,8 @@ def _remove_created(created: list) -> None:
 
 
 def _build_neural(asset, obj, lights, mode, scene, source, scale, uv_name, shadows, ambient_strength, rotation,
-                  interpolation, created, image_dir=None, pca=None, suns=(), area_samples=2) -> bpy.types.Material:
+                  interpolation, created, image_dir=None, pca=None, suns=(), area_samples=2,
+                  slot: int = 0) -> bpy.types.Material:
     k = asset.latents.shape[2]
     names = image_names(asset)
     latent_images = []
@@ -698,12 +865,7 @@ def _build_neural(asset, obj, lights, mode, scene, source, scale, uv_name, shado
     mat["nbtf_lights"] = [lo.name for lo in lights]
     mat["nbtf_world_directions"] = len(suns)
 
-    slots = obj.data.materials
-    if mat.name not in [m.name for m in slots if m is not None]:
-        if len(slots):
-            slots[0] = mat
-        else:
-            slots.append(mat)
+    _assign_slot(obj, mat, slot)
     _update_light_linking(scene, obj, lights, mode, created)
     scene.cycles.shading_system = True  # script nodes need OSL; the device is left as it is
     return mat

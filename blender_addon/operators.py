@@ -124,6 +124,8 @@ def modeled_lights(scene, settings) -> list:
         key = max(lights, key=lambda o: o.data.energy)
     if key is not None:
         lights = [key] + [o for o in lights if o != key]
+    if settings.lighting_mode == "CLOSURE":   # Cycles lights it: nothing is modeled
+        return []
     if settings.lighting_mode == "KEY_CLOSURE":
         return lights[:1]
     return lights[:settings.max_lights]
@@ -193,7 +195,7 @@ def resolve_assets(settings):
     return primary, None, representation
 
 
-def build_for(context, obj, settings):
+def build_for(context, obj, settings, slot: int | None = None):
     """Read the settings' asset(s) and build the material on ``obj``; return the material.
 
     With a neural asset and a PCA fallback the material holds both, and its switch (``nbtf_pca``) is set
@@ -204,7 +206,11 @@ def build_for(context, obj, settings):
     lights = modeled_lights(context.scene, settings)
     mode = properties.MODE_ARGUMENT[settings.lighting_mode]
     world = settings.world_directions if settings.lighting_mode == "KEY_LIGHTS" else 0
-    mat = material_mod.build_material(asset, obj, lights=lights, mode=mode, representation=representation,
+    if mode == material_mod.CLOSURE_MODE:
+        if fallback is not None:   # the PCA fallback group is emission-based: it stays with the key-light modes
+            representation, fallback = "neural", None
+        lights = None
+    mat = material_mod.build_material(asset, obj, lights=lights, mode=mode, representation=representation, slot=slot,
                                       scene=context.scene, fallback_asset=fallback,
                                       area_samples=settings.area_samples, world_directions=world,
                                       uv_scale=_uv_scale(material_mod, asset, obj, settings.mapping_scale))
@@ -432,6 +438,10 @@ class NBTF_OT_build_material(bpy.types.Operator):
     bl_label = "Build Material"
     bl_options = {"REGISTER", "UNDO"}
 
+    slot: bpy.props.IntProperty(
+        name="Material Slot", default=-1, min=-1,
+        description="The material slot to build into (-1: the active slot); other slots are left as they are")
+
     @classmethod
     def poll(cls, context):
         material = settings_material(context)
@@ -447,14 +457,17 @@ class NBTF_OT_build_material(bpy.types.Operator):
         obj = context.object
         source = settings_material(context)
         try:
-            built = build_for(context, obj, source.nbtf)
+            built = build_for(context, obj, source.nbtf, slot=None if self.slot < 0 else self.slot)
         except USER_ERRORS as exc:
             return _fail(self, f"Cannot build the material: {exc}", source.nbtf)
         if built != source:
             properties.copy_settings(source.nbtf, built.nbtf)
-        n = len(modeled_lights(context.scene, built.nbtf))
-        built.nbtf.set_status(f"Built {built.name} ({describe_build(built)}, {n} modeled light"
-                              f"{'s' if n != 1 else ''})")
+        if built.get("nbtf_mode") == "closure":
+            built.nbtf.set_status(f"Built {built.name} (closures: Cycles lights it like any material)")
+        else:
+            n = len(modeled_lights(context.scene, built.nbtf))
+            built.nbtf.set_status(f"Built {built.name} ({describe_build(built)}, {n} modeled light"
+                                  f"{'s' if n != 1 else ''})")
         self.report({"INFO"}, built.nbtf.status)
         return {"FINISHED"}
 

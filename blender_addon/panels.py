@@ -96,7 +96,12 @@ def draw_settings(layout, context) -> None:
     box.label(text="Material", icon="MATERIAL")
     draw_representation(box, material)
     box.prop(s, "lighting_mode")
-    box.prop(s, "key_light")
+    if s.lighting_mode == "CLOSURE":
+        box.label(text="Lit by Cycles: every light, the world, bounces", icon="LIGHT_SUN")
+        if context.scene.render.engine != "CYCLES" or not context.scene.cycles.shading_system:
+            box.label(text="Closures need Cycles with Open Shading Language (CPU)", icon="ERROR")
+    else:
+        box.prop(s, "key_light")
     if s.lighting_mode == "KEY_LIGHTS":
         box.prop(s, "light_collection")
         box.prop(s, "max_lights")
@@ -106,10 +111,11 @@ def draw_settings(layout, context) -> None:
         row.prop(s, "area_samples")
     row = box.row()
     row.enabled = s.lighting_mode == "KEY_LIGHTS" and context.scene.world is not None
-    row.prop(s, "world_directions")
-    if s.lighting_mode != "KEY_LIGHTS":
-        box.label(text="World directions: Key Lights mode only")
-    elif context.scene.world is None:
+    if s.lighting_mode != "CLOSURE":
+        row.prop(s, "world_directions")
+    if s.lighting_mode == "KEY_CLOSURE":
+        box.label(text="World directions: Exact Key Lights mode only")
+    elif s.lighting_mode == "KEY_LIGHTS" and context.scene.world is None:
         box.label(text="World directions: the scene has no world")
     box.prop(s, "mapping_scale")
     if s.texel_size_mm > 0 and s.source_width:

@@ -17,7 +17,9 @@ REPRESENTATIONS = [
     ("PCA", "PCA Fallback", "PCA reconstruction in shader nodes (Cycles SVM and GPU, EEVEE)"),
 ]
 LIGHTING_MODES = [
-    ("KEY_LIGHTS", "Key Lights",
+    ("CLOSURE", "Closures",
+     "Cycles lights the BTF like any material: every light, the world, bounce light, passes (lobe decoder, CPU)"),
+    ("KEY_LIGHTS", "Exact Key Lights",
      "Exact response to each modeled light, evaluated in the shader, with traced shadows (CPU)"),
     ("KEY_CLOSURE", "Key Light Closure",
      "Exact for one key light through a diffuse closure; Cycles supplies its shadows (GPU capable)"),
@@ -28,7 +30,7 @@ TRAINING_STATES = [
 ]
 STATUS_LEVELS = [("INFO", "Info", ""), ("WARNING", "Warning", ""), ("ERROR", "Error", "")]
 
-MODE_ARGUMENT = {"KEY_LIGHTS": "key_lights", "KEY_CLOSURE": "key_closure"}
+MODE_ARGUMENT = {"CLOSURE": "closure", "KEY_LIGHTS": "key_lights", "KEY_CLOSURE": "key_closure"}
 REPRESENTATION_ARGUMENT = {"NEURAL": "neural", "PCA": "pca"}
 
 
@@ -102,7 +104,7 @@ class NBTF_MaterialSettings(bpy.types.PropertyGroup):
                                 default=0, min=0)
 
     # material
-    lighting_mode: bpy.props.EnumProperty(name="Lighting", items=LIGHTING_MODES, default="KEY_LIGHTS",
+    lighting_mode: bpy.props.EnumProperty(name="Lighting", items=LIGHTING_MODES, default="CLOSURE",
                                           description="How the material responds to the scene's lights")
     light_collection: bpy.props.PointerProperty(
         name="Lights", type=bpy.types.Collection,

@@ -293,13 +293,13 @@ def test_build_update_lights_rerun(scene, neural_asset):
     sun = add_sun()
     assert bpy.ops.nbtf.load_asset(filepath=str(neural_asset)) == {"FINISHED"}
     scene.active_material.nbtf.preset = "FAST"
-    assert bpy.ops.nbtf.build_material() == {"FINISHED"}
+    assert bpy.ops.nbtf.build_material(, mode="key_lights") == {"FINISHED"}
     built = scene.active_material
     assert built.name == "NBTF fabric"
     assert built.nbtf.asset_path == str(neural_asset) and built.nbtf.preset == "FAST"  # settings carried over
     assert any(n.type == "SCRIPT" for n in built.node_tree.nodes)
     counts = addon_env.scene_counts()
-    assert bpy.ops.nbtf.build_material() == {"FINISHED"}  # re-runnable, nothing accumulates
+    assert bpy.ops.nbtf.build_material(, mode="key_lights") == {"FINISHED"}  # re-runnable, nothing accumulates
     assert addon_env.scene_counts() == counts
     point = bpy.data.objects.new("Point", bpy.data.lights.new("Point", "POINT"))
     point.data.energy = 1.0
@@ -314,7 +314,7 @@ def test_build_update_lights_rerun(scene, neural_asset):
 def test_update_lights_failure_keeps_the_material(scene, neural_asset):
     sun = add_sun()
     assert bpy.ops.nbtf.load_asset(filepath=str(neural_asset)) == {"FINISHED"}
-    assert bpy.ops.nbtf.build_material() == {"FINISHED"}
+    assert bpy.ops.nbtf.build_material(, mode="key_lights") == {"FINISHED"}
     bpy.data.objects.remove(sun)
     expect_failure(bpy.ops.nbtf.update_lights, "light")
 
@@ -331,7 +331,7 @@ def test_build_pca_fallback(scene, pca_asset):
     assert bpy.ops.nbtf.load_asset(filepath=str(pca_asset)) == {"FINISHED"}
     s = scene.active_material.nbtf
     assert s.representation == "PCA" and s.asset_summary.startswith("pca, k = 4")
-    assert bpy.ops.nbtf.build_material() == {"FINISHED"}
+    assert bpy.ops.nbtf.build_material(, mode="key_lights") == {"FINISHED"}
     built = scene.active_material
     assert built.nbtf.representation == "PCA" and "pca" in built.nbtf.status
     assert not any(n.type == "SCRIPT" for n in built.node_tree.nodes)  # SVM nodes only

@@ -47,7 +47,7 @@ def test_sun_parity_across_light_directions(material, tmp_path, theta, phi):
     scene, plane, _ = bs.reset_scene(8)
     wi = bs.direction(theta, phi)
     bs.add_sun(scene, wi, strength=3.0, color=(1.0, 0.5, 0.25))
-    material.build_material(asset, plane)
+    material.build_material(asset, plane, mode="key_lights")
     img = _render(scene, tmp_path)
     ref = bs.reference(asset, wi, WO_TOP, 3.0 * np.array([1.0, 0.5, 0.25]))
     assert np.all(ref[..., 0] > 0)  # the comparison is not vacuous
@@ -61,7 +61,7 @@ def test_sun_parity_architectures_and_cosine(material, tmp_path, hidden, activat
     scene, plane, _ = bs.reset_scene(8)
     wi = bs.direction(60.0, 75.0)
     bs.add_sun(scene, wi, strength=2.0)
-    material.build_material(asset, plane)
+    material.build_material(asset, plane, mode="key_lights")
     _assert_close(_render(scene, tmp_path), bs.reference(asset, wi, WO_TOP, 2.0))
 
 
@@ -72,7 +72,7 @@ def test_two_lights_sun_and_point(material, tmp_path):
     bs.add_sun(scene, wi_sun, strength=1.5)
     light_pos = np.array([0.4, -0.3, 1.2])
     bs.add_point(scene, tuple(light_pos), power=40.0)
-    material.build_material(asset, plane)
+    material.build_material(asset, plane, mode="key_lights")
     img = _render(scene, tmp_path)
     p = bs.texel_centres(8, 8)
     to_light = light_pos - p
@@ -92,7 +92,7 @@ def test_view_dependence_tilted_camera(material, tmp_path, theta_o, phi_o):
     plane.scale = (20.0, 20.0, 1.0)  # at 85 degrees the 0.5 m frame spans ~6 m of the plane
     wi = bs.direction(40.0, 200.0)
     bs.add_sun(scene, wi, strength=1.0)
-    material.build_material(asset, plane)
+    material.build_material(asset, plane, mode="key_lights")
     img = _render(scene, tmp_path)
     ref = bs.reference(asset, wi, wo, 1.0)
     _assert_close(img, ref)
@@ -119,7 +119,7 @@ def test_extreme_lights_give_finite_non_negative_pixels(material, tmp_path):
     bs.add_sun(scene, bs.direction(120.0, 10.0), strength=1.0, name="Below")
     bs.add_point(scene, (0.0, 0.0, 0.0), power=10.0, name="InPlane")  # d = 0 at the centre
     bs.add_point(scene, (0.2, 0.1, -1.0), power=10.0, name="Under")
-    material.build_material(asset, plane)
+    material.build_material(asset, plane, mode="key_lights")
     img = _render(scene, tmp_path)
     assert np.all(np.isfinite(img)) and np.all(img >= 0.0)
     assert np.max(img) <= 1e6 * 4  # exp(LOG_MAX) per light at most
@@ -130,7 +130,7 @@ def test_lights_below_the_horizon_give_zero(material, tmp_path):
     scene, plane, _ = bs.reset_scene(8)
     bs.add_sun(scene, bs.direction(100.0, 30.0), strength=5.0)
     bs.add_point(scene, (0.0, 0.0, -0.5), power=50.0)
-    material.build_material(asset, plane)
+    material.build_material(asset, plane, mode="key_lights")
     img = _render(scene, tmp_path)
     assert np.all(img == 0.0)
 
@@ -146,7 +146,7 @@ def test_shadows_trace_blocks_the_light(material, tmp_path):
     blocker = bpy.context.active_object
     blocker.scale = (1.0, 2.5, 1.0)
     blocker.visible_camera = False
-    material.build_material(asset, plane, shadows=True)
+    material.build_material(asset, plane, shadows=True, mode="key_lights")
     img = _render(scene, tmp_path)
     ref = bs.reference(asset, WO_TOP, WO_TOP, 1.0)
     assert np.all(img[:, :4] == 0.0)
@@ -168,11 +168,11 @@ def test_build_twice_is_idempotent(material, tmp_path):
     asset = bs.random_asset(8, latent_dim=6, hidden=(32, 32), seed=11)
     scene, plane, _ = bs.reset_scene(8)
     bs.add_sun(scene, bs.direction(30.0, 0.0))
-    m1 = material.build_material(asset, plane)
+    m1 = material.build_material(asset, plane, mode="key_lights")
     before = _counts()
     nodes_before = len(m1.node_tree.nodes)
     drivers_before = len(m1.node_tree.animation_data.drivers)
-    m2 = material.build_material(asset, plane)
+    m2 = material.build_material(asset, plane, mode="key_lights")
     assert m2 == m1
     assert _counts() == before
     assert len(m2.node_tree.nodes) == nodes_before
@@ -186,9 +186,9 @@ def test_rebuild_after_adding_a_light_models_it(material, tmp_path):
     scene, plane, _ = bs.reset_scene(8)
     wi1, wi2 = bs.direction(20.0, 0.0), bs.direction(60.0, 90.0)
     bs.add_sun(scene, wi1, strength=1.0, name="SunA")
-    material.build_material(asset, plane)
+    material.build_material(asset, plane, mode="key_lights")
     bs.add_sun(scene, wi2, strength=0.5, name="SunB")
-    mat = material.build_material(asset, plane)
+    mat = material.build_material(asset, plane, mode="key_lights")
     assert "Light1Direction" in mat.node_tree.nodes["NBTF Decoder"].inputs
     ref = bs.reference(asset, wi1, WO_TOP, 1.0) + bs.reference(asset, wi2, WO_TOP, 0.5)
     _assert_close(_render(scene, tmp_path), ref)
@@ -200,7 +200,7 @@ def test_drivers_follow_the_light(material, tmp_path):
     asset = bs.random_asset(8, latent_dim=4, hidden=(32, 32), seed=13)
     scene, plane, _ = bs.reset_scene(8)
     sun = bs.add_sun(scene, bs.direction(10.0, 0.0), strength=1.0)
-    mat = material.build_material(asset, plane)
+    mat = material.build_material(asset, plane, mode="key_lights")
     node = mat.node_tree.nodes["NBTF Decoder"]
     paths = {fc.data_path for fc in mat.node_tree.animation_data.drivers}
     assert any("Light0Direction" in p or "inputs[" in p for p in paths)
@@ -217,7 +217,7 @@ def test_light_linking_excludes_modeled_lights(material):
     asset = bs.random_asset(8, latent_dim=4, hidden=(32, 32), seed=14)
     scene, plane, _ = bs.reset_scene(8)
     sun = bs.add_sun(scene, WO_TOP)
-    material.build_material(asset, plane)
+    material.build_material(asset, plane, mode="key_lights")
     coll = sun.light_linking.receiver_collection
     assert coll is not None and plane.name in coll.objects
     i = list(coll.objects).index(plane)
@@ -276,7 +276,7 @@ def test_rotation_turns_texture_and_tangent_frame_together(material, tmp_path):
     wi = bs.direction(50.0, 20.0)
     bs.add_sun(scene, wi, strength=1.0)
     r = math.radians(90.0)
-    mat = material.build_material(asset, plane, rotation=r)
+    mat = material.build_material(asset, plane, rotation=r, mode="key_lights")
     img = _render(scene, tmp_path)
     # Pixel (row, col) centre -> uv -> texture coordinate R(r) uv (Mapping node, Repeat) -> texel.
     n = 8
@@ -297,7 +297,7 @@ def test_real_world_scale_from_texel_size(material):
     asset = bs.random_asset(8, latent_dim=4, hidden=(32, 32), seed=17, texel_size_mm=0.5)
     scene, plane, _ = bs.reset_scene(8)  # a 2 m plane with UVs 0..1: 2 m per UV unit
     bs.add_sun(scene, WO_TOP)
-    mat = material.build_material(asset, plane)
+    mat = material.build_material(asset, plane, mode="key_lights")
     mapping = next(n for n in mat.node_tree.nodes if n.bl_idname == "ShaderNodeMapping")
     # one repeat of the map is 8 texels x 0.5 mm = 4 mm: 500 repeats per UV unit
     np.testing.assert_allclose(tuple(mapping.inputs["Scale"].default_value)[:2], (500.0, 500.0), rtol=1e-6)
@@ -343,7 +343,7 @@ def test_pca_grid_lookup_between_grid_points(material, pca_nodes, tmp_path):
     wi = bs.direction(37.0, 71.0)
     bs.add_sun(scene, wi, strength=1.0)
     bs.add_point(scene, (0.3, 0.2, 1.5), power=30.0)
-    material.build_material(asset, plane, representation="pca")
+    material.build_material(asset, plane, representation="pca", mode="key_lights")
     img = _render(scene, tmp_path)
     grid = pca_nodes.resample_basis(asset, n)
     p = bs.texel_centres(8, 8)
@@ -363,7 +363,7 @@ def test_asset_written_and_read_back_renders_like_numpy(material, tmp_path):
     scene, plane, _ = bs.reset_scene(8)
     wi = bs.direction(35.0, -60.0)
     bs.add_sun(scene, wi, strength=1.0)
-    material.build_material(asset, plane)
+    material.build_material(asset, plane, mode="key_lights")
     _assert_close(_render(scene, tmp_path), bs.reference(asset, wi, WO_TOP, 1.0))
 
 
@@ -380,7 +380,7 @@ def test_spot_light_cone_and_blend(material, tmp_path):
     spot = bpy.data.objects.new("Spot", data)
     scene.collection.objects.link(spot)
     spot.location = (0.2, -0.1, 1.5)  # shines along its -Z: straight down
-    material.build_material(asset, plane)
+    material.build_material(asset, plane, mode="key_lights")
     img = _render(scene, tmp_path)
     to_light = np.array([0.2, -0.1, 1.5]) - bs.texel_centres(8, 8)
     d2 = np.sum(to_light ** 2, axis=-1)
@@ -402,8 +402,8 @@ def test_images_saved_to_a_folder(material, tmp_path):
     bs.add_sun(scene, wi, strength=1.0)
     folder = tmp_path / "maps"
     folder.mkdir()
-    material.build_material(asset, plane, image_dir=folder)
-    material.build_material(asset, plane, image_dir=folder)  # again: files overwritten, nothing accumulates
+    material.build_material(asset, plane, image_dir=folder, mode="key_lights")
+    material.build_material(asset, plane, image_dir=folder, mode="key_lights")  # again: files overwritten, nothing accumulates
     files = sorted(p.name for p in folder.iterdir())
     assert len(files) == 4 and all(f.endswith(".exr") for f in files)
     for name in material.image_names(asset):
@@ -411,7 +411,7 @@ def test_images_saved_to_a_folder(material, tmp_path):
         assert img.packed_file is None and os.path.isfile(bpy.path.abspath(img.filepath))
     _assert_close(_render(scene, tmp_path), bs.reference(asset, wi, WO_TOP, 1.0))
     with pytest.raises(material.MaterialError):
-        material.build_material(asset, plane, image_dir=tmp_path / "missing")
+        material.build_material(asset, plane, image_dir=tmp_path / "missing", mode="key_lights")
 
 
 @pytest.mark.parametrize("representation", ["neural", "pca"])

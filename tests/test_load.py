@@ -83,7 +83,7 @@ class LoadScene:
             asset = self.asset_mod.read_asset(path)
             asset.name = f"{asset.name} m{j // len(self.paths)}"   # one material per (asset, slot)
             rep = "pca" if asset.method == "pca" else "neural"
-            mats.append(self.material.build_material(asset, obj, representation=rep))
+            mats.append(self.material.build_material(asset, obj, representation=rep, mode="key_lights"))
         return mats
 
     def counts(self) -> dict:

@@ -117,7 +117,7 @@ def test_area_light_sample_points_match_numpy(material, generator, tmp_path, sha
     scene, plane, _ = bs.reset_scene(8)
     light = _add_area(scene, (0.3, -0.2, 0.9), shape=shape, size=0.8, size_y=0.4, power=60.0,
                       rotation=(0.3, -0.2, 0.5), color=(1.0, 0.8, 0.6))
-    mat = material.build_material(asset, plane, area_samples=samples)
+    mat = material.build_material(asset, plane, area_samples=samples, mode="key_lights")
     node = mat.node_tree.nodes["NBTF Decoder"]
     assert "Light0AxisU" in node.inputs and "Light0AreaNormal" in node.inputs
     img = _render(scene, tmp_path)
@@ -136,7 +136,7 @@ def test_area_light_drivers_follow_size_and_transform(material, tmp_path):
     asset = bs.random_asset(8, latent_dim=4, hidden=(16,), seed=42)
     scene, plane, _ = bs.reset_scene(8)
     light = _add_area(scene, (0.0, 0.0, 1.0), shape="RECTANGLE", size=0.5, size_y=0.2)
-    mat = material.build_material(asset, plane)
+    mat = material.build_material(asset, plane, mode="key_lights")
     node = mat.node_tree.nodes["NBTF Decoder"]
     light.location = (0.2, 0.1, 1.5)
     light.rotation_euler = (0.0, 0.0, math.radians(90.0))
@@ -157,7 +157,7 @@ def test_area_light_pca_fallback_matches_numpy(material, generator, tmp_path):
     scene, plane, _ = bs.reset_scene(8)
     scene.cycles.shading_system = False
     light = _add_area(scene, (-0.2, 0.3, 1.1), shape="DISK", size=0.7, power=40.0, rotation=(0.2, 0.1, 0.0))
-    material.build_material(asset, plane, representation="pca", area_samples=2)
+    material.build_material(asset, plane, representation="pca", area_samples=2, mode="key_lights")
     img = _render(scene, tmp_path)
     grid, n = pca_nodes.basis_grid(asset)
     texels = bs.texel_centres(8, 8)
@@ -184,7 +184,7 @@ def test_area_sample_model_against_cycles_area_light(material, tmp_path):
     scene.cycles.samples = 1
     errors = {}
     for samples in (1, 2, 3):
-        material.build_material(asset, plane, area_samples=samples)
+        material.build_material(asset, plane, area_samples=samples, mode="key_lights")
         img = _render(scene, tmp_path, f"model{samples}")[..., 0]
         errors[samples] = (abs(img.mean() - truth.mean()) / truth.mean(), float(np.max(np.abs(img - truth) / truth)))
     if os.environ.get("NBTF_PRINT_ERRORS"):
@@ -207,7 +207,7 @@ def test_world_directions_constant_world_parity(material, generator, tmp_path):
     scene, plane, _ = bs.reset_scene(8)
     _constant_world(scene, (0.2, 0.3, 0.5), 1.5)
     k = 12
-    material.build_material(asset, plane, world_directions=k)  # no lights: the world alone
+    material.build_material(asset, plane, world_directions=k, mode="key_lights")  # no lights: the world alone
     img = _render(scene, tmp_path)
     dirs, weights = generator.world_directions_constant(k)
     radiance = 1.5 * np.array([0.2, 0.3, 0.5])
@@ -224,7 +224,7 @@ def test_world_directions_with_a_sun_and_the_pca_fallback(material, generator, t
     _constant_world(scene, (1.0, 1.0, 1.0), 0.5)
     wi = bs.inverse_stereographic(0.25, 0.5)
     bs.add_sun(scene, wi, strength=2.0)
-    material.build_material(asset, plane, representation="pca", world_directions=4)
+    material.build_material(asset, plane, representation="pca", world_directions=4, mode="key_lights")
     img = _render(scene, tmp_path)
     grid, n = pca_nodes.basis_grid(asset)
     dirs, weights = generator.world_directions_constant(4)
@@ -244,7 +244,7 @@ def test_world_directions_diffuse_like_equals_cycles_world(material, tmp_path):
     truth = _render(scene, tmp_path, "cycles")
     np.testing.assert_allclose(truth.mean(axis=(0, 1)), albedo * np.array([0.4, 0.6, 0.8]), rtol=1e-2)
     scene.cycles.samples = 1
-    material.build_material(_diffuse_like_asset(albedo), plane, world_directions=8)
+    material.build_material(_diffuse_like_asset(albedo), plane, world_directions=8, mode="key_lights")
     img = _render(scene, tmp_path, "model")
     np.testing.assert_allclose(img, np.broadcast_to(albedo * np.array([0.4, 0.6, 0.8]), img.shape), rtol=1e-3)
 
@@ -282,7 +282,7 @@ def test_world_directions_environment_texture_parity(material, generator, tmp_pa
     scene, plane, _ = bs.reset_scene(8)
     rgb = _env_pixels()
     _env_world(scene, rgb)
-    material.build_material(asset, plane, world_directions=8)
+    material.build_material(asset, plane, world_directions=8, mode="key_lights")
     img = _render(scene, tmp_path)
     dirs, weights, radiance = generator.world_directions_image(rgb, 8)
     assert 1 <= len(dirs) <= 8
@@ -310,7 +310,7 @@ def test_world_directions_environment_texture_against_cycles(material, tmp_path)
     scene.cycles.samples = 1024
     truth = _render(scene, tmp_path, "cycles")
     scene.cycles.samples = 1
-    material.build_material(_diffuse_like_asset(albedo), plane, world_directions=64)
+    material.build_material(_diffuse_like_asset(albedo), plane, world_directions=64, mode="key_lights")
     img = _render(scene, tmp_path, "model")
     err = np.abs(img.mean(axis=(0, 1)) - truth.mean(axis=(0, 1))) / truth.mean(axis=(0, 1))
     if os.environ.get("NBTF_PRINT_ERRORS"):
@@ -331,7 +331,7 @@ def test_world_directions_refusals(material):
     nt.links.new(sky.outputs[0], nt.nodes["Background"].inputs["Color"])
     n_mat = len(bpy.data.materials)
     with pytest.raises(material.MaterialError, match="constant world"):
-        material.build_material(asset, plane, world_directions=4)
+        material.build_material(asset, plane, world_directions=4, mode="key_lights")
     assert len(bpy.data.materials) == n_mat
 
 
@@ -351,7 +351,7 @@ def test_both_representations_switch(material, tmp_path):
     single_neural = _render_with(material, scene, plane, tmp_path, "neural", neural)
     single_pca = _render_with(material, scene, plane, tmp_path, "pca", pca, representation="pca")
 
-    mat = material.build_material(neural, plane, fallback_asset=pca)
+    mat = material.build_material(neural, plane, fallback_asset=pca, mode="key_lights")
     nodes = mat.node_tree.nodes
     assert {nd.bl_idname for nd in nodes} >= {"ShaderNodeScript", "ShaderNodeGroup", "ShaderNodeMixShader",
                                              "ShaderNodeValue"}
@@ -377,12 +377,12 @@ def test_both_representations_switch(material, tmp_path):
     # rebuilding is idempotent; the light linking covers both representations
     before = {name: len(getattr(bpy.data, name)) for name in ("materials", "images", "texts", "node_groups")}
     drivers = len(mat.node_tree.animation_data.drivers)
-    material.build_material(neural, plane, fallback_asset=pca)
+    material.build_material(neural, plane, fallback_asset=pca, mode="key_lights")
     assert {name: len(getattr(bpy.data, name)) for name in before} == before
     assert len(mat.node_tree.animation_data.drivers) == drivers
     assert plane.name in area.light_linking.receiver_collection.objects
     # back to one representation: the switch goes away
-    mat = material.build_material(neural, plane)
+    mat = material.build_material(neural, plane, mode="key_lights")
     assert material.SWITCH_PROP not in mat.keys() and mat["nbtf_representation"] == "neural"
     assert not any(nd.bl_idname == "ShaderNodeGroup" for nd in mat.node_tree.nodes)
     with pytest.raises(material.MaterialError):
@@ -423,7 +423,7 @@ def test_both_with_assets_of_the_same_name_keep_their_own_maps(material, tmp_pat
     scene, plane, _ = bs.reset_scene(8)
     wi = bs.inverse_stereographic(0.25, 0.25)
     bs.add_sun(scene, wi, strength=1.0)
-    mat = material.build_material(neural, plane, fallback_asset=pca)
+    mat = material.build_material(neural, plane, fallback_asset=pca, mode="key_lights")
     _assert_close(_render(scene, tmp_path, "n"), bs.reference(neural, wi, WO_TOP, 1.0))
     material.set_representation(mat, 1.0)
     grid, n = pca_nodes.basis_grid(pca)

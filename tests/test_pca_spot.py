@@ -88,7 +88,7 @@ def test_spot_is_accepted_by_the_fallback(material, pca_nodes):
     scene.cycles.shading_system = False
     spot = _add_spot(scene, (0.0, 0.0, 1.0))
     pca_nodes.check_lights([spot])  # no longer raises
-    mat = material.build_material(asset, plane, representation="pca")
+    mat = material.build_material(asset, plane, representation="pca", mode="key_lights")
     node = mat.node_tree.nodes["NBTF PCA"]
     for sock in ("Light0Position", "Light0Color", "Light0SpotDirection", "Light0SpotSize", "Light0SpotBlend"):
         assert sock in node.inputs
@@ -163,7 +163,7 @@ def test_spot_and_point_and_sun_together(material, pca_nodes, tmp_path):
     bs.add_point(scene, (-0.4, 0.3, 1.3), power=25.0)
     spot = _add_spot(scene, (0.2, 0.1, 1.2), rotation=(math.radians(-15.0), 0.0, 0.0), power=40.0,
                      size_deg=45.0, blend=0.4)
-    material.build_material(asset, plane, representation="pca")
+    material.build_material(asset, plane, representation="pca", mode="key_lights")
     img = _render(scene, tmp_path)
     grid, n = pca_nodes.basis_grid(asset)
     texels = bs.texel_centres(8, 8)
@@ -183,7 +183,7 @@ def test_both_representations_under_a_spot(material, pca_nodes, tmp_path):
     scene, plane, _ = bs.reset_scene(8)
     spot = _add_spot(scene, (-0.2, 0.25, 1.3), rotation=(0.0, math.radians(10.0), 0.0), power=50.0,
                      size_deg=60.0, blend=0.35)
-    mat = material.build_material(neural, plane, fallback_asset=pca)
+    mat = material.build_material(neural, plane, fallback_asset=pca, mode="key_lights")
     assert mat["nbtf_representation"] == "both"
     texels = bs.texel_centres(8, 8)
     ref_pca, atten = _spot_expectation(pca_nodes, pca, spot, texels)

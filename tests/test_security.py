@@ -358,7 +358,7 @@ def test_hostile_asset_names_compile_and_stay_out_of_the_shader(tmp_path):
     folder.mkdir()
     for i, name in enumerate(HOSTILE[:4]):
         asset = bs.random_asset(4, latent_dim=3, hidden=(8,), seed=i, name=name)
-        mat = material.build_material(asset, plane, image_dir=folder if i == 3 else None)
+        mat = material.build_material(asset, plane, image_dir=folder if i == 3 else None, mode="key_lights")
         src = bpy.data.texts[material.text_name(asset)].as_string()
         ok, messages = bpy_env.compile_osl_source(src)
         assert ok, messages
@@ -385,11 +385,11 @@ def test_long_names_of_different_assets_do_not_share_blender_data():
     base = "m" * 300
     a = bs.random_asset(4, latent_dim=3, hidden=(8,), seed=1, name=base + "A")
     b = bs.random_asset(4, latent_dim=3, hidden=(8,), seed=2, name=base + "B")
-    ma = material.build_material(a, plane)
+    ma = material.build_material(a, plane, mode="key_lights")
     la = np.array(bpy.data.images[ma.node_tree.nodes["NBTF Latents0"].image.name].pixels[:4])
     bpy.ops.mesh.primitive_plane_add(size=1.0, location=(3.0, 0.0, 0.0))
     other = bpy.context.active_object
-    mb = material.build_material(b, other)
+    mb = material.build_material(b, other, mode="key_lights")
     assert mb != ma
     assert ma.node_tree.nodes["NBTF Latents0"].image != mb.node_tree.nodes["NBTF Latents0"].image
     np.testing.assert_array_equal(np.array(ma.node_tree.nodes["NBTF Latents0"].image.pixels[:4]), la)

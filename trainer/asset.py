@@ -41,6 +41,7 @@ import zlib
 import numpy as np
 
 from .decoder import ACTIVATIONS, DecoderWeights
+from .lobes import LobeDecoderWeights, LobeLayout
 from .errors import AssetError, BTFFormatError, NBTFError, UsageError
 from .preprocess import LOG_EPS, LOG_MAX, LOG_MIN, STD_FLOOR, Whitening
 from .sampling import AngularSampling
@@ -81,6 +82,8 @@ class Asset:
     # PCA only, optional: mean and basis on the regular direction grid (see compute_pca_grid),
     # (k + 1, n*n, n*n, 3) float32; written by write_asset, read if present.
     pca_grid: np.ndarray | None = None
+    # Neural only, optional: the lobe decoder of closure mode (shares ``latents``); see trainer.lobes.
+    lobe_decoder: LobeDecoderWeights | None = None
 
     @property
     def k(self) -> int:
@@ -118,6 +121,8 @@ class Asset:
                 raise AssetError(where, "neural asset without decoder weights")
             if self.decoder.latent_dim != k:
                 raise AssetError(where, f"decoder expects {self.decoder.latent_dim} latents, maps hold {k}")
+            if self.lobe_decoder is not None and self.lobe_decoder.latent_dim != k:
+                raise AssetError(where, f"lobe decoder expects {self.lobe_decoder.latent_dim} latents, maps hold {k}")
         else:
             C = self.sampling.n_configs
             if self.pca_basis is None or np.shape(self.pca_basis) != (k, C, 3):
@@ -126,6 +131,8 @@ class Asset:
                 raise AssetError(where, f"PCA mean has shape {np.shape(self.pca_mean)}, expected ({C}, 3)")
             if not (np.all(np.isfinite(self.pca_basis)) and np.all(np.isfinite(self.pca_mean))):
                 raise AssetError(where, "PCA basis or mean holds NaN or Inf")
+        if self.lobe_decoder is not None and self.method != "neural":
+            raise AssetError(where, "a lobe decoder belongs to a neural asset only (it reads the latent maps)")
         if self.pca_grid is not None:
             if self.method != "pca":
                 raise AssetError(where, "a PCA grid atlas belongs to a PCA asset only")
@@ -199,6 +206,8 @@ def coefficient_counts(asset: Asset) -> dict:
     H, W, k = asset.height, asset.width, asset.k
     if asset.method == "neural":
         shared = asset.decoder.n_parameters
+        if asset.lobe_decoder is not None:
+            shared += asset.lobe_decoder.n_parameters
     else:
         shared = int(asset.pca_basis.size + asset.pca_mean.size)
     maps = H * W * (k + 6)
@@ -391,6 +400,13 @@ def _write_contents(asset: Asset, root: pathlib.Path, half) -> dict:
         _write_npz(root / "decoder.npz", asset.decoder.to_arrays())
         files["decoder"] = {"file": "decoder.npz", "arrays": [f"W{i}, b{i}" for i in range(len(asset.decoder.weights))],
                             "layout": "W{i}: (out, in) as torch.nn.Linear, b{i}: (out,), float32"}
+        if asset.lobe_decoder is not None:
+            lob = asset.lobe_decoder
+            _write_npz(root / "lobes.npz", lob.to_arrays())
+            files["lobe_decoder"] = {"file": "lobes.npz", **lob.architecture(),
+                                     "arrays": [f"W{i}, b{i}" for i in range(len(lob.weights))],
+                                     "layout_doc": "W{i}: (out, in) as torch.nn.Linear, b{i}: (out,), float32; "
+                                                   "outputs as trainer.lobes.LobeLayout.slices()"}
     else:
         arrays = {"basis": asset.pca_basis, "mean": asset.pca_mean}
         grid = _grid_for_export(asset)
@@ -690,7 +706,8 @@ def read_asset(path) -> Asset:
         if arch.get("hidden") != dec.hidden_widths:
             raise AssetError(dpath, f"hidden layer widths {dec.hidden_widths} disagree with the manifest's "
                                     f"architecture.hidden {arch.get('hidden')!r}")
-        asset = Asset(latents=latents, decoder=dec, **kw)
+        lobe = _read_lobe_decoder(root, files.get("lobe_decoder"), k) if "lobe_decoder" in files else None
+        asset = Asset(latents=latents, decoder=dec, lobe_decoder=lobe, **kw)
     else:
         coeffs = _read_map_group(root, files.get("pca_coeffs"), H, W, k, "pca_coeffs")
         pentry = files.get("pca_basis")
@@ -719,6 +736,31 @@ def read_asset(path) -> Asset:
     except NBTFError:
         raise
     return asset
+
+
+def _read_lobe_decoder(root: pathlib.Path, entry, k: int) -> LobeDecoderWeights:
+    """The optional lobe decoder: every field checked, errors name the file and the field."""
+    mpath = root / MANIFEST
+    if not isinstance(entry, dict):
+        raise AssetError(mpath, "files.lobe_decoder must be an object")
+    try:
+        layout = LobeLayout.from_json(entry.get("layout"))
+    except ValueError as exc:
+        raise AssetError(mpath, f"files.lobe_decoder.layout: {exc}") from None
+    act = entry.get("activation")
+    if act not in ACTIVATIONS:
+        raise AssetError(mpath, f"files.lobe_decoder.activation {act!r} unknown; known: {', '.join(ACTIVATIONS)}")
+    if entry.get("latent_dim") != k:
+        raise AssetError(mpath, f"files.lobe_decoder.latent_dim {entry.get('latent_dim')!r} != k={k}")
+    lpath = _safe_file(root, entry.get("file"), "lobe_decoder")
+    try:
+        dec = LobeDecoderWeights.from_arrays(_load_npz(lpath), k, layout, act)
+    except ValueError as exc:
+        raise AssetError(lpath, str(exc)) from None
+    if entry.get("hidden") != dec.hidden_widths:
+        raise AssetError(mpath, f"files.lobe_decoder.hidden {entry.get('hidden')!r} disagrees with the widths "
+                                f"{dec.hidden_widths} in {lpath.name}")
+    return dec
 
 
 def asset_files(path) -> list[pathlib.Path]:

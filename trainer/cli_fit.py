@@ -46,6 +46,13 @@ class FitOptions:
     name: str | None = None
     evaluate_holdout: bool = True      # evaluate the asset on the held-out configurations after the fit
     neural: dict = dataclasses.field(default_factory=dict)  # extra NeuralConfig fields (e.g. max_steps)
+    # Closure mode: a lobe decoder on the neural fit's latents, fitted after it (neural method only).
+    lobes: bool = True
+    lobe_share: float = 0.3            # fraction of max_minutes the lobe fit gets (the neural fit the rest)
+    lobe_layers: int = 2
+    lobe_width: int = 64
+    lobe_ramps: int = 3
+    lobe: dict = dataclasses.field(default_factory=dict)    # extra LobeConfig fields (e.g. max_steps)
     quiet: bool = False
 
     def validate(self) -> None:
@@ -61,6 +68,12 @@ class FitOptions:
             raise UsageError(f"--width must be at least 1, got {self.width}")
         if not (self.max_minutes > 0):
             raise UsageError(f"--max-minutes must be positive, got {self.max_minutes}")
+        if self.lobes and not (0.0 < self.lobe_share < 1.0):
+            raise UsageError(f"--lobe-share must be between 0 and 1 (exclusive), got {self.lobe_share}")
+        for key in ("lobe_layers", "lobe_width", "lobe_ramps"):
+            v = getattr(self, key)
+            if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < (1 if key == "lobe_width" else 0):
+                raise UsageError(f"--{key.replace('_', '-')} must be a non-negative integer, got {v!r}")
         from .decoder import ACTIVATIONS
         if self.activation not in ACTIVATIONS:
             raise UsageError(f"--activation {self.activation!r} unknown; choose one of {', '.join(ACTIVATIONS)}")
@@ -130,8 +143,9 @@ def fit_asset(dataset, method: str, options: FitOptions | None = None, log=None)
         except ImportError as exc:
             raise UsageError(f"--method neural needs torch and trainer.neural: {exc}") from None
         fields = {f.name for f in dataclasses.fields(NeuralConfig)}
+        neural_minutes = float(options.max_minutes) * ((1.0 - options.lobe_share) if options.lobes else 1.0)
         cfg_kw = dict(latent_dim=int(options.latent), hidden=[int(options.width)] * int(options.layers),
-                      activation=options.activation, max_minutes=float(options.max_minutes),
+                      activation=options.activation, max_minutes=neural_minutes,
                       seed=int(options.seed), checkpoint=options.checkpoint)
         unknown = set(options.neural) - fields
         if unknown:
@@ -148,6 +162,8 @@ def fit_asset(dataset, method: str, options: FitOptions | None = None, log=None)
         asset = Asset(latents=np.asarray(result.latents, np.float32), decoder=result.decoder, **common)
         fit_stats = dict(result.stats)
         fit_stats["config"] = config.to_json() if hasattr(config, "to_json") else dataclasses.asdict(config)
+        if options.lobes:
+            asset.lobe_decoder, fit_stats["lobes"] = _fit_lobes(train, hold, asset.latents, options, note, log)
     t_fit = time.perf_counter() - t1
     training = {
         "options": {**dataclasses.asdict(options), "method": method},
@@ -174,9 +190,42 @@ def fit_asset(dataset, method: str, options: FitOptions | None = None, log=None)
                                      f"{res['skipped_nonfinite']:,} non-finite values (NaN or Inf) in the "
                                      "source's held-out configurations; pass --sanitize to replace them by 0")
             training["sanitized_values"] += int(res["skipped_nonfinite"])
-        training["holdout"] = {k: res[k] for k in ("rmse", "rmse_preprocessed", "psnr", "relative_rmse", "n_samples")}
+        keys = ("rmse", "rmse_preprocessed", "psnr", "relative_rmse", "n_samples")
+        training["holdout"] = {k: res[k] for k in keys}
         note(f"held-out configurations: rmse {res['rmse']:.5g}, preprocessed {res['rmse_preprocessed']:.5g}")
+        if asset.lobe_decoder is not None:
+            res = evaluate_asset(asset, dataset.with_sampling_subset(hold_idx), closure=True)
+            training["holdout_closure"] = {k: res[k] for k in keys}
+            note(f"held-out configurations, closure mode: rmse {res['rmse']:.5g}, "
+                 f"preprocessed {res['rmse_preprocessed']:.5g}")
     return asset
+
+
+def _fit_lobes(train, hold, latents, options: FitOptions, note, log):
+    """The lobe decoder on the neural fit's latents (frozen, so the asset keeps one set of maps)."""
+    from .lobes_torch import LobeConfig, fit_lobes
+
+    fields = {f.name for f in dataclasses.fields(LobeConfig)}
+    unknown = set(options.lobe) - fields
+    if unknown:
+        raise UsageError(f"unknown lobe options: {', '.join(sorted(unknown))}")
+    kw = dict(latent_dim=int(options.latent), hidden=[int(options.lobe_width)] * int(options.lobe_layers),
+              activation=options.activation, ramps=int(options.lobe_ramps),
+              max_minutes=float(options.max_minutes) * options.lobe_share, seed=int(options.seed))
+    if "progress" in options.neural:
+        kw["progress"] = options.neural["progress"]
+    kw.update(options.lobe)
+    config = LobeConfig(**kw)
+    note(f"closure mode: lobe decoder {config.hidden}, {config.ramps} ramps + GGX, "
+         f"at most {config.max_minutes:g} min")
+    if log is not None:
+        log({"event": "stage", "message": "fitting the closure-mode lobes"})
+    val = (hold.values, hold.light_dirs, hold.view_dirs) if hold is not None else None
+    res = fit_lobes(train.values, train.light_dirs, train.view_dirs, train.whitening.mean, train.whitening.std,
+                    config, latents=latents, train_latents=False, val=val, log=log)
+    stats = {k: v for k, v in res.stats.items() if k != "history"}
+    stats["history"] = res.stats["history"][-50:]
+    return res.decoder, stats
 
 
 # -- commands -----------------------------------------------------------------------------------
@@ -195,6 +244,9 @@ def options_from_args(args) -> FitOptions:
     return FitOptions(latent=args.latent, layers=args.layers, width=args.width, activation=args.activation,
                       holdout=args.holdout, max_minutes=args.max_minutes, crop=parse_crop(args.crop),
                       seed=args.seed, sanitize=args.sanitize, checkpoint=getattr(args, "checkpoint", None),
+                      lobes=not getattr(args, "no_lobes", False), lobe_share=getattr(args, "lobe_share", 0.3),
+                      lobe_layers=getattr(args, "lobe_layers", 2), lobe_width=getattr(args, "lobe_width", 64),
+                      lobe_ramps=getattr(args, "lobe_ramps", 3),
                       name=pathlib.Path(args.out).stem)
 
 
@@ -257,12 +309,19 @@ def eval_command(args) -> int:
         dataset = dataset.crop(*crop)
     say(f"evaluating {args.asset} on {dataset.source}: {dataset.n_texels * dataset.n_configs:,} samples")
     res = evaluate_asset(asset, dataset)
+    if asset.lobe_decoder is not None:   # closure mode, under the same keys
+        say("evaluating closure mode (the lobe decoder)")
+        closure = evaluate_asset(asset, dataset, closure=True)
+        res["closure"] = {k: closure[k] for k in ("rmse", "rmse_preprocessed", "psnr", "relative_rmse", "mae",
+                                                  "n_samples", "seconds")}
     if args.json:
         _emit(res)
     else:
         for key in ("rmse", "rmse_preprocessed", "psnr", "relative_rmse", "compression_ratio", "bytes_on_disk"):
             print(f"{key:20s} {res[key]}")
         print(f"{'coefficients':20s} {res['coefficients']}")
+        for key, val in res.get("closure", {}).items():
+            print(f"{'closure ' + key:20s} {val}")
     return 0
 
 
@@ -332,6 +391,13 @@ def add_subcommands(subparsers) -> None:
     f.add_argument("--sanitize", action="store_true", help="replace NaN/Inf source values by 0 (counted)")
     f.add_argument("--overwrite", action="store_true")
     f.add_argument("--json", action="store_true")
+    f.add_argument("--no-lobes", action="store_true",
+                   help="neural: skip the closure-mode lobe decoder (the asset then renders only as exact key lights)")
+    f.add_argument("--lobe-share", type=float, default=0.3, metavar="F",
+                   help="fraction of --max-minutes for the closure-mode lobe decoder (default 0.3)")
+    f.add_argument("--lobe-layers", type=int, default=2, metavar="N", help="lobe decoder hidden layers")
+    f.add_argument("--lobe-width", type=int, default=64, metavar="W", help="lobe decoder units per hidden layer")
+    f.add_argument("--lobe-ramps", type=int, default=3, metavar="R", help="diffuse_ramp lobes (0..8)")
     f.add_argument("--progress-jsonl", action="store_true",
                    help="machine-readable progress: one JSON object per stderr line (used by the add-on)")
     f.set_defaults(func=fit_command)

@@ -125,12 +125,17 @@ def decoder_inputs(latents: np.ndarray, wi: np.ndarray, wo: np.ndarray) -> np.nd
     return np.concatenate([latents, si, so], axis=1)
 
 
-def evaluate(dec: DecoderWeights, latents: np.ndarray, wi: np.ndarray, wo: np.ndarray) -> np.ndarray:
-    """Raw decoder output (N, 3) in whitened log space, float64."""
-    h = decoder_inputs(latents, wi, wo)
-    last = len(dec.weights) - 1
-    for i, (w, b) in enumerate(zip(dec.weights, dec.biases)):
+def mlp_forward(weights, biases, activation_name: str, h: np.ndarray) -> np.ndarray:
+    """The MLP both decoders share: Linear layers (torch layout), the activation after all but the last."""
+    h = np.asarray(h, dtype=np.float64)
+    last = len(weights) - 1
+    for i, (w, b) in enumerate(zip(weights, biases)):
         h = h @ np.asarray(w, dtype=np.float64).T + np.asarray(b, dtype=np.float64)
         if i < last:
-            h = activation(h, dec.activation)
+            h = activation(h, activation_name)
     return h
+
+
+def evaluate(dec: DecoderWeights, latents: np.ndarray, wi: np.ndarray, wo: np.ndarray) -> np.ndarray:
+    """Raw decoder output (N, 3) in whitened log space, float64."""
+    return mlp_forward(dec.weights, dec.biases, dec.activation, decoder_inputs(latents, wi, wo))

@@ -78,8 +78,38 @@ class _NeuralBatch:
         return h.reshape(n, C, 3)
 
 
-def evaluate_asset(asset, dataset, rows: int | None = None, progress=None) -> dict:
-    """Metrics of ``asset`` against every sample of ``dataset`` (see the module docstring)."""
+class _LobeBatch:
+    """Closure mode's f_cos over (texels x configurations): the lobe decoder once per (texel, view)."""
+
+    def __init__(self, lobe_decoder, light_dirs: np.ndarray, view_dirs: np.ndarray):
+        self.dec = lobe_decoder
+        self.light = np.asarray(light_dirs, np.float64)
+        self.view = np.asarray(view_dirs, np.float64)
+        keys = np.round(self.view, 6)
+        self.views, self.inverse = np.unique(keys, axis=0, return_inverse=True)
+        self.inverse = self.inverse.reshape(-1)
+
+    def __call__(self, latents: np.ndarray, mean: np.ndarray) -> np.ndarray:
+        """latents (n, k), whitening means (n, 3) -> linear f_cos (n, C, 3) float32."""
+        from .lobes import evaluate_raw, lobe_params, reflectance  # noqa: PLC0415
+
+        n, C = latents.shape[0], self.light.shape[0]
+        out = np.empty((n, C, 3), dtype=np.float32)
+        for v in range(self.views.shape[0]):
+            cfg = np.flatnonzero(self.inverse == v)
+            wo = self.view[cfg[0]]
+            params = lobe_params(self.dec.layout, evaluate_raw(self.dec, latents, wo), mean)
+            for c in cfg:
+                out[:, c] = reflectance(params, self.light[c], wo)
+        return out
+
+
+def evaluate_asset(asset, dataset, rows: int | None = None, progress=None, closure: bool = False) -> dict:
+    """Metrics of ``asset`` against every sample of ``dataset`` (see the module docstring).
+
+    ``closure``: evaluate closure mode (the asset's lobe decoder) instead of the paper's decoder or PCA;
+    the same keys, ``"mode": "closure"``.
+    """
     if (dataset.height, dataset.width) != (asset.height, asset.width):
         raise UsageError(f"eval: {dataset.source or 'the source'} has {dataset.width} x {dataset.height} texels, "
                          f"the asset {asset.width} x {asset.height}; evaluate on the texel grid the asset was "
@@ -89,7 +119,14 @@ def evaluate_asset(asset, dataset, rows: int | None = None, progress=None) -> di
     light, view = dataset.sampling.light_dirs, dataset.sampling.view_dirs
     mask = horizon_mask(light, view).astype(np.float32)           # (C,)
     above = mask > 0
-    if asset.method == "pca":
+    lobes = None
+    if closure:
+        if getattr(asset, "lobe_decoder", None) is None:
+            raise UsageError(f"eval: {asset.path or asset.name} has no lobe decoder (closure mode); fit one with "
+                             "`python -m trainer fit` (lobes are on by default) or evaluate the exact key-light mode")
+        lobes = _LobeBatch(asset.lobe_decoder, light, view)
+        neural = None
+    elif asset.method == "pca":
         pmean, pbasis = pca_at_directions(asset, light, view)     # (C, 3), (k, C, 3)
         pmean, pbasis = pmean.astype(np.float32), pbasis.astype(np.float32)
         neural = None
@@ -103,12 +140,16 @@ def evaluate_asset(asset, dataset, rows: int | None = None, progress=None) -> di
     for y in range(0, H, rows):
         h = min(rows, H - y)
         ref = dataset.block(y, 0, h, W)                            # (h, W, C, 3)
-        if asset.method == "pca":
+        wh = Whitening(asset.whitening.mean[y:y + h], asset.whitening.std[y:y + h])
+        if lobes is not None:
+            pred_lin = lobes(asset.latents[y:y + h].reshape(h * W, -1),
+                             asset.whitening.mean[y:y + h].reshape(h * W, 3)).reshape(h, W, C, 3)
+            pred_w = wh.forward(pred_lin)
+        elif asset.method == "pca":
             pred_w = pmean + np.einsum("hwk,knc->hwnc", asset.pca_coeffs[y:y + h].astype(np.float32), pbasis)
         else:
             pred_w = neural(asset.latents[y:y + h].reshape(h * W, -1)).reshape(h, W, C, 3)
-        wh = Whitening(asset.whitening.mean[y:y + h], asset.whitening.std[y:y + h])
-        pred = wh.inverse(pred_w) * mask[None, None, :, None]
+        pred = (pred_lin if lobes is not None else wh.inverse(pred_w)) * mask[None, None, :, None]
         finite = np.isfinite(ref)
         nbad = int(ref.size - np.count_nonzero(finite))
         if nbad:
@@ -137,6 +178,7 @@ def evaluate_asset(asset, dataset, rows: int | None = None, progress=None) -> di
     return {
         "asset": str(asset.path) if asset.path is not None else asset.name,
         "method": asset.method,
+        "mode": "closure" if closure else asset.method,
         "k": asset.k,
         "source": dataset.source,
         "texels": [int(H), int(W)],

@@ -1,0 +1,293 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""Lobe decoder weights -> the OSL shader of closure mode (pure Python, no bpy).
+
+The shader implements ``trainer.lobes.evaluate`` up to the closures: it runs
+the lobe decoder once per shading point, applies the head
+(``trainer.lobes.lobe_params``) and returns the closures themselves, which
+Cycles evaluates for every light sample, world sample and bounce, with its own
+shadows, MIS, passes and light groups. No light is read: no drivers, no light
+linking, no ``trace``.
+
+Sockets:
+
+* ``Latents{g}`` / ``Latents{g}Alpha`` and ``StatsMean``: as the emission
+  shader (``osl.generator``: latent groups of 4, one RGBA float image each;
+  ``StatsMean`` the whitening mean, which sets each texel's colour scale).
+* ``Normal`` (default ``N``), ``Tangent`` (Tangent node, UV map) and
+  ``Bitangent``: the signed bitangent of the UV map, from a Normal Map node in
+  tangent space fed the colour (0.5, 1, 0.5). Its sign against ``n x t`` is the
+  UV map's handedness, so a mirrored UV island or a negative object scale
+  mirrors the BTF instead of turning it by 180 degrees. Zero: right-handed.
+* ``Rotation`` (radians) turns the frame about ``n`` like the emission shader.
+* Output ``BSDF``.
+
+The view direction ``wo = normalize(I)`` (Cycles' I points towards the viewer).
+Where it is below the shading normal's horizon the normal is bent first, with
+Cycles' own ``ensure_valid_specular_reflection`` (what Cycles does to the
+normals of its closures), so the decoder sees a valid view.
+
+Numerics: raw outputs are clamped to +-RAW_CLAMP (NaN -> 0) and every parameter
+leaves the head inside its range (colours >= 0 and finite, alpha in
+[ALPHA_MIN, ALPHA_MAX], axes unit length), so no NaN, Inf or negative weight
+reaches a closure.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+try:  # inside the extension package (Blender) or the test alias package
+    from ..trainer.lobes import (
+        ALPHA_MAX,
+        ALPHA_MIN,
+        COLOR_LOG_MAX,
+        COLOR_LOG_MIN,
+        RAMP_KNOTS,
+        RAW_CLAMP,
+        TILT_EPS,
+        TILT_S_MAX,
+        LobeDecoderWeights,
+    )
+except ImportError:  # `osl` imported as a top-level package (repository root on sys.path)
+    from trainer.lobes import (
+        ALPHA_MAX,
+        ALPHA_MIN,
+        COLOR_LOG_MAX,
+        COLOR_LOG_MIN,
+        RAMP_KNOTS,
+        RAW_CLAMP,
+        TILT_EPS,
+        TILT_S_MAX,
+        LobeDecoderWeights,
+    )
+
+from .generator import _activation_body, _array, _f, _param, latent_sockets, sanitize_identifier, sanitize_text
+
+MAX_COLOR = 1e6
+GGX_ETA = 1.5   # unused by Cycles' plain "ggx" reflection (no Fresnel), but the closure takes one
+
+
+@dataclasses.dataclass
+class ClosureShaderOptions:
+    shader_name: str = "nbtf_closures"
+    asset_name: str = ""
+
+
+_HELPERS = """\
+float nbtf_activation(float x)
+{
+    %(act)s
+}
+
+vector nbtf_normalize(vector d)
+{
+    float len = length(d);
+    if (!(len > 1e-12))
+        return vector(0.0);
+    return d / len;
+}
+
+float nbtf_raw(float x)
+{
+    return isnan(x) ? 0.0 : clamp(x, -%(raw_clamp)s, %(raw_clamp)s);
+}
+
+float nbtf_softplus(float x)
+{
+    return max(x, 0.0) + log(1.0 + exp(-fabs(x)));
+}
+
+float nbtf_sigmoid(float x)
+{
+    return 0.5 * (1.0 + tanh(0.5 * x));
+}
+
+/* A unit direction of the upper hemisphere from a tilt offset on the stereographic disc. */
+vector nbtf_tilt(float r0, float r1)
+{
+    float rho = sqrt(r0 * r0 + r1 * r1 + %(tilt_eps)s);
+    float f = %(tilt)s * tanh(rho) / rho;
+    float s0 = f * r0;
+    float s1 = f * r1;
+    float r2 = s0 * s0 + s1 * s1;
+    return vector(2.0 * s0, 2.0 * s1, 1.0 - r2) / (1.0 + r2);
+}
+
+float nbtf_finite(float x, float hi)
+{
+    if (isnan(x))
+        return 0.0;
+    return clamp(x, 0.0, hi);
+}
+
+/* Cycles' ensure_valid_specular_reflection (kernel/closure/bsdf_util.h): bend N so that the mirror
+   direction of the view I lies above the geometric normal Ng. */
+vector nbtf_valid_normal(vector Ngeo, vector Iv, vector Nsh)
+{
+    vector R = 2.0 * dot(Nsh, Iv) * Nsh - Iv;
+    float Iz = dot(Iv, Ngeo);
+    float threshold = min(0.9 * Iz, 0.01);
+    if (dot(Ngeo, R) >= threshold)
+        return Nsh;
+    vector X = Nsh - dot(Nsh, Ngeo) * Ngeo;
+    float lx = length(X);
+    X = lx > 1e-12 ? X / lx : Nsh;
+    float Ix = dot(Iv, X);
+    float a = Ix * Ix + Iz * Iz;
+    float b = 2.0 * (a + Iz * threshold);
+    float c = (threshold + Iz) * (threshold + Iz);
+    float disc = sqrt(max(b * b - 4.0 * a * c, 0.0));
+    float Nz2 = (Ix < 0.0) ? 0.25 * (b + disc) / a : 0.25 * (b - disc) / a;
+    float Nx = sqrt(max(1.0 - Nz2, 0.0));
+    float Nz = sqrt(max(Nz2, 0.0));
+    return Nx * X + Nz * Ngeo;
+}
+"""
+
+
+def generate_closure_shader(dec: LobeDecoderWeights, options: ClosureShaderOptions | None = None) -> str:
+    """OSL source of closure mode for ``dec`` (see the module docstring)."""
+    options = options or ClosureShaderOptions()
+    dec.validate()
+    layout = dec.layout
+    sl = layout.slices()
+    k = dec.latent_dim
+    shader = sanitize_identifier(options.shader_name)
+    widths = [k + 2] + [w.shape[0] for w in dec.weights]
+    max_width = max(widths)
+
+    params = []
+    for sock, typ, idx in latent_sockets(k):
+        which = ", ".join(str(i) for i in idx)
+        if typ == "color":
+            params.append(_param(f"color {sock} = color(0.0)",
+                                 f"Latents {which} (Image Texture Color; Non-Color float image)"))
+        else:
+            params.append(_param(f"float {sock} = 0.0", f"Latent {which} (Image Texture Alpha; Channel Packed)"))
+    params.append(_param("color StatsMean = color(0.0)", "Per-texel mean of the log ABRDF: the colour scale"))
+    params.append(_param("normal Normal = N", "Shading normal"))
+    params.append(_param("vector Tangent = vector(0.0)",
+                         "Tangent along the UV map's U (Tangent node, UV Map); zero: dPdu"))
+    params.append(_param("vector Bitangent = vector(0.0)",
+                         "Signed UV bitangent (Normal Map node, tangent space, colour 0.5 1 0.5); zero: right-handed"))
+    params.append(_param("float Rotation = 0.0", "Material rotation about the normal (radians)",
+                         'string unit = "radians"'))
+    params.append("    output closure color BSDF = 0")
+
+    out = ["// SPDX-License-Identifier: GPL-3.0-or-later",
+           "/* Neural BTF closure-mode shader, generated by osl/closure_shader.py: do not edit.",
+           f" * Asset: {sanitize_text(options.asset_name) or '(unnamed)'}",
+           f" * Lobe decoder: {k + 2} -> {' -> '.join(str(w) for w in dec.hidden_widths)} -> "
+           f"{layout.n_outputs}, activation {dec.activation}, {dec.n_parameters} parameters",
+           f" * Closures: {layout.ramps} diffuse_ramp"
+           + (", 1 microfacet ggx (anisotropic, tilted)" if layout.specular else "") + " */",
+           "",
+           _HELPERS % {"act": _activation_body(dec.activation), "raw_clamp": _f(RAW_CLAMP), "tilt": _f(TILT_S_MAX),
+                       "tilt_eps": _f(TILT_EPS)},
+           f"shader {shader}(", ",\n".join(params), ")", "{"]
+    body = []
+    for i, (w, b) in enumerate(zip(dec.weights, dec.biases)):
+        body.append(_array(f"W{i}", np.asarray(w)))
+        body.append(_array(f"b{i}", np.asarray(b)))
+    body.append(f"""
+    /* Shading normal, bent as Cycles bends its closures' normals when the view is below its horizon. */
+    vector ng = nbtf_normalize(Ng);
+    vector iv = nbtf_normalize(I);
+    vector n = nbtf_normalize(Normal);
+    if (length(n) == 0.0)
+        n = nbtf_normalize(N);
+    if (length(n) == 0.0)
+        n = ng;
+    if (dot(iv, ng) > 0.0)
+        n = nbtf_normalize(nbtf_valid_normal(ng, iv, n));
+    /* Tangent frame (t, b, n), b = sign * (n x t): the sign is the UV map's handedness. */
+    vector t = nbtf_normalize(Tangent - n * dot(n, Tangent));
+    if (length(t) == 0.0)
+        t = nbtf_normalize(dPdu - n * dot(n, dPdu));
+    if (length(t) == 0.0) {{
+        vector a = fabs(n[0]) < 0.9 ? vector(1.0, 0.0, 0.0) : vector(0.0, 1.0, 0.0);
+        t = nbtf_normalize(a - n * dot(n, a));
+    }}
+    float handed = dot(cross(n, t), Bitangent) < 0.0 ? -1.0 : 1.0;
+    float cr = cos(Rotation);
+    float sr = sin(Rotation);
+    vector bt = handed * cross(n, t);
+    vector tr = cr * t - sr * bt;
+    bt = handed * cross(n, tr);
+    t = tr;
+
+    vector wo = vector(dot(iv, t), dot(iv, bt), dot(iv, n));
+    float woz = max(wo[2], 0.0);
+    float x[{max_width}];
+    float y[{max_width}];""")
+    for sock, typ, idx in latent_sockets(k):
+        if typ == "color":
+            for c, j in enumerate(idx):
+                body.append(f"    x[{j}] = {sock}[{c}];")
+        else:
+            body.append(f"    x[{idx[0]}] = {sock};")
+    body.append(f"""    {{
+        vector u = nbtf_normalize(wo);
+        float z = max(u[2], 0.0);
+        x[{k}] = u[0] / (1.0 + z);
+        x[{k + 1}] = u[1] / (1.0 + z);
+    }}""")
+    src, dst = "x", "y"
+    n_layers = len(dec.weights)
+    for i in range(n_layers):
+        nin, nout = widths[i], widths[i + 1]
+        value = "nbtf_activation(acc)" if i < n_layers - 1 else "nbtf_raw(acc)"
+        body.append(f"""    for (int o = 0; o < {nout}; ++o) {{ /* layer {i}: {nin} -> {nout} */
+        float acc = b{i}[o];
+        int row = o * {nin};
+        for (int i = 0; i < {nin}; ++i)
+            acc += W{i}[row + i] * {src}[i];
+        {dst}[o] = {value};
+    }}""")
+        src, dst = dst, src
+    body.append(f"""
+    color scale = color(0.0);
+    for (int c = 0; c < 3; ++c) {{
+        float m = isnan(StatsMean[c]) ? {_f(COLOR_LOG_MIN)} : StatsMean[c];
+        scale[c] = exp(clamp(m, {_f(COLOR_LOG_MIN)}, {_f(COLOR_LOG_MAX)}));
+    }}
+    closure color result = 0;
+    if (woz > 0.0) {{""")
+    for r in range(layout.ramps):
+        ks = sl[f"ramp{r}_knots"]
+        body.append("    {")
+        if r == 0:
+            body.append("        vector axis = n;")
+        else:
+            ts = sl[f"ramp{r}_tilt"]
+            body.append(f"        vector a = nbtf_tilt({src}[{ts.start}], {src}[{ts.start + 1}]);")
+            body.append("        vector axis = nbtf_normalize(a[0] * t + a[1] * bt + a[2] * n);")
+        body.append(f"        color knots[{RAMP_KNOTS}];")
+        body.append(f"        for (int j = 0; j < {RAMP_KNOTS}; ++j)")
+        body.append("            for (int c = 0; c < 3; ++c)")
+        body.append(f"                knots[j][c] = nbtf_finite(nbtf_softplus({src}[{ks.start} + 3 * j + c]) "
+                    f"* scale[c], {_f(MAX_COLOR)});")
+        body.append("        result += diffuse_ramp(axis, knots);")
+        body.append("    }")
+    if layout.specular:
+        tint, alpha, tilt = sl["ggx_tint"], sl["ggx_alpha"], sl["ggx_tilt"]
+        body.append(f"""    {{
+        vector m = nbtf_tilt({src}[{tilt.start}], {src}[{tilt.start + 1}]);
+        /* anisotropy axis: the frame's x made orthogonal to the lobe normal */
+        vector tl = nbtf_normalize(vector(1.0, 0.0, 0.0) - m * m[0]);
+        vector mw = nbtf_normalize(m[0] * t + m[1] * bt + m[2] * n);
+        vector tw = nbtf_normalize(tl[0] * t + tl[1] * bt + tl[2] * n);
+        float ax = {_f(ALPHA_MIN)} + {_f(ALPHA_MAX - ALPHA_MIN)} * nbtf_sigmoid({src}[{alpha.start}]);
+        float ay = {_f(ALPHA_MIN)} + {_f(ALPHA_MAX - ALPHA_MIN)} * nbtf_sigmoid({src}[{alpha.start + 1}]);
+        color tint = color(0.0);
+        for (int c = 0; c < 3; ++c)
+            tint[c] = nbtf_finite(nbtf_softplus({src}[{tint.start} + c]) * scale[c], {_f(MAX_COLOR)});
+        result += tint * microfacet("ggx", mw, tw, ax, ay, {_f(GGX_ETA)}, 0);
+    }}""")
+    body.append("    }")
+    body.append("    BSDF = result;")
+    out.extend(body)
+    out.append("}")
+    return "\n".join(out) + "\n"

@@ -1,0 +1,389 @@
+"""torch twin of the lobe decoder (``trainer.lobes``) and its fit.
+
+``LobeDecoder`` is the MLP ``[latent, stereographic(wo)] -> raw``; ``lobe_params``
+and ``reflectance`` are the head and the closure sum of ``trainer.lobes``, in
+torch (closures from ``trainer.closures_torch``, Cycles' own formulas). The
+tests check module, head and closures against the numpy reference.
+
+``fit_lobes`` fits the lobe decoder (and, unless they are given and frozen,
+the per-texel latents) to whitened log values, the same loss as the paper's
+decoder: ``(log(f_cos + LOG_EPS) - mean) / std`` against the prepared data, so
+closure mode's RMSEs use the same keys and units as neural and PCA.
+
+Training draws (texel, view) pairs and, for each, ``lights_per_view``
+configurations with that view where the sampling is a product (UBO2014, grid):
+the decoder runs once per (texel, view) as it does once per shading point in
+the shader, and every light of the batch reuses its closures.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+import time
+from collections.abc import Callable
+
+import numpy as np
+import torch
+from torch import nn
+
+from . import closures_torch as ct
+from .errors import UsageError
+from .lobes import (
+    ALPHA_MAX,
+    ALPHA_MIN,
+    COLOR_LOG_MAX,
+    COLOR_LOG_MIN,
+    RAMP_KNOTS,
+    RAW_CLAMP,
+    TILT_EPS,
+    TILT_S_MAX,
+    LobeDecoderWeights,
+    LobeLayout,
+)
+from .models import _activate, stereographic
+from .neural import lr_at
+from .preprocess import LOG_EPS
+from .progress import progress
+from .threads import configure_torch_threads
+
+
+class LobeDecoder(nn.Module):
+    """MLP ``[latent (k), stereographic(wo) (2)] -> raw (layout.n_outputs)``; see ``trainer.lobes``."""
+
+    def __init__(self, latent_dim: int, layout: LobeLayout, hidden=(64, 64), activation: str = "relu"):
+        super().__init__()
+        self.latent_dim = int(latent_dim)
+        self.layout = layout
+        self.hidden = [int(h) for h in hidden]
+        self.activation = activation
+        widths = [self.latent_dim + 2, *self.hidden, layout.n_outputs]
+        self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in zip(widths[:-1], widths[1:]))
+
+    def forward(self, inputs: torch.Tensor) -> torch.Tensor:
+        h = inputs
+        last = len(self.layers) - 1
+        for i, layer in enumerate(self.layers):
+            h = layer(h)
+            if i < last:
+                h = _activate(h, self.activation)
+        return h
+
+    def raw(self, latents: torch.Tensor, wo: torch.Tensor) -> torch.Tensor:
+        so = stereographic(wo.to(latents.dtype))
+        if so.dim() == 1:
+            so = so.expand(latents.shape[0], 2)
+        return self(torch.cat([latents, so], dim=1))
+
+    def to_weights(self) -> LobeDecoderWeights:
+        ws = [layer.weight.detach().cpu().numpy().astype(np.float32, copy=True) for layer in self.layers]
+        bs = [layer.bias.detach().cpu().numpy().astype(np.float32, copy=True) for layer in self.layers]
+        return LobeDecoderWeights(self.latent_dim, self.layout, ws, bs, self.activation)
+
+    @classmethod
+    def from_weights(cls, dec: LobeDecoderWeights) -> LobeDecoder:
+        module = cls(dec.latent_dim, dec.layout, dec.hidden_widths, dec.activation)
+        with torch.no_grad():
+            for layer, w, b in zip(module.layers, dec.weights, dec.biases):
+                layer.weight.copy_(torch.as_tensor(np.asarray(w, dtype=np.float32)))
+                layer.bias.copy_(torch.as_tensor(np.asarray(b, dtype=np.float32)))
+        return module
+
+
+def inverse_stereographic(s: torch.Tensor) -> torch.Tensor:
+    r2 = (s * s).sum(-1, keepdim=True)
+    return torch.cat([2.0 * s, 1.0 - r2], dim=-1) / (1.0 + r2)
+
+
+def tilt(r: torch.Tensor) -> torch.Tensor:
+    rho = torch.sqrt((r * r).sum(-1, keepdim=True) + TILT_EPS)
+    return inverse_stereographic(TILT_S_MAX * r * (torch.tanh(rho) / rho))
+
+
+def tangent_for(normal: torch.Tensor) -> torch.Tensor:
+    t = -normal * normal[..., 0:1]
+    t = t + torch.nn.functional.pad(torch.ones_like(normal[..., :1]), (0, 2))
+    return t / torch.linalg.vector_norm(t, dim=-1, keepdim=True).clamp_min(1e-12)
+
+
+def lobe_params(layout: LobeLayout, raw: torch.Tensor, mean: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Twin of ``trainer.lobes.lobe_params``."""
+    raw = torch.nan_to_num(raw, nan=0.0).clamp(-RAW_CLAMP, RAW_CLAMP)
+    scale = torch.exp(torch.nan_to_num(mean, nan=COLOR_LOG_MIN).clamp(COLOR_LOG_MIN, COLOR_LOG_MAX))
+    sl = layout.slices()
+    n = raw.shape[0]
+    sp = torch.nn.functional.softplus
+    out: dict[str, torch.Tensor] = {}
+    if layout.ramps:
+        axes, colors = [], []
+        for r in range(layout.ramps):
+            if r == 0:
+                axes.append(torch.tensor([0.0, 0.0, 1.0], dtype=raw.dtype).expand(n, 3))
+            else:
+                axes.append(tilt(raw[:, sl[f"ramp{r}_tilt"]]))
+            knots = sp(raw[:, sl[f"ramp{r}_knots"]]).reshape(n, RAMP_KNOTS, 3)
+            colors.append(knots * scale[:, None, :])
+        out["ramp_axes"] = torch.stack(axes, dim=1)
+        out["ramp_colors"] = torch.stack(colors, dim=1)
+    if layout.specular:
+        m = tilt(raw[:, sl["ggx_tilt"]])
+        out["ggx_normal"] = m
+        out["ggx_tangent"] = tangent_for(m)
+        out["ggx_alpha"] = ALPHA_MIN + (ALPHA_MAX - ALPHA_MIN) * torch.sigmoid(raw[:, sl["ggx_alpha"]])
+        out["ggx_tint"] = sp(raw[:, sl["ggx_tint"]]) * scale
+    return out
+
+
+def reflectance(params: dict[str, torch.Tensor], wi: torch.Tensor, wo: torch.Tensor) -> torch.Tensor:
+    """Twin of ``trainer.lobes.reflectance``: f_cos (N, 3); directions (N, 3) in the tangent frame."""
+    some = params.get("ramp_axes", params.get("ggx_normal"))
+    n = some.shape[0]
+    wi = wi.to(some.dtype).expand(n, 3)
+    wo = wo.to(some.dtype).expand(n, 3)
+    ng = torch.tensor([0.0, 0.0, 1.0], dtype=some.dtype).expand(n, 3)
+    f = torch.zeros((n, 3), dtype=some.dtype)
+    if "ramp_axes" in params:
+        for r in range(params["ramp_axes"].shape[1]):
+            f = f + ct.diffuse_ramp(params["ramp_axes"][:, r], params["ramp_colors"][:, r], wi, wo, ng)
+    if "ggx_normal" in params:
+        a = params["ggx_alpha"]
+        g = ct.microfacet_ggx(params["ggx_normal"], params["ggx_tangent"], a[:, 0], a[:, 1], wi, wo, ng)
+        f = f + params["ggx_tint"] * g[:, None]
+    above = (wi[:, 2] > 0.0) & (wo[:, 2] > 0.0)
+    f = torch.nan_to_num(f, nan=0.0, posinf=0.0)
+    return torch.where(above[:, None], f, torch.zeros_like(f))
+
+
+def whitened_log(f: torch.Tensor, mean: torch.Tensor, std: torch.Tensor) -> torch.Tensor:
+    """The loss space of every fit: ``(log(max(f, 0) + LOG_EPS) - mean) / std`` (``preprocess``)."""
+    return (torch.log(f.clamp_min(0.0) + LOG_EPS) - mean) / std
+
+
+# -- fitting --------------------------------------------------------------------------------------------
+@dataclasses.dataclass
+class LobeConfig:
+    """Everything that defines a lobe fit; saved in the asset's manifest."""
+
+    latent_dim: int = 8
+    hidden: list[int] = dataclasses.field(default_factory=lambda: [64, 64])
+    activation: str = "relu"
+    ramps: int = 3
+    specular: bool = True
+    batch_views: int = 2048          # (texel, view) pairs per step
+    lights_per_view: int = 8         # configurations per pair (product samplings)
+    lr: float = 1e-2
+    latent_lr_scale: float = 3.0
+    warmup_steps: int = 100
+    final_lr_ratio: float = 0.05
+    latent_init_std: float = 0.1
+    max_minutes: float = 2.0
+    max_steps: int | None = None
+    val_every: int = 200
+    val_samples: int = 65536
+    seed: int = 0
+    threads: int | None = None
+    progress: bool = True
+
+    def validate(self) -> None:
+        from .decoder import ACTIVATIONS
+        if self.activation not in ACTIVATIONS:
+            raise UsageError(f"lobes: unknown activation {self.activation!r}; known: {', '.join(ACTIVATIONS)}")
+        if self.latent_dim < 1 or any(int(h) < 1 for h in self.hidden):
+            raise UsageError(f"lobes: latent_dim and widths must be >= 1, got {self.latent_dim}, {self.hidden}")
+        try:
+            LobeLayout(int(self.ramps), bool(self.specular))
+        except ValueError as exc:
+            raise UsageError(str(exc)) from None
+        if self.batch_views < 1 or self.lights_per_view < 1:
+            raise UsageError("lobes: batch_views and lights_per_view must be >= 1")
+        if not (self.lr > 0 and math.isfinite(self.lr)):
+            raise UsageError(f"lobes: learning rate must be positive, got {self.lr}")
+        if not (self.max_minutes > 0):
+            raise UsageError(f"lobes: max_minutes must be positive, got {self.max_minutes}")
+        if self.max_steps is not None and self.max_steps < 0:
+            raise UsageError(f"lobes: max_steps must be >= 0, got {self.max_steps}")
+
+    def to_json(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["hidden"] = [int(h) for h in self.hidden]
+        return d
+
+
+@dataclasses.dataclass
+class LobeResult:
+    latents: np.ndarray              # (H, W, k) float32 (the given ones when frozen)
+    decoder: LobeDecoderWeights
+    stats: dict
+
+
+def _view_groups(view_dirs: np.ndarray) -> list[np.ndarray]:
+    """Configuration indices grouped by identical view direction (rounded to 1e-6)."""
+    keys = np.round(np.asarray(view_dirs, np.float64), 6)
+    _, inverse = np.unique(keys, axis=0, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    order = np.argsort(inverse, kind="stable")
+    bounds = np.flatnonzero(np.diff(inverse[order])) + 1
+    return np.split(order, bounds)
+
+
+def fit_lobes(train: np.ndarray, light_dirs: np.ndarray, view_dirs: np.ndarray, mean: np.ndarray,
+              std: np.ndarray, config: LobeConfig | None = None, latents: np.ndarray | None = None,
+              train_latents: bool | None = None, val=None,
+              log: Callable[[dict], None] | None = None) -> LobeResult:
+    """Fit the lobe decoder to whitened log values ``train`` (H, W, C, 3).
+
+    ``mean``, ``std`` (H, W, 3): the whitening of ``train``. ``latents`` (H, W, k): start from these
+    (e.g. a neural fit's); they stay fixed unless ``train_latents`` (default: trained when not given).
+    ``val``: ``(values (H, W, Cv, 3), light_dirs, view_dirs)`` or None: its loss is reported, and the
+    best decoder on it is kept.
+    """
+    config = copy.deepcopy(config) if config is not None else LobeConfig()
+    if latents is not None:
+        config.latent_dim = int(np.asarray(latents).shape[-1])
+    config.validate()
+    train = np.asarray(train, dtype=np.float32)
+    if train.ndim != 4 or train.shape[3] != 3:
+        raise UsageError(f"lobes: training values must be (H, W, C, 3), got {train.shape}")
+    H, W, C, _ = train.shape
+    T = H * W
+    light_dirs = np.asarray(light_dirs, np.float64).reshape(-1, 3)
+    view_dirs = np.asarray(view_dirs, np.float64).reshape(-1, 3)
+    if light_dirs.shape[0] != C or view_dirs.shape[0] != C:
+        raise UsageError(f"lobes: {C} configurations but {light_dirs.shape[0]} light / {view_dirs.shape[0]} "
+                         "view directions")
+    threads = configure_torch_threads(config.threads)
+    emit = log or (lambda record: None)
+    torch.manual_seed(config.seed)
+    rng = np.random.default_rng(config.seed)
+    layout = LobeLayout(int(config.ramps), bool(config.specular))
+    decoder = LobeDecoder(config.latent_dim, layout, config.hidden, config.activation)
+    if train_latents is None:
+        train_latents = latents is None
+    if latents is None:
+        gen = torch.Generator().manual_seed(config.seed)
+        lat = torch.randn(T, config.latent_dim, generator=gen) * config.latent_init_std
+    else:
+        lat = torch.as_tensor(np.asarray(latents, np.float32).reshape(T, -1)).clone()
+    groups = [{"params": list(decoder.parameters()), "lr_scale": 1.0}]
+    if train_latents:
+        lat = nn.Parameter(lat)
+        groups.append({"params": [lat], "lr_scale": config.latent_lr_scale})
+    optimizer = torch.optim.Adam(groups, lr=config.lr)
+
+    data = torch.from_numpy(np.ascontiguousarray(train.reshape(T, C, 3)))
+    mean_t = torch.as_tensor(np.asarray(mean, np.float32).reshape(T, 3))
+    std_t = torch.as_tensor(np.asarray(std, np.float32).reshape(T, 3))
+    li = torch.as_tensor(light_dirs, dtype=torch.float32)
+    vi = torch.as_tensor(view_dirs, dtype=torch.float32)
+    groups_by_view = _view_groups(view_dirs)
+    n_views = len(groups_by_view)
+    counts = np.array([g.size for g in groups_by_view])
+    padded = np.stack([g[np.arange(counts.max()) % g.size] for g in groups_by_view])  # (V, maxL)
+    padded_t = torch.from_numpy(padded)
+    counts_t = torch.from_numpy(counts)
+
+    val_data = None
+    if val is not None and np.asarray(val[0]).shape[2] > 0:
+        vvals = np.asarray(val[0], np.float32).reshape(T, -1, 3)
+        vrng = np.random.default_rng([config.seed, 1])
+        n = min(config.val_samples, vvals.shape[0] * vvals.shape[1])
+        vt = vrng.integers(0, T, size=n)
+        vc = vrng.integers(0, vvals.shape[1], size=n)
+        val_data = (torch.from_numpy(vt), torch.as_tensor(np.asarray(val[1], np.float32)[vc]),
+                    torch.as_tensor(np.asarray(val[2], np.float32)[vc]), torch.from_numpy(vvals[vt, vc]))
+
+    def predict(texels, wi, wo):
+        z = lat[texels]
+        raw = decoder.raw(z, wo)
+        return whitened_log(reflectance(lobe_params(layout, raw, mean_t[texels]), wi, wo), mean_t[texels],
+                            std_t[texels])
+
+    @torch.no_grad()
+    def validate() -> float | None:
+        if val_data is None:
+            return None
+        t, wi, wo, target = val_data
+        total = 0.0
+        for s in range(0, t.numel(), 16384):
+            total += float(((predict(t[s:s + 16384], wi[s:s + 16384], wo[s:s + 16384])
+                             - target[s:s + 16384]) ** 2).sum())
+        return total / (t.numel() * 3)
+
+    budget = config.max_minutes * 60.0
+    total_steps = config.max_steps
+    t0 = time.perf_counter()
+    step, history, best, best_state = 0, [], math.inf, None
+    losses: list[float] = []
+    bar = progress(total=config.max_steps if config.max_steps is not None else int(budget), desc="lobes",
+                   enabled=config.progress, unit="step" if config.max_steps is not None else "s")
+    bar_pos, last_report = 0, t0
+    L = config.lights_per_view
+    stopped = "max_steps" if config.max_steps is not None else "max_minutes"
+    while True:
+        elapsed = time.perf_counter() - t0
+        if config.max_steps is not None and step >= config.max_steps:
+            break
+        if config.max_steps is None and elapsed >= budget:
+            break
+        if config.max_steps is None:
+            total_steps = int(step + (budget - elapsed) * step / elapsed) if step >= 20 else 10 * config.warmup_steps
+        lr = lr_at(step, config.lr, config.warmup_steps, max(total_steps, 1), config.final_lr_ratio)
+        for g in optimizer.param_groups:
+            g["lr"] = lr * g["lr_scale"]
+        B = config.batch_views
+        texels = torch.from_numpy(rng.integers(0, T, size=B))
+        views = torch.from_numpy(rng.integers(0, n_views, size=B))
+        pick = (torch.from_numpy(rng.random((B, L))) * counts_t[views, None]).long()
+        cfg = padded_t[views[:, None], pick]                                  # (B, L) configuration indices
+        wo = vi[cfg[:, 0]]
+        raw = decoder.raw(lat[texels], wo)
+        params = lobe_params(layout, raw, mean_t[texels])
+        rep = {k: v.repeat_interleave(L, dim=0) for k, v in params.items()}
+        tex_rep = texels.repeat_interleave(L)
+        flat_cfg = cfg.reshape(-1)
+        f = reflectance(rep, li[flat_cfg], vi[flat_cfg])
+        pred = whitened_log(f, mean_t[tex_rep], std_t[tex_rep])
+        loss = ((pred - data[tex_rep, flat_cfg]) ** 2).mean()
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        step += 1
+        value = float(loss.detach())
+        if not math.isfinite(value):
+            raise UsageError(f"lobes: training diverged at step {step} (loss {value}); lower the learning rate")
+        losses.append(value)
+        if step % config.val_every == 0:
+            v = validate()
+            history.append([round(time.perf_counter() - t0, 3), step, float(np.mean(losses)), v])
+            losses = []
+            if v is not None and v < best:
+                best = v
+                best_state = (copy.deepcopy(decoder.state_dict()), lat.detach().clone())
+            emit({"event": "val", "step": step, "seconds": history[-1][0], "train_loss": history[-1][2],
+                  "val_loss": v})
+        now = time.perf_counter()
+        if now - last_report >= 0.5:
+            last_report = now
+            pos = step if config.max_steps is not None else min(int(now - t0), int(budget))
+            bar.update(pos - bar_pos)
+            bar_pos = pos
+            bar.set_postfix(loss=f"{value:.4g}", lr=f"{lr:.2g}")
+            emit({"event": "progress", "step": step, "seconds": round(now - t0, 3), "train_loss": value,
+                  "lr": lr, "eta_s": round(max(budget - (now - t0), 0.0), 1), "stage": "lobes"})
+    v = validate()
+    history.append([round(time.perf_counter() - t0, 3), step, float(np.mean(losses)) if losses else None, v])
+    if v is not None and v < best:
+        best, best_state = v, None
+    if best_state is not None:
+        decoder.load_state_dict(best_state[0])
+        with torch.no_grad():
+            lat.data.copy_(best_state[1]) if isinstance(lat, nn.Parameter) else None
+    bar.close()
+    stats = {"steps": step, "seconds": time.perf_counter() - t0, "stopped": stopped, "threads": threads,
+             "train_loss": history[-1][2], "best_val_loss": best if math.isfinite(best) else None,
+             "history": history, "latents_trained": bool(train_latents),
+             "decoder_parameters": int(sum(p.numel() for p in decoder.parameters())), "config": config.to_json()}
+    emit({"event": "done", "stage": "lobes", "steps": step})
+    out_lat = lat.detach().numpy().reshape(H, W, -1).astype(np.float32)
+    return LobeResult(out_lat, decoder.to_weights(), stats)
