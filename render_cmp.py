@@ -39,7 +39,7 @@ if str(ROOT) not in sys.path:  # running as a script, not as the extension
 
 import numpy as np  # noqa: E402
 
-METHODS = ("reference", "neural", "pca", "lambert")
+METHODS = ("reference", "closure", "neural", "pca", "lambert")
 AOVS = ("uv", "normal", "tangent", "incoming")
 PACKAGE_ALIAS = "neural_btf"
 
@@ -57,7 +57,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="render_cmp.py", description="render one scene with each BTF representation")
     p.add_argument("--src", help="BTF source (image folder, .btf, .zip, .binary); default: the embedded fabric")
     p.add_argument("--asset", action="append", default=[], help="a .nbtf asset (repeatable)")
-    p.add_argument("--methods", default="reference,neural,pca,lambert",
+    p.add_argument("--methods", default="reference,closure,neural,pca,lambert",
                    help=f"comma-separated subset of {', '.join(METHODS)}")
     p.add_argument("--samples", type=int, default=16)
     p.add_argument("--resolution", default="256x192", help="WxH pixels")
@@ -121,8 +121,8 @@ def validate(args) -> dict:
             assets.append(asset_mod.read_asset(a))
         except errors_mod.NBTFError as exc:
             raise CmpError(f"cannot use asset: {exc}") from None
-    if any(m in methods for m in ("neural", "pca")) and not assets:
-        methods = [m for m in methods if m not in ("neural", "pca")]
+    if any(m in methods for m in ("closure", "neural", "pca")) and not assets:
+        methods = [m for m in methods if m not in ("closure", "neural", "pca")]
     out = pathlib.Path(args.out).resolve()
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -581,7 +581,11 @@ def pareto_plot(out: pathlib.Path, renders: list[dict]) -> str | None:
 def plan(cfg) -> list[dict]:
     items = []
     for m in cfg["methods"]:
-        if m in ("neural", "pca"):
+        if m == "closure":   # closure mode: the neural assets' lobe decoders, lit by Cycles
+            for a in cfg["assets"]:
+                if a.method == "neural" and a.lobe_decoder is not None:
+                    items.append({"method": m, "label": f"closure({a.latents.shape[-1]}) {a.name}", "asset": a})
+        elif m in ("neural", "pca"):
             for a in cfg["assets"]:
                 if a.method == m:
                     k = a.latents.shape[-1] if a.latents is not None else a.pca_coeffs.shape[-1]
@@ -661,6 +665,10 @@ def run(argv: list[str]) -> int:
                     # the BTF materials exclude the cloth from the key light (they add it themselves);
                     # the diffuse BSDF needs Cycles to light it
                     light.light_linking.receiver_collection = None
+                elif it["method"] == "closure":
+                    material_mod = material_mod or addon_module("blender_addon.material")
+                    # Cycles lights it (the sun, the world); the builder drops our key-light linking
+                    mat = material_mod.build_material(it["asset"], obj, mode="closure", uv_scale=1.0)
                 else:
                     material_mod = material_mod or addon_module("blender_addon.material")
                     # the cloth's UVs already carry the tiling, so the material uses them as they are

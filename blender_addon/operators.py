@@ -111,8 +111,11 @@ def describe_asset_into(settings, path: str):
     return asset
 
 
-def modeled_lights(scene, settings) -> list:
-    """The lights the material models: the collection's (else the scene's), key light first, at most max."""
+def modeled_lights(scene, settings, lighting_mode: str | None = None) -> list:
+    """The lights the material models: the collection's (else the scene's), key light first, at most max.
+
+    ``lighting_mode`` (default: the settings') CLOSURE models none: Cycles lights the closures."""
+    lighting_mode = lighting_mode or settings.lighting_mode
     from .material import scene_lights  # noqa: PLC0415
     if settings.light_collection is not None:
         lights = sorted((o for o in settings.light_collection.all_objects if o.type == "LIGHT" and not o.hide_render),
@@ -124,9 +127,9 @@ def modeled_lights(scene, settings) -> list:
         key = max(lights, key=lambda o: o.data.energy)
     if key is not None:
         lights = [key] + [o for o in lights if o != key]
-    if settings.lighting_mode == "CLOSURE":   # Cycles lights it: nothing is modeled
+    if lighting_mode == "CLOSURE":   # Cycles lights it: nothing is modeled
         return []
-    if settings.lighting_mode == "KEY_CLOSURE":
+    if lighting_mode == "KEY_CLOSURE":
         return lights[:1]
     return lights[:settings.max_lights]
 
@@ -207,9 +210,12 @@ def build_for(context, obj, settings, slot: int | None = None):
     mode = properties.MODE_ARGUMENT[settings.lighting_mode]
     world = settings.world_directions if settings.lighting_mode == "KEY_LIGHTS" else 0
     if mode == material_mod.CLOSURE_MODE:
-        if fallback is not None:   # the PCA fallback group is emission-based: it stays with the key-light modes
-            representation, fallback = "neural", None
-        lights = None
+        if settings.representation == "PCA":
+            # the PCA node group is emission-based: shown through the key-light mode
+            mode = "key_lights"
+            lights = modeled_lights(context.scene, settings, "KEY_LIGHTS")
+        else:   # the closures alone; the Neural / PCA switch belongs to the key-light modes
+            representation, fallback, lights = "neural", None, None
     mat = material_mod.build_material(asset, obj, lights=lights, mode=mode, representation=representation, slot=slot,
                                       scene=context.scene, fallback_asset=fallback,
                                       area_samples=settings.area_samples, world_directions=world,
@@ -411,7 +417,12 @@ class NBTF_OT_load_asset(bpy.types.Operator, ImportHelper):
                          "both representations")
             return {"FINISHED"}
         asset = describe_asset_into(s, path)
-        s.set_status(f"Loaded asset {asset.name}: {s.asset_summary}")
+        note = ""
+        if s.lighting_mode == "CLOSURE" and (asset.method != "neural" or asset.lobe_decoder is None):
+            s.lighting_mode = "KEY_LIGHTS"
+            why = "a PCA asset" if asset.method != "neural" else "no lobe decoder (train it again for closures)"
+            note = f"; {why}: lighting set to Exact Key Lights"
+        s.set_status(f"Loaded asset {asset.name}: {s.asset_summary}{note}")
         return {"FINISHED"}
 
     @staticmethod

@@ -210,7 +210,11 @@ def generate_closure_shader(dec: LobeDecoderWeights, options: ClosureShaderOptio
         vector a = fabs(n[0]) < 0.9 ? vector(1.0, 0.0, 0.0) : vector(0.0, 1.0, 0.0);
         t = nbtf_normalize(a - n * dot(n, a));
     }}
+    /* Seen from behind, Cycles flips the normal and, with it, the Normal Map node's bitangent; the BTF frame
+       stays on the texture's +u and +v, so a back face shows the BTF mirrored, like its texel layout. */
     float handed = dot(cross(n, t), Bitangent) < 0.0 ? -1.0 : 1.0;
+    if (backfacing())
+        handed = -handed;
     float cr = cos(Rotation);
     float sr = sin(Rotation);
     vector bt = handed * cross(n, t);

@@ -286,20 +286,33 @@ def test_build_material_with_missing_latents(scene, neural_asset, broken_asset):
 
 def test_build_material_without_lights_is_reported(scene, neural_asset):
     assert bpy.ops.nbtf.load_asset(filepath=str(neural_asset)) == {"FINISHED"}
+    scene.active_material.nbtf.lighting_mode = "KEY_LIGHTS"   # the mode that models lights
     expect_failure(bpy.ops.nbtf.build_material, "light")
+
+
+def test_trained_asset_builds_closures_by_default_without_lights(scene, neural_asset):
+    """fit's default asset carries the lobe decoder: Build Material gives closure mode, no light needed."""
+    assert bpy.ops.nbtf.load_asset(filepath=str(neural_asset)) == {"FINISHED"}
+    s = scene.active_material.nbtf
+    assert s.lighting_mode == "CLOSURE"
+    assert bpy.ops.nbtf.build_material() == {"FINISHED"}
+    built = scene.active_material
+    assert built["nbtf_mode"] == "closure" and "closures" in built.nbtf.status
+    assert "NBTF Closures" in built.node_tree.nodes and "NBTF Decoder" not in built.node_tree.nodes
 
 
 def test_build_update_lights_rerun(scene, neural_asset):
     sun = add_sun()
     assert bpy.ops.nbtf.load_asset(filepath=str(neural_asset)) == {"FINISHED"}
     scene.active_material.nbtf.preset = "FAST"
-    assert bpy.ops.nbtf.build_material(, mode="key_lights") == {"FINISHED"}
+    scene.active_material.nbtf.lighting_mode = "KEY_LIGHTS"
+    assert bpy.ops.nbtf.build_material() == {"FINISHED"}
     built = scene.active_material
     assert built.name == "NBTF fabric"
     assert built.nbtf.asset_path == str(neural_asset) and built.nbtf.preset == "FAST"  # settings carried over
     assert any(n.type == "SCRIPT" for n in built.node_tree.nodes)
     counts = addon_env.scene_counts()
-    assert bpy.ops.nbtf.build_material(, mode="key_lights") == {"FINISHED"}  # re-runnable, nothing accumulates
+    assert bpy.ops.nbtf.build_material() == {"FINISHED"}  # re-runnable, nothing accumulates
     assert addon_env.scene_counts() == counts
     point = bpy.data.objects.new("Point", bpy.data.lights.new("Point", "POINT"))
     point.data.energy = 1.0
@@ -314,7 +327,8 @@ def test_build_update_lights_rerun(scene, neural_asset):
 def test_update_lights_failure_keeps_the_material(scene, neural_asset):
     sun = add_sun()
     assert bpy.ops.nbtf.load_asset(filepath=str(neural_asset)) == {"FINISHED"}
-    assert bpy.ops.nbtf.build_material(, mode="key_lights") == {"FINISHED"}
+    scene.active_material.nbtf.lighting_mode = "KEY_LIGHTS"
+    assert bpy.ops.nbtf.build_material() == {"FINISHED"}
     bpy.data.objects.remove(sun)
     expect_failure(bpy.ops.nbtf.update_lights, "light")
 
@@ -331,7 +345,7 @@ def test_build_pca_fallback(scene, pca_asset):
     assert bpy.ops.nbtf.load_asset(filepath=str(pca_asset)) == {"FINISHED"}
     s = scene.active_material.nbtf
     assert s.representation == "PCA" and s.asset_summary.startswith("pca, k = 4")
-    assert bpy.ops.nbtf.build_material(, mode="key_lights") == {"FINISHED"}
+    assert bpy.ops.nbtf.build_material() == {"FINISHED"}
     built = scene.active_material
     assert built.nbtf.representation == "PCA" and "pca" in built.nbtf.status
     assert not any(n.type == "SCRIPT" for n in built.node_tree.nodes)  # SVM nodes only

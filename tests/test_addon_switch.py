@@ -78,12 +78,14 @@ def test_representation_flips_the_switch_without_a_rebuild(scene, assets, tmp_pa
     bs.add_sun(sc, bs.inverse_stereographic(-0.25, 0.5), strength=1.5)
     assert bpy.ops.nbtf.load_asset(filepath=str(neural)) == {"FINISHED"}
     s = plane.active_material.nbtf
+    # a neural asset without a lobe decoder cannot render as closures: the lighting falls back, and says so
+    assert s.lighting_mode == "KEY_LIGHTS" and "lighting set to Exact Key Lights" in s.status
     assert bpy.ops.nbtf.load_asset(filepath=str(pca / "manifest.json"), as_fallback=True) == {"FINISHED"}
     assert s.fallback_asset_path == str(pca) and s.fallback_asset_summary == "pca, k = 4, 8 x 8 texels"
     assert s.asset_path == str(neural) and s.representation == "NEURAL"  # the main asset stays
     assert "PCA fallback" in s.status
 
-    assert bpy.ops.nbtf.build_material(, mode="key_lights") == {"FINISHED"}
+    assert bpy.ops.nbtf.build_material() == {"FINISHED"}
     mat = plane.active_material
     assert mat.nbtf.fallback_asset_path == str(pca)  # carried to the built material
     assert mat["nbtf_representation"] == "both" and mat[material.SWITCH_PROP] == 0.0
@@ -108,7 +110,7 @@ def test_representation_flips_the_switch_without_a_rebuild(scene, assets, tmp_pa
 
     # a rebuild keeps both and sets the switch from the property
     mat.nbtf.representation = "PCA"
-    assert bpy.ops.nbtf.build_material(, mode="key_lights") == {"FINISHED"}
+    assert bpy.ops.nbtf.build_material() == {"FINISHED"}
     assert plane.active_material == mat and addon_env.scene_counts() == counts
     assert mat[material.SWITCH_PROP] == 1.0 and nodes[material.SWITCH_NODE].outputs[0].default_value == 1.0
     assert "showing PCA" in mat.nbtf.status
@@ -121,7 +123,7 @@ def test_pca_without_a_pca_asset_is_refused(scene, assets):
     neural, _pca, _small = assets
     bs.add_sun(sc, bs.inverse_stereographic(0.1, 0.2))
     assert bpy.ops.nbtf.load_asset(filepath=str(neural)) == {"FINISHED"}
-    assert bpy.ops.nbtf.build_material(, mode="key_lights") == {"FINISHED"}
+    assert bpy.ops.nbtf.build_material() == {"FINISHED"}
     mat = plane.active_material
     assert mat["nbtf_representation"] == "neural" and material.SWITCH_PROP not in mat.keys()
     mat.nbtf.representation = "PCA"  # one representation only: nothing switches, the build decides
@@ -130,7 +132,7 @@ def test_pca_without_a_pca_asset_is_refused(scene, assets):
     assert mat.nbtf.status_level == "ERROR" and "Load PCA Fallback" in mat.nbtf.status
     assert mat["nbtf_representation"] == "neural" and plane.active_material == mat
     mat.nbtf.representation = "NEURAL"
-    assert bpy.ops.nbtf.build_material(, mode="key_lights") == {"FINISHED"}
+    assert bpy.ops.nbtf.build_material() == {"FINISHED"}
 
 
 def test_fallback_must_be_a_pca_asset_of_the_same_texels(scene, assets):
@@ -152,7 +154,7 @@ def test_only_a_fallback_loaded_builds_the_pca_material(scene, assets):
     assert bpy.ops.nbtf.build_material.poll()
     expect_failure(bpy.ops.nbtf.build_material, "needs a neural asset")  # Representation is Neural OSL
     s.representation = "PCA"
-    assert bpy.ops.nbtf.build_material(, mode="key_lights") == {"FINISHED"}
+    assert bpy.ops.nbtf.build_material() == {"FINISHED"}
     mat = plane.active_material
     assert mat["nbtf_representation"] == "pca"
     assert not any(nd.type == "SCRIPT" for nd in mat.node_tree.nodes)
@@ -166,7 +168,7 @@ def test_area_samples_and_world_directions_reach_the_material(scene, assets):
     s = plane.active_material.nbtf
     assert s.area_samples == 2 and s.world_directions == 0  # defaults
     s.area_samples = 3
-    assert bpy.ops.nbtf.build_material(, mode="key_lights") == {"FINISHED"}
+    assert bpy.ops.nbtf.build_material() == {"FINISHED"}
     mat = plane.active_material
     assert "square 9 points" in _osl_text(mat)
     mat.nbtf.area_samples = 1
@@ -177,16 +179,16 @@ def test_area_samples_and_world_directions_reach_the_material(scene, assets):
     bg.inputs["Color"].default_value = (0.2, 0.3, 0.5, 1.0)
     bg.inputs["Strength"].default_value = 0.5
     mat.nbtf.world_directions = 6
-    assert bpy.ops.nbtf.build_material(, mode="key_lights") == {"FINISHED"}
+    assert bpy.ops.nbtf.build_material() == {"FINISHED"}
     assert mat["nbtf_world_directions"] == 6
     assert "World 5" in _osl_text(mat) or _osl_text(mat).count("sun") >= 6
     # with the PCA fallback too
     assert bpy.ops.nbtf.load_asset(filepath=str(pca), as_fallback=True) == {"FINISHED"}
-    assert bpy.ops.nbtf.build_material(, mode="key_lights") == {"FINISHED"}
+    assert bpy.ops.nbtf.build_material() == {"FINISHED"}
     assert mat["nbtf_representation"] == "both" and mat["nbtf_world_directions"] == 6
     # the closure mode models one key light: world directions do not apply (the panel disables them)
     mat.nbtf.lighting_mode = "KEY_CLOSURE"
-    assert bpy.ops.nbtf.build_material(, mode="key_lights") == {"FINISHED"}
+    assert bpy.ops.nbtf.build_material() == {"FINISHED"}
     assert mat["nbtf_world_directions"] == 0
 
 
@@ -218,7 +220,7 @@ def test_panel_shows_fallback_switch_area_samples_and_world(scene, assets):
     log = draw()
     assert ("label", "switch_pca.nbtf (PCA fallback)") in log
     assert "area_samples" in {e[1] for e in log if e[0] == "prop"}
-    assert bpy.ops.nbtf.build_material(, mode="key_lights") == {"FINISHED"}
+    assert bpy.ops.nbtf.build_material() == {"FINISHED"}
     log = draw()
     assert any(e[0] == "label" and e[1].startswith("Switches live") for e in log)
     plane.active_material.nbtf.lighting_mode = "KEY_CLOSURE"

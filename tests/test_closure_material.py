@@ -34,8 +34,11 @@ def lobe_asset(mods, seed=3, **kw):
     return with_lobes(asset, mods[1], seed=seed, **kw)
 
 
-def reference(mods, asset, wi, wo, e=1.0, mirror_u=False):
-    """numpy closure-mode radiance (H, W, 3) for tangent-frame directions; ``mirror_u``: UV u -> 1 - u."""
+def reference(mods, asset, wi, wo, e=1.0, mirror_u=False, mirror_v=False):
+    """numpy closure-mode radiance (H, W, 3) for world directions over the plane.
+
+    ``mirror_u``: the texture is seen mirrored in x (texel columns reversed, +u along world -x);
+    ``mirror_v``: likewise in y (rows reversed, +v along world -y)."""
     lobes = mods[1]
     H, W, k = asset.latents.shape
     lat, mean = asset.latents, asset.whitening.mean
@@ -43,6 +46,9 @@ def reference(mods, asset, wi, wo, e=1.0, mirror_u=False):
     if mirror_u:   # the texel under pixel column c is column W-1-c, and the tangent points along -x
         lat, mean = lat[:, ::-1], mean[:, ::-1]
         wi[0], wo[0] = -wi[0], -wo[0]
+    if mirror_v:
+        lat, mean = lat[::-1], mean[::-1]
+        wi[1], wo[1] = -wi[1], -wo[1]
     f = lobes.evaluate(asset.lobe_decoder, lat.reshape(-1, k), mean.reshape(-1, 3), wi, wo)
     return (f * e).reshape(H, W, 3)
 
@@ -108,6 +114,24 @@ def test_mirrored_uv_mirrors_the_btf(mods, tmp_path):
     # not vacuous: the frame turned by 180 degrees (b = n x t, unsigned) would give local (-x, -y, z)
     turned = reference(mods, asset, [wi[0], -wi[1], wi[2]], [0, 0, 1], mirror_u=True)
     assert np.max(np.abs(turned - ref)) > 10 * REL * np.max(np.abs(ref))
+
+
+def test_back_face_shows_the_btf_mirrored_like_its_texels(mods, tmp_path):
+    """Turned over (the camera sees the back), the texel layout is mirrored, and so is each texel's BTF."""
+    import math
+
+    material, _ = mods
+    asset = lobe_asset(mods, seed=7)
+    scene, plane, _ = bs.reset_scene(8)
+    plane.rotation_euler = (math.pi, 0.0, 0.0)   # the back faces the camera; +v runs along world -y
+    wi = bs.direction(55.0, 20.0)
+    bs.add_sun(scene, wi, strength=1.0)
+    material.build_material(asset, plane)
+    img = bs.render_rgb(scene, tmp_path)
+    ref = reference(mods, asset, wi, [0, 0, 1], mirror_v=True)
+    _assert_close(img, ref)
+    unmirrored = reference(mods, asset, [wi[0], -wi[1], wi[2]], [0, 0, 1], mirror_v=True)
+    assert np.max(np.abs(unmirrored - ref)) > 10 * REL * np.max(np.abs(ref))
 
 
 def test_closure_build_leaves_lights_links_and_other_slots_alone(mods):

@@ -403,7 +403,8 @@ def test_images_saved_to_a_folder(material, tmp_path):
     folder = tmp_path / "maps"
     folder.mkdir()
     material.build_material(asset, plane, image_dir=folder, mode="key_lights")
-    material.build_material(asset, plane, image_dir=folder, mode="key_lights")  # again: files overwritten, nothing accumulates
+    # again: files overwritten, nothing accumulates
+    material.build_material(asset, plane, image_dir=folder, mode="key_lights")
     files = sorted(p.name for p in folder.iterdir())
     assert len(files) == 4 and all(f.endswith(".exr") for f in files)
     for name in material.image_names(asset):

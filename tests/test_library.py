@@ -53,7 +53,7 @@ def build(neural_asset, library_dir):
     scene, plane = scene_with_sun()
     addon_env.enable_preferences(library_path=str(library_dir))
     assert bpy.ops.nbtf.load_asset(filepath=str(neural_asset)) == {"FINISHED"}
-    assert bpy.ops.nbtf.build_material(, mode="key_lights") == {"FINISHED"}
+    assert bpy.ops.nbtf.build_material() == {"FINISHED"}
     return scene, plane, plane.active_material
 
 

@@ -41,8 +41,8 @@ import zlib
 import numpy as np
 
 from .decoder import ACTIVATIONS, DecoderWeights
-from .lobes import LobeDecoderWeights, LobeLayout
 from .errors import AssetError, BTFFormatError, NBTFError, UsageError
+from .lobes import LobeDecoderWeights, LobeLayout
 from .preprocess import LOG_EPS, LOG_MAX, LOG_MIN, STD_FLOOR, Whitening
 from .sampling import AngularSampling
 

@@ -212,8 +212,9 @@ def _fit_lobes(train, hold, latents, options: FitOptions, note, log):
     kw = dict(latent_dim=int(options.latent), hidden=[int(options.lobe_width)] * int(options.lobe_layers),
               activation=options.activation, ramps=int(options.lobe_ramps),
               max_minutes=float(options.max_minutes) * options.lobe_share, seed=int(options.seed))
-    if "progress" in options.neural:
-        kw["progress"] = options.neural["progress"]
+    for key in ("progress", "threads", "max_steps"):   # a step budget stays a step budget (tests, resumes)
+        if key in options.neural:
+            kw[key] = options.neural[key]
     kw.update(options.lobe)
     config = LobeConfig(**kw)
     note(f"closure mode: lobe decoder {config.hidden}, {config.ramps} ramps + GGX, "
