@@ -53,7 +53,8 @@ def fit_command(python: str, src: str | os.PathLike, out: str | os.PathLike, pre
                 options: dict | None = None) -> list[str]:
     """Argument list of ``python -m trainer fit SRC OUT ...`` for a preset and per-material options.
 
-    ``preset`` holds ``latent``, ``layers``, ``width``, ``max_minutes`` (see presets.py);
+    ``preset`` holds ``latent``, ``layers``, ``width``, ``max_minutes`` and the closure-mode lobe decoder's
+    ``lobe_layers``, ``lobe_width`` (see presets.py);
     ``options`` may override any of them and add ``method`` ("neural" | "pca"),
     ``crop`` (x, y, w, h), ``seed``, ``overwrite`` and ``progress`` (default True: ``--progress-jsonl``).
     """
@@ -68,6 +69,8 @@ def fit_command(python: str, src: str | os.PathLike, out: str | os.PathLike, pre
            "--latent", str(int(opts["latent"]))]
     if method == "neural":
         cmd += ["--layers", str(int(opts["layers"])), "--width", str(int(opts["width"]))]
+        if "lobe_layers" in opts:   # closure mode's lobe decoder (fit adds one by default)
+            cmd += ["--lobe-layers", str(int(opts["lobe_layers"])), "--lobe-width", str(int(opts["lobe_width"]))]
     if opts.get("max_minutes"):
         cmd += ["--max-minutes", f"{float(opts['max_minutes']):g}"]
     crop = opts.get("crop")

@@ -273,7 +273,14 @@ def generate_closure_shader(dec: LobeDecoderWeights, options: ClosureShaderOptio
         body.append("            for (int c = 0; c < 3; ++c)")
         body.append(f"                knots[j][c] = nbtf_finite(nbtf_softplus({src}[{ks.start} + 3 * j + c]) "
                     f"* scale[c], {_f(MAX_COLOR)});")
-        body.append("        result += diffuse_ramp(axis, knots);")
+        # The weight carries the colour (Cycles' denoising albedo and passes read it), the knots the shape.
+        body.append("        color w = color(0.0);")
+        body.append(f"        for (int j = 0; j < {RAMP_KNOTS}; ++j)")
+        body.append("            w = max(w, knots[j]);")
+        body.append(f"        for (int j = 0; j < {RAMP_KNOTS}; ++j)")
+        body.append("            for (int c = 0; c < 3; ++c)")
+        body.append("                knots[j][c] = w[c] > 0.0 ? knots[j][c] / w[c] : 0.0;")
+        body.append("        result += w * diffuse_ramp(axis, knots);")
         body.append("    }")
     if layout.specular:
         tint, alpha, tilt = sl["ggx_tint"], sl["ggx_alpha"], sl["ggx_tilt"]

@@ -175,8 +175,16 @@ def test_panel_draws_every_state():
     assert "ETA 1:15" in progress[0][2] and "loss" in progress[0][2]
     assert ("label", "Tile 6.4 x 3.2 mm (texel 0.1 mm)") in log
     assert ("label", "Training failed: boom") in log
-    for name in ("preset", "representation", "lighting_mode", "key_light", "mapping_scale", "crop_width"):
+    for name in ("preset", "representation", "lighting_mode", "mapping_scale", "crop_width"):
         assert any(e[0] == "prop" and e[1] == name for e in log), name
+    # closure mode (the default) models no light: no key light to pick, and a line saying Cycles lights it
+    assert s.lighting_mode == "CLOSURE" and not any(e[0] == "prop" and e[1] == "key_light" for e in log)
+    assert any(e[0] == "label" and "Lit by Cycles" in e[1] for e in log)
+    s.lighting_mode = "KEY_LIGHTS"
+    log = []
+    panels.draw_settings(RecordingLayout(log), bpy.context)
+    assert any(e[0] == "prop" and e[1] == "key_light" for e in log)
+    s.lighting_mode = "CLOSURE"
 
     s.training_state, s.training_log = "FAILED", "Traceback (most recent call last):\nMemoryError: boom"
     log = []

@@ -239,7 +239,7 @@ def test_errors_leave_the_scene_unchanged(material, case):
 
     asset = bs.random_asset(8, latent_dim=4, hidden=(32, 32), seed=15)
     scene, plane, _ = bs.reset_scene(8)
-    kwargs = {}
+    kwargs = {"mode": "key_lights"}
     if case != "no_lights":
         bs.add_sun(scene, WO_TOP, name="SunA")
     if case == "simplify":

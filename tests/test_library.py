@@ -49,10 +49,11 @@ def scene_with_sun():
     return scene, plane
 
 
-def build(neural_asset, library_dir):
+def build(neural_asset, library_dir, lighting_mode: str = "CLOSURE"):
     scene, plane = scene_with_sun()
     addon_env.enable_preferences(library_path=str(library_dir))
     assert bpy.ops.nbtf.load_asset(filepath=str(neural_asset)) == {"FINISHED"}
+    plane.active_material.nbtf.lighting_mode = lighting_mode
     assert bpy.ops.nbtf.build_material() == {"FINISHED"}
     return scene, plane, plane.active_material
 
@@ -64,8 +65,10 @@ def test_save_requires_a_library_folder(neural_asset):
     assert not bpy.ops.nbtf.save_to_library.poll()
 
 
-def test_save_apply_and_render_the_same(neural_asset, library_dir, tmp_path):
-    scene, plane, mat = build(neural_asset, library_dir)
+@pytest.mark.parametrize("lighting_mode", ["KEY_LIGHTS", "CLOSURE"])
+def test_save_apply_and_render_the_same(neural_asset, library_dir, tmp_path, lighting_mode):
+    key = lighting_mode == "KEY_LIGHTS"
+    scene, plane, mat = build(neural_asset, library_dir, lighting_mode)
     reference = bpy_scene.rgb(bpy_scene.render(scene, str(tmp_path / "before.exr")))
     assert np.all(np.isfinite(reference)) and reference.max() > 0
 
@@ -80,7 +83,11 @@ def test_save_apply_and_render_the_same(neural_asset, library_dir, tmp_path):
     with bpy.data.libraries.load(str(blend)) as (data_from, _to):  # no scene data dragged along
         assert not list(data_from.objects) and not list(data_from.lights) and not list(data_from.collections)
         assert list(data_from.materials) == ["NBTF velvet"]
-    assert mat.name == "NBTF velvet" and mat.node_tree.animation_data.drivers  # the scene's material kept them
+    assert mat.name == "NBTF velvet"
+    if key:
+        assert mat.node_tree.animation_data.drivers  # the scene's material kept them
+    else:   # closures read no light: nothing to bind
+        assert mat["nbtf_mode"] == "closure" and mat.node_tree.animation_data is None
 
     # a fresh file, the same lights: apply from the library renders the same
     scene, plane = scene_with_sun()
@@ -94,6 +101,8 @@ def test_save_apply_and_render_the_same(neural_asset, library_dir, tmp_path):
     assert applied.nbtf.asset_path == str(neural_asset)
     appended = bpy_scene.rgb(bpy_scene.render(scene, str(tmp_path / "appended.exr")))
     np.testing.assert_allclose(appended, reference, rtol=1e-4, atol=1e-5)  # light values saved with it
+    if not key:
+        return
     assert bpy.ops.nbtf.update_lights() == {"FINISHED"}  # bind to this file's sun
     assert applied.node_tree.animation_data.drivers
     again = bpy_scene.rgb(bpy_scene.render(scene, str(tmp_path / "after.exr")))

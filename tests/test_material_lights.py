@@ -390,6 +390,7 @@ def test_both_representations_switch(material, tmp_path):
 
 
 def _render_with(material, scene, plane, tmp_path, name, asset, **kwargs):
+    kwargs.setdefault("mode", "key_lights")
     material.build_material(asset, plane, **kwargs)
     return _render(scene, tmp_path, name)
 

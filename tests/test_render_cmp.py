@@ -47,7 +47,7 @@ def test_render_cmp_writes_images_errors_sheet_and_report(small, tmp_path):
     assert f"Report: {out / 'report.md'}" in r.stdout
     rep = json.loads((out / "report.json").read_text())
     methods = [x["method"] for x in rep["renders"]]
-    assert methods == ["reference", "neural", "pca", "lambert"]
+    assert methods == ["reference", "closure", "neural", "pca", "lambert"]   # fit's asset carries the lobes
     assert all(x["status"] == "done" for x in rep["renders"])
     for x in rep["renders"]:
         assert (out / x["exr"]).is_file() and (out / x["png"]).is_file()

@@ -188,6 +188,15 @@ def test_fit_command_from_preset():
     assert all(isinstance(a, str) for a in cmd)
 
 
+def test_fit_command_passes_the_lobe_decoder_of_the_preset():
+    p = presets.PRESETS["BALANCED"]
+    cmd = runner.fit_command("python3", "s.btf", "o.nbtf", p)
+    assert cmd[cmd.index("--lobe-layers") + 1] == str(p["lobe_layers"])
+    assert cmd[cmd.index("--lobe-width") + 1] == str(p["lobe_width"])
+    assert "--no-lobes" not in cmd   # the add-on's Train writes closure mode's decoder, as fit does
+    assert "--lobe-layers" not in runner.fit_command("python3", "s", "o", p, {"method": "pca"})
+
+
 def test_fit_command_pca_and_errors():
     cmd = runner.fit_command("python3", "a b/src dir", "o.nbtf", presets.PRESETS["FAST"],
                              {"method": "pca", "latent": 4, "progress": False})
