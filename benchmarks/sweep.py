@@ -10,6 +10,11 @@ disk), training time, held-out RMSE (20 % of the configurations never seen by
 the fit: the interpolation test), and the OSL / SVM render cost per camera
 sample on a plane with the real asset's maps (see benchmarks/bench_render.py
 for the method), relative to a Principled BSDF measured in the same run.
+Neural entries are fitted as ``fit`` fits them by default, the paper's
+decoder and then closure mode's lobe decoder on its latents (the preset's
+lobe size, LOBES); each gets a closure-mode row beside it: closure mode's
+held-out RMSE (``trainer eval``'s ``closure`` keys) and the render cost of its
+closure material.
 It prints a markdown table, marks the Pareto front (no other entry is both
 cheaper to render and more accurate), writes sweep.json, sweep.md and
 sweep.png, and prints the preset dict the add-on's presets.py is built from.
@@ -36,6 +41,7 @@ NEURAL = [  # (label, latent, layers, width)
 ]
 PCA = [4, 8, 16, 32]
 PRESET_OF = {"N(8) 2x32": "FAST", "N(8) 3x64": "BALANCED", "N(8) 4x106": "ACCURATE"}
+LOBES = {32: (2, 32), 64: (2, 64), 106: (3, 64)}   # decoder width -> lobe decoder (layers, width), as presets.py
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -69,6 +75,8 @@ def fit_all(args, out: pathlib.Path) -> list[dict]:
                           name=label.replace(" ", "_").replace("(", "").replace(")", ""))
         if method == "neural":
             opts.layers, opts.width = layers, width
+            opts.lobe_layers, opts.lobe_width = LOBES[width]
+            opts.max_minutes = minutes / (1.0 - opts.lobe_share)   # the paper's decoder keeps its budget
             opts.neural = {"progress": False}
         print(f"fitting {label}", file=sys.stderr, flush=True)
         t0 = time.perf_counter()
@@ -82,6 +90,15 @@ def fit_all(args, out: pathlib.Path) -> list[dict]:
                      "holdout_psnr": hold["psnr"], "coefficients": counts["total"],
                      "decoder_coefficients": counts["decoder"], "bytes_on_disk": bytes_on_disk(path),
                      "input_coefficients": ds.n_texels * ds.n_configs * 3})
+        closure = asset.manifest["training"].get("holdout_closure")
+        if closure is not None:
+            lob = asset.lobe_decoder
+            coeffs = counts["maps"] + lob.n_parameters
+            rows.append({**rows[-1], "label": f"closure {label} (lobes {'x'.join(map(str, lob.hidden_widths))})",
+                         "method": "closure", "holdout_rmse": closure["rmse"], "holdout_psnr": closure["psnr"],
+                         "coefficients": coeffs, "decoder_coefficients": lob.n_parameters})
+            rows[-2]["coefficients"] -= lob.n_parameters   # each row counts the decoder its mode renders
+            rows[-2]["decoder_coefficients"] -= lob.n_parameters
     return rows
 
 
@@ -108,11 +125,14 @@ def render_costs(args, rows: list[dict]) -> dict:
         br._principled(plane)
         base["OSL" if osl else "SVM"] = br._per_sample(scene, s1, s2, 1, r * r) * 1e6
     for row in rows:
-        osl = row["method"] == "neural"
+        osl = row["method"] in ("neural", "closure")
         scene, plane = scene_with(osl)
         asset = asset_mod.read_asset(row["asset"])
         # the asset's own maps, tiled over the plane: the inputs vary per pixel, as in a real render
-        material.build_material(asset, plane, representation=row["method"], uv_scale=1.0, mode="key_lights")
+        if row["method"] == "closure":
+            material.build_material(asset, plane, uv_scale=1.0, mode="closure")
+        else:
+            material.build_material(asset, plane, representation=row["method"], uv_scale=1.0, mode="key_lights")
         row["shading"] = "OSL" if osl else "SVM"
         row["render_us_per_sample"] = br._per_sample(scene, s1, s2, 1, r * r) * 1e6
         row["render_vs_principled"] = row["render_us_per_sample"] / max(base[row["shading"]], 1e-9)
@@ -159,7 +179,7 @@ def plot(rows: list[dict], path: pathlib.Path) -> None:
     if has_render:
         keys.insert(0, ("render_us_per_sample", "render cost per sample (us, CPU)"))
     for ax, (key, xlabel) in zip(axes[0], keys):
-        for method, marker in (("neural", "o"), ("pca", "s")):
+        for method, marker in (("neural", "o"), ("closure", "^"), ("pca", "s")):
             sel = [r for r in rows if r["method"] == method]
             ax.scatter([r[key] for r in sel], [r["holdout_rmse"] for r in sel], marker=marker, label=method)
             for r in sel:
@@ -183,6 +203,14 @@ def presets(rows: list[dict]) -> dict:
     out = {}
     for r in rows:
         key = PRESET_OF.get(r["label"])
+        if r["method"] == "closure":
+            base = r["label"].split(" (lobes")[0].replace("closure ", "")
+            if PRESET_OF.get(base) in out:
+                out[PRESET_OF[base]].update({"closure_psnr_db": round(r["holdout_psnr"], 2),
+                                             "closure_holdout_rmse": round(r["holdout_rmse"], 5),
+                                             "closure_render_us_per_sample": round(
+                                                 r.get("render_us_per_sample", float("nan")), 2)})
+            continue
         if key:
             out[key] = {"latent": r["k"], "layers": r["layers"], "width": r["width"],
                         "psnr_db": round(r["holdout_psnr"], 2), "holdout_rmse": round(r["holdout_rmse"], 5),

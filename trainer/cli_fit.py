@@ -201,8 +201,10 @@ def fit_asset(dataset, method: str, options: FitOptions | None = None, log=None)
     return asset
 
 
-def _fit_lobes(train, hold, latents, options: FitOptions, note, log):
-    """The lobe decoder on the neural fit's latents (frozen, so the asset keeps one set of maps)."""
+def _fit_lobes(train, hold, latents, options: FitOptions, note, log, minutes: float | None = None):
+    """The lobe decoder on the neural fit's latents (frozen, so the asset keeps one set of maps).
+
+    ``minutes``: its budget (default: ``lobe_share`` of ``max_minutes``)."""
     from .lobes_torch import LobeConfig, fit_lobes
 
     fields = {f.name for f in dataclasses.fields(LobeConfig)}
@@ -211,7 +213,8 @@ def _fit_lobes(train, hold, latents, options: FitOptions, note, log):
         raise UsageError(f"unknown lobe options: {', '.join(sorted(unknown))}")
     kw = dict(latent_dim=int(options.latent), hidden=[int(options.lobe_width)] * int(options.lobe_layers),
               activation=options.activation, ramps=int(options.lobe_ramps),
-              max_minutes=float(options.max_minutes) * options.lobe_share, seed=int(options.seed))
+              max_minutes=float(options.max_minutes) * options.lobe_share if minutes is None else float(minutes),
+              seed=int(options.seed))
     for key in ("progress", "threads", "max_steps"):   # a step budget stays a step budget (tests, resumes)
         if key in options.neural:
             kw[key] = options.neural[key]
@@ -266,6 +269,61 @@ def fit_command(args) -> int:
     if log is not None:
         log({"event": "stage", "message": "writing the asset"})
     path = write_asset(asset, out, overwrite=args.overwrite)
+    say(f"wrote {path}")
+    if log is not None:
+        log({"event": "done", "asset": str(path)})
+    if args.json:
+        _emit(info_document(asset))
+    return 0
+
+
+def lobes_command(args) -> int:
+    """``lobes ASSET SRC``: fit closure mode's lobe decoder onto an existing neural asset's latents.
+
+    The configurations, whitening and latents are the asset's own (its recorded holdout and seed), so the
+    asset keeps one set of maps; the result replaces ASSET (atomically) or goes to ``--out``.
+    """
+    asset = read_asset(args.asset)
+    if asset.method != "neural":
+        raise UsageError(f"{args.asset}: a {asset.method} asset has no latents for a lobe decoder; fit a neural one")
+    out = pathlib.Path(args.out) if args.out else pathlib.Path(args.asset)
+    if out.resolve() != pathlib.Path(args.asset).resolve() and out.exists() and not args.overwrite:
+        raise UsageError(f"{out}: already exists; pass --overwrite to replace it")
+    log = progress_jsonl_logger(args.max_minutes) if args.progress_jsonl else None
+    if log is not None:
+        log({"event": "stage", "message": "reading the source"})
+    dataset = _open(args.src)
+    crop = asset.manifest.get("source", {}).get("crop")
+    if crop and (dataset.height, dataset.width) != (asset.height, asset.width):
+        dataset = dataset.crop(*crop)
+    if (dataset.height, dataset.width) != (asset.height, asset.width):
+        raise UsageError(f"{args.src}: {dataset.width} x {dataset.height} texels, the asset {asset.width} x "
+                         f"{asset.height}; give the source the asset was fitted on")
+    opts = asset.manifest.get("training", {}).get("options", {})
+    train_idx, hold_idx = split_configs(dataset.n_configs, float(opts.get("holdout", 0.0)), int(opts.get("seed", 0)))
+    if train_idx.size != asset.sampling.n_configs:
+        raise UsageError(f"{args.src}: {train_idx.size} training configurations, the asset was fitted on "
+                         f"{asset.sampling.n_configs}; give the source the asset was fitted on")
+    options = FitOptions(latent=asset.k, activation=asset.decoder.activation, max_minutes=args.max_minutes,
+                         lobe_layers=args.lobe_layers, lobe_width=args.lobe_width, lobe_ramps=args.lobe_ramps,
+                         seed=int(opts.get("seed", 0)))
+    options.validate()
+    say(f"preparing {dataset.source or 'source'}: {train_idx.size:,} training configurations")
+    train = prepare(dataset, train_idx, whitening=asset.whitening)
+    hold = prepare(dataset, hold_idx, whitening=asset.whitening) if hold_idx.size else None
+    asset.lobe_decoder, stats = _fit_lobes(train, hold, asset.latents, options, say, log, minutes=args.max_minutes)
+    training = asset.manifest.setdefault("training", {})
+    training.setdefault("fit", {})["lobes"] = stats
+    if hold_idx.size:
+        from .evaluate import evaluate_asset
+        res = evaluate_asset(asset, dataset.with_sampling_subset(hold_idx), closure=True)
+        training["holdout_closure"] = {k: res[k] for k in ("rmse", "rmse_preprocessed", "psnr", "relative_rmse",
+                                                           "n_samples")}
+        say(f"held-out configurations, closure mode: rmse {res['rmse']:.5g}")
+    asset.manifest["coefficients"] = coefficient_counts(asset)
+    if log is not None:
+        log({"event": "stage", "message": "writing the asset"})
+    path = write_asset(asset, out, overwrite=True)
     say(f"wrote {path}")
     if log is not None:
         log({"event": "done", "asset": str(path)})
@@ -402,6 +460,19 @@ def add_subcommands(subparsers) -> None:
     f.add_argument("--progress-jsonl", action="store_true",
                    help="machine-readable progress: one JSON object per stderr line (used by the add-on)")
     f.set_defaults(func=fit_command)
+
+    lo = subparsers.add_parser("lobes", help="fit closure mode's lobe decoder onto a neural asset (its latents)")
+    lo.add_argument("asset", help="a neural NAME.nbtf")
+    lo.add_argument("src", help="the BTF source it was fitted on")
+    lo.add_argument("--out", default=None, help="write here instead of replacing ASSET")
+    lo.add_argument("--max-minutes", type=float, default=3.0, metavar="M")
+    lo.add_argument("--lobe-layers", type=int, default=2, metavar="N")
+    lo.add_argument("--lobe-width", type=int, default=64, metavar="W")
+    lo.add_argument("--lobe-ramps", type=int, default=3, metavar="R")
+    lo.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
+    lo.add_argument("--json", action="store_true")
+    lo.add_argument("--progress-jsonl", action="store_true", help="machine-readable progress (the add-on)")
+    lo.set_defaults(func=lobes_command)
 
     e = subparsers.add_parser("eval", help="evaluate an asset at every sample of a BTF source")
     e.add_argument("asset")

@@ -136,23 +136,26 @@ def lobe_params(layout: LobeLayout, raw: torch.Tensor, mean: torch.Tensor) -> di
 
 
 def reflectance(params: dict[str, torch.Tensor], wi: torch.Tensor, wo: torch.Tensor) -> torch.Tensor:
-    """Twin of ``trainer.lobes.reflectance``: f_cos (N, 3); directions (N, 3) in the tangent frame."""
+    """Twin of ``trainer.lobes.reflectance``: f_cos (..., 3); directions (..., 3) in the tangent frame.
+
+    Leading dimensions broadcast: the fit passes parameters (B, 1, ...) of B (texel, view) pairs and
+    lights (B, L, 3), so the closures of a pair serve its L lights without copies.
+    """
     some = params.get("ramp_axes", params.get("ggx_normal"))
-    n = some.shape[0]
-    wi = wi.to(some.dtype).expand(n, 3)
-    wo = wo.to(some.dtype).expand(n, 3)
-    ng = torch.tensor([0.0, 0.0, 1.0], dtype=some.dtype).expand(n, 3)
-    f = torch.zeros((n, 3), dtype=some.dtype)
+    dtype = some.dtype
+    wi, wo = wi.to(dtype), wo.to(dtype)
+    ng = torch.tensor([0.0, 0.0, 1.0], dtype=dtype)
+    f = torch.zeros((), dtype=dtype)
     if "ramp_axes" in params:
-        for r in range(params["ramp_axes"].shape[1]):
-            f = f + ct.diffuse_ramp(params["ramp_axes"][:, r], params["ramp_colors"][:, r], wi, wo, ng)
+        for r in range(params["ramp_axes"].shape[-2]):
+            f = f + ct.diffuse_ramp(params["ramp_axes"][..., r, :], params["ramp_colors"][..., r, :, :], wi, wo, ng)
     if "ggx_normal" in params:
         a = params["ggx_alpha"]
-        g = ct.microfacet_ggx(params["ggx_normal"], params["ggx_tangent"], a[:, 0], a[:, 1], wi, wo, ng)
-        f = f + params["ggx_tint"] * g[:, None]
-    above = (wi[:, 2] > 0.0) & (wo[:, 2] > 0.0)
+        g = ct.microfacet_ggx(params["ggx_normal"], params["ggx_tangent"], a[..., 0], a[..., 1], wi, wo, ng)
+        f = f + params["ggx_tint"] * g[..., None]
+    above = (wi[..., 2] > 0.0) & (wo[..., 2] > 0.0)
     f = torch.nan_to_num(f, nan=0.0, posinf=0.0)
-    return torch.where(above[:, None], f, torch.zeros_like(f))
+    return torch.where(above[..., None], f, torch.zeros_like(f))
 
 
 def whitened_log(f: torch.Tensor, mean: torch.Tensor, std: torch.Tensor) -> torch.Tensor:
@@ -184,9 +187,15 @@ class LobeConfig:
     seed: int = 0
     threads: int | None = None
     progress: bool = True
+    # torch.compile the closure sum and the loss (fused elementwise kernels: about 5 x faster per step,
+    # benchmarks/bench_closure.py --compile): "auto" compiles for budgets of COMPILE_MIN_MINUTES or more
+    # (the first compile takes a minute or two, a cached one seconds); eager if compiling fails.
+    compile: str = "auto"
 
     def validate(self) -> None:
         from .decoder import ACTIVATIONS
+        if self.compile not in ("auto", "on", "off"):
+            raise UsageError(f"lobes: compile must be auto, on or off, got {self.compile!r}")
         if self.activation not in ACTIVATIONS:
             raise UsageError(f"lobes: unknown activation {self.activation!r}; known: {', '.join(ACTIVATIONS)}")
         if self.latent_dim < 1 or any(int(h) < 1 for h in self.hidden):
@@ -215,6 +224,29 @@ class LobeResult:
     latents: np.ndarray              # (H, W, k) float32 (the given ones when frozen)
     decoder: LobeDecoderWeights
     stats: dict
+
+
+COMPILE_MIN_MINUTES = 3.0
+
+
+def _batch_loss(params: dict, wi: torch.Tensor, wo: torch.Tensor, mean: torch.Tensor, std: torch.Tensor,
+                target: torch.Tensor) -> torch.Tensor:
+    """Mean squared whitened-log error of the closures ``params`` (B, 1, ...) at lights ``wi`` (B, L, 3)."""
+    pred = whitened_log(reflectance(params, wi, wo), mean, std)
+    return ((pred - target) ** 2).mean()
+
+
+def _loss_function(config: LobeConfig, emit):
+    """The batch loss, compiled where it pays (see LobeConfig.compile), else eager."""
+    want = config.compile == "on" or (config.compile == "auto" and config.max_steps is None
+                                      and config.max_minutes >= COMPILE_MIN_MINUTES)
+    if not want:
+        return _batch_loss, False
+    try:
+        return torch.compile(_batch_loss, dynamic=False), True
+    except Exception as exc:  # noqa: BLE001  (no compiler, unsupported platform: train eagerly)
+        emit({"event": "stage", "message": f"lobes: torch.compile unavailable ({exc}); training eagerly"})
+        return _batch_loss, False
 
 
 def _view_groups(view_dirs: np.ndarray) -> list[np.ndarray]:
@@ -320,6 +352,7 @@ def fit_lobes(train: np.ndarray, light_dirs: np.ndarray, view_dirs: np.ndarray, 
     bar_pos, last_report = 0, t0
     L = config.lights_per_view
     stopped = "max_steps" if config.max_steps is not None else "max_minutes"
+    loss_fn, compiled = _loss_function(config, emit)
     while True:
         elapsed = time.perf_counter() - t0
         if config.max_steps is not None and step >= config.max_steps:
@@ -338,13 +371,17 @@ def fit_lobes(train: np.ndarray, light_dirs: np.ndarray, view_dirs: np.ndarray, 
         cfg = padded_t[views[:, None], pick]                                  # (B, L) configuration indices
         wo = vi[cfg[:, 0]]
         raw = decoder.raw(lat[texels], wo)
-        params = lobe_params(layout, raw, mean_t[texels])
-        rep = {k: v.repeat_interleave(L, dim=0) for k, v in params.items()}
-        tex_rep = texels.repeat_interleave(L)
-        flat_cfg = cfg.reshape(-1)
-        f = reflectance(rep, li[flat_cfg], vi[flat_cfg])
-        pred = whitened_log(f, mean_t[tex_rep], std_t[tex_rep])
-        loss = ((pred - data[tex_rep, flat_cfg]) ** 2).mean()
+        params = {k: v.unsqueeze(1) for k, v in lobe_params(layout, raw, mean_t[texels]).items()}
+        args_ = (params, li[cfg], wo[:, None, :], mean_t[texels][:, None], std_t[texels][:, None],
+                 data[texels[:, None], cfg])
+        try:
+            loss = loss_fn(*args_)
+        except Exception as exc:  # noqa: BLE001  (a compile that fails at its first call)
+            if not compiled:
+                raise
+            emit({"event": "stage", "message": f"lobes: compiled step failed ({type(exc).__name__}); eager"})
+            loss_fn, compiled = _batch_loss, False
+            loss = loss_fn(*args_)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
@@ -382,7 +419,7 @@ def fit_lobes(train: np.ndarray, light_dirs: np.ndarray, view_dirs: np.ndarray, 
     bar.close()
     stats = {"steps": step, "seconds": time.perf_counter() - t0, "stopped": stopped, "threads": threads,
              "train_loss": history[-1][2], "best_val_loss": best if math.isfinite(best) else None,
-             "history": history, "latents_trained": bool(train_latents),
+             "history": history, "latents_trained": bool(train_latents), "compiled": compiled,
              "decoder_parameters": int(sum(p.numel() for p in decoder.parameters())), "config": config.to_json()}
     emit({"event": "done", "stage": "lobes", "steps": step})
     out_lat = lat.detach().numpy().reshape(H, W, -1).astype(np.float32)
