@@ -44,6 +44,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--latents", default="frozen",
                    help="comma-separated: frozen (the neural fit's, shared), finetune (start there, train), own")
     p.add_argument("--lobe-hidden", type=int, nargs="+", default=(64, 64))
+    p.add_argument("--compile", default="on", help="torch.compile of the lobe fit: on, off or auto")
     p.add_argument("--holdout", type=float, default=0.2)
     p.add_argument("--principled", action="store_true", help="also a BTF captured from a Principled BSDF (bpy)")
     p.add_argument("--principled-sampling", default="ubo2014:every=6")
@@ -99,7 +100,7 @@ def run(argv=None) -> int:
                 for how in args.latents.split(","):
                     ramps, ggx = _parse_layout(spec.strip())
                     cfg = LobeConfig(latent_dim=8, ramps=ramps, specular=ggx, max_minutes=args.lobe_minutes,
-                                     hidden=list(args.lobe_hidden), progress=False)
+                                     hidden=list(args.lobe_hidden), progress=False, compile=args.compile)
                     t1 = time.perf_counter()
                     fit = fit_lobes(train.values, train.light_dirs, train.view_dirs, train.whitening.mean,
                                     train.whitening.std, cfg, latents=None if how == "own" else neural.latents,

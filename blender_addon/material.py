@@ -462,8 +462,8 @@ def _clear_switch(mat) -> None:
 def _closure_shader_source(asset) -> str:
     if getattr(asset, "lobe_decoder", None) is None:
         raise MaterialError(f"asset {asset.name!r} has no lobe decoder, which closure mode needs: fit one "
-                            "(Train, or `python -m trainer fit`, which adds it by default), or choose the lighting "
-                            "mode Exact Key Lights")
+                            "(Fit Closures in the Neural BTF panel, or `python -m trainer lobes ASSET SRC`), or "
+                            "choose the lighting mode Exact Key Lights")
     try:
         return closure_shader.generate_closure_shader(
             asset.lobe_decoder, closure_shader.ClosureShaderOptions(shader_name=f"nbtf_{asset.name}_closures",

@@ -105,6 +105,8 @@ def describe_asset_into(settings, path: str):
     k = asset.latents.shape[2] if asset.latents is not None else asset.pca_coeffs.shape[2]
     settings.asset_path = asset_folder(path)
     settings.asset_summary = f"{asset.method}, k = {k}, {asset.width} x {asset.height} texels"
+    if asset.method == "neural":
+        settings.asset_summary += ", closures" if asset.lobe_decoder is not None else ", no closures"
     if asset.texel_size_mm:
         settings.texel_size_mm = asset.texel_size_mm
     settings.representation = "NEURAL" if asset.method == "neural" else "PCA"
@@ -329,25 +331,80 @@ class NBTF_OT_train(bpy.types.Operator):
         out = training_output(s, context)
         options = {"method": properties.REPRESENTATION_ARGUMENT[s.representation], "crop": crop,
                    "seed": s.seed, "overwrite": True}
-        prefs = preferences.preferences(context)
-        hang = prefs.hang_timeout_s if prefs is not None else runner.DEFAULT_HANG_TIMEOUT_S
-        env = dict(os.environ)
-        root = str(preferences.EXTENSION_ROOT)
-        env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-        env.setdefault("PYTHONUNBUFFERED", "1")
         try:
             cmd = runner.fit_command(python, src, out, presets.PRESETS[s.preset], options)
-            trainer = runner.TrainerRunner(cmd, cwd=root, env=env, hang_timeout_s=hang, expected_asset=out).start()
         except USER_ERRORS as exc:
             return _fail(self, f"Cannot start the trainer: {exc}", s)
-        timers.track(material, trainer)
-        s.training_state = "RUNNING"
-        s.training_progress = 0.0
-        s.training_eta_s = -1.0
-        s.training_loss = -1.0
-        s.set_status(f"Training ({presets.PRESETS[s.preset]['label']}) -> {out}")
-        self.report({"INFO"}, f"Neural BTF: training started (pid {trainer.pid})")
-        return {"FINISHED"}
+        return _start_trainer(self, context, material, cmd, out, f"Training ({presets.PRESETS[s.preset]['label']})")
+
+
+def _start_trainer(op, context, material, cmd, out, what: str) -> set[str]:
+    """Start ``cmd`` (a trainer command writing ``out``) as the material's background job."""
+    s = material.nbtf
+    prefs = preferences.preferences(context)
+    hang = prefs.hang_timeout_s if prefs is not None else runner.DEFAULT_HANG_TIMEOUT_S
+    env = dict(os.environ)
+    root = str(preferences.EXTENSION_ROOT)
+    env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    env.setdefault("PYTHONUNBUFFERED", "1")
+    try:
+        trainer = runner.TrainerRunner(cmd, cwd=root, env=env, hang_timeout_s=hang, expected_asset=out).start()
+    except USER_ERRORS as exc:
+        return _fail(op, f"Cannot start the trainer: {exc}", s)
+    timers.track(material, trainer)
+    s.training_state = "RUNNING"
+    s.training_progress = 0.0
+    s.training_eta_s = -1.0
+    s.training_loss = -1.0
+    s.set_status(f"{what} -> {out}")
+    op.report({"INFO"}, f"Neural BTF: {what.lower()} started (pid {trainer.pid})")
+    return {"FINISHED"}
+
+
+class NBTF_OT_fit_lobes(bpy.types.Operator):
+    """Fit closure mode's lobe decoder onto the loaded neural asset (its latents; the asset is updated in place),
+    so that Cycles can light it like any material"""
+    bl_idname = "nbtf.fit_lobes"
+    bl_label = "Fit Closures"
+    bl_options = {"REGISTER"}
+
+    max_minutes: bpy.props.FloatProperty(name="Minutes", default=3.0, min=0.05, max=120.0,
+                                         description="Training budget of the lobe decoder")
+
+    @classmethod
+    def poll(cls, context):
+        material = settings_material(context)
+        if material is None or not material.nbtf.asset_path:
+            cls.poll_message_set("Load or train a neural asset first")
+            return False
+        if not material.nbtf.source_path:
+            cls.poll_message_set("Import the BTF source the asset was fitted on")
+            return False
+        if timers.is_training(material):
+            cls.poll_message_set("Training is running")
+            return False
+        return True
+
+    def execute(self, context):
+        material = settings_material(context)
+        s = material.nbtf
+        src = bpy.path.abspath(s.source_path)
+        if not os.path.exists(src):
+            return _fail(self, f"{src}: BTF source not found", s)
+        try:
+            asset = read_asset(s.asset_path)
+        except USER_ERRORS as exc:
+            return _fail(self, str(exc), s)
+        if asset.method != "neural":
+            return _fail(self, f"asset {asset.name!r} is a {asset.method} asset: closures need a neural asset", s)
+        python, _why = preferences.trainer_python(context)
+        p = presets.PRESETS[s.preset]
+        try:
+            cmd = runner.lobes_command(python, s.asset_path, src, self.max_minutes,
+                                       p.get("lobe_layers", 2), p.get("lobe_width", 64))
+        except USER_ERRORS as exc:
+            return _fail(self, f"Cannot start the trainer: {exc}", s)
+        return _start_trainer(self, context, material, cmd, s.asset_path, "Fitting closures")
 
 
 class NBTF_OT_cancel_training(bpy.types.Operator):
@@ -593,5 +650,5 @@ class NBTF_OT_apply_from_library(bpy.types.Operator):
         return {"FINISHED"}
 
 
-CLASSES = (NBTF_OT_import_btf, NBTF_OT_train, NBTF_OT_cancel_training, NBTF_OT_load_asset,
+CLASSES = (NBTF_OT_import_btf, NBTF_OT_train, NBTF_OT_fit_lobes, NBTF_OT_cancel_training, NBTF_OT_load_asset,
            NBTF_OT_build_material, NBTF_OT_update_lights, NBTF_OT_save_to_library, NBTF_OT_apply_from_library)

@@ -78,6 +78,8 @@ def draw_settings(layout, context) -> None:
     row = box.row(align=True)
     row.operator(operators.NBTF_OT_train.bl_idname, icon="PLAY")
     row.operator(operators.NBTF_OT_cancel_training.bl_idname, text="Cancel", icon="CANCEL")
+    if s.asset_summary.endswith("no closures"):   # an asset from before closure mode, or fit --no-lobes
+        box.operator(operators.NBTF_OT_fit_lobes.bl_idname, icon="SHADING_RENDERED")
     if s.training_state == "RUNNING" or training:
         text = f"{s.training_progress * 100:.0f} %  {properties.format_eta(s.training_eta_s)}"
         if s.training_loss >= 0:

@@ -88,6 +88,18 @@ def fit_command(python: str, src: str | os.PathLike, out: str | os.PathLike, pre
     return cmd
 
 
+def lobes_command(python: str, asset: str | os.PathLike, src: str | os.PathLike, max_minutes: float = 3.0,
+                  lobe_layers: int = 2, lobe_width: int = 64, progress: bool = True) -> list[str]:
+    """Argument list of ``python -m trainer lobes ASSET SRC``: closure mode's lobe decoder for a neural asset."""
+    if not python:
+        raise TrainerStartError("no trainer interpreter set (Preferences > Add-ons > Neural BTF)")
+    cmd = [str(python), "-m", "trainer", "lobes", os.fspath(asset), os.fspath(src), "--max-minutes",
+           f"{float(max_minutes):g}", "--lobe-layers", str(int(lobe_layers)), "--lobe-width", str(int(lobe_width))]
+    if progress:
+        cmd.append("--progress-jsonl")
+    return cmd
+
+
 def resolve_interpreter(python: str) -> str:
     """Absolute path of an executable interpreter (a path or a name on PATH); TrainerStartError if none."""
     if not python:

@@ -301,6 +301,25 @@ def test_trained_asset_builds_closures_by_default_without_lights(scene, neural_a
     assert "NBTF Closures" in built.node_tree.nodes and "NBTF Decoder" not in built.node_tree.nodes
 
 
+def test_fit_closures_adds_the_lobe_decoder_then_builds_closures(scene, btf_source, tmp_path):
+    """An asset without a lobe decoder: closure mode says how to get one; Fit Closures gets it."""
+    old = tmp_path / "nolobes.nbtf"
+    trainer_cli("fit", str(btf_source), str(old), "--latent", "4", "--layers", "1", "--width", "8",
+                "--max-minutes", "0.02", "--no-lobes")
+    mat = _imported(scene, btf_source)
+    assert bpy.ops.nbtf.load_asset(filepath=str(old)) == {"FINISHED"}
+    s = mat.nbtf
+    assert s.asset_summary.endswith("no closures") and s.lighting_mode == "KEY_LIGHTS"
+    s.lighting_mode = "CLOSURE"
+    expect_failure(bpy.ops.nbtf.build_material, "Fit Closures")
+    assert bpy.ops.nbtf.fit_lobes(max_minutes=0.02) == {"FINISHED"}
+    s = run_timers(mat, timeout_s=120.0)
+    assert s.training_state == "DONE", s.status + s.training_log
+    assert s.asset_summary.endswith(", closures") and s.asset_path == str(old)
+    assert bpy.ops.nbtf.build_material() == {"FINISHED"}
+    assert scene.active_material["nbtf_mode"] == "closure"
+
+
 def test_build_update_lights_rerun(scene, neural_asset):
     sun = add_sun()
     assert bpy.ops.nbtf.load_asset(filepath=str(neural_asset)) == {"FINISHED"}

@@ -201,3 +201,51 @@ def test_nan_in_held_out_configurations_also_detected(rng):
         fit_asset(ds, "pca", FitOptions(latent=3, holdout=0.2, quiet=True))
     a = fit_asset(ds, "pca", FitOptions(latent=3, holdout=0.2, sanitize=True, quiet=True))
     assert a.manifest["training"]["sanitized_values"] == 1
+
+
+# -- closure mode: fit's default lobe decoder, eval's closure keys, the lobes command ----------------
+@pytest.mark.skipif(not HAS_NEURAL, reason="trainer.neural (torch) not available")
+def test_default_fit_carries_closure_mode_and_eval_reports_it(src, tmp_path, capsys):
+    out = tmp_path / "a.nbtf"
+    assert run(["fit", src, out, "--latent", "3", "--layers", "1", "--width", "8", "--max-minutes", "0.02",
+                "--holdout", "0.2"]) == 0
+    a = read_asset(out)
+    assert a.lobe_decoder is not None and a.lobe_decoder.latent_dim == 3
+    closure = a.manifest["training"]["holdout_closure"]
+    assert set(closure) == set(a.manifest["training"]["holdout"]) and closure["rmse"] > 0
+    capsys.readouterr()
+    assert run(["eval", out, src, "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert {"rmse", "rmse_preprocessed", "psnr", "relative_rmse"} <= set(doc["closure"])
+    assert doc["closure"]["rmse"] != doc["rmse"]   # two decoders, two answers
+
+
+@pytest.mark.skipif(not HAS_NEURAL, reason="trainer.neural (torch) not available")
+def test_lobes_command_adds_closure_mode_in_place(src, tmp_path):
+    out = tmp_path / "old.nbtf"
+    assert run(["fit", src, out, "--latent", "3", "--layers", "1", "--width", "8", "--max-minutes", "0.02",
+                "--holdout", "0.2", "--no-lobes"]) == 0
+    before = read_asset(out)
+    assert before.lobe_decoder is None and "holdout_closure" not in before.manifest["training"]
+    assert run(["lobes", out, src, "--max-minutes", "0.02", "--lobe-layers", "1", "--lobe-width", "16"]) == 0
+    after = read_asset(out)
+    assert after.lobe_decoder is not None and after.lobe_decoder.hidden_widths == [16]
+    np.testing.assert_array_equal(after.latents, before.latents)   # one set of maps for both modes
+    np.testing.assert_array_equal(after.whitening.mean, before.whitening.mean)
+    assert "holdout_closure" in after.manifest["training"]
+
+
+def test_lobes_command_refuses_pca_and_a_foreign_source(src, tmp_path, rng):
+    pca = tmp_path / "p.nbtf"
+    assert run(["fit", src, pca, "--method", "pca", "--latent", "2"]) == 0
+    with pytest.raises(UsageError, match="pca asset has no latents"):
+        run(["lobes", pca, src])
+    if not HAS_NEURAL:
+        return
+    n = tmp_path / "n.nbtf"
+    assert run(["fit", src, n, "--latent", "2", "--layers", "1", "--width", "8", "--max-minutes", "0.02",
+                "--no-lobes"]) == 0
+    from trainer.formats import write_btf
+    other = write_btf(btf(rng, h=3, w=3), tmp_path / "other", "images")
+    with pytest.raises(UsageError, match="texels"):
+        run(["lobes", n, other])

@@ -80,7 +80,7 @@ def fit_principled_asset(workdir, *, size: int, spec: str, texel_size_mm: float,
                          principled: dict | None = None, albedo_seed: int = 0) -> dict:
     """Capture, fit and write the asset; returns paths, the albedo, timings and held-out RMSEs.
 
-    ``fit``: ``FitOptions`` fields (``neural``/``lobe`` dicts included). Resets the bpy scene.
+    ``spec``: a ``parse_spec`` string or an ``AngularSampling``; ``fit``: ``FitOptions`` fields (``neural``/``lobe`` dicts included). Resets the bpy scene.
     """
     import principled_btf as pb  # noqa: PLC0415
 
@@ -94,7 +94,8 @@ def fit_principled_asset(workdir, *, size: int, spec: str, texel_size_mm: float,
     os.makedirs(workdir, exist_ok=True)
     albedo = distinct_albedo(size, albedo_seed)
     t0 = time.perf_counter()
-    src = pb.capture_principled(os.path.join(workdir, "principled_btf"), albedo, parse_spec(spec),
+    sampling = parse_spec(spec) if isinstance(spec, str) else spec
+    src = pb.capture_principled(os.path.join(workdir, "principled_btf"), albedo, sampling,
                                 texel_size_mm=texel_size_mm, overwrite=True, **principled)
     t_capture = time.perf_counter() - t0
     dataset = open_btf(src)
