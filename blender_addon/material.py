@@ -648,19 +648,26 @@ def _build_closure_material(asset, obj, representation, fallback_asset, scene, r
         raise
 
 
-def _build_closure_nodes(asset, source, scale, uv_name, rotation, interpolation, created, image_dir):
+def _latent_images(asset, created, image_dir) -> list:
+    """The latent group images (RGBA, 4 latents each) of ``asset``."""
     k = asset.latents.shape[2]
     names = image_names(asset)
-    latent_images = [_ensure_image(names[g], _rgba(asset.latents[..., 4 * g:4 * g + 4], 0.0), created, image_dir)
-                     for g in range((k + 3) // 4)]
-    mean_img = _ensure_image(names[-2], _rgba(asset.whitening.mean), created, image_dir)
+    return [_ensure_image(names[g], _rgba(asset.latents[..., 4 * g:4 * g + 4], 0.0), created, image_dir)
+            for g in range((k + 3) // 4)]
+
+
+def _shader_text(asset, source: str, created):
     text = bpy.data.texts.get(text_name(asset))
     if text is None:
         text = bpy.data.texts.new(text_name(asset))
         created.append(text)
     text.clear()
     text.write(source)
-    mat, nt = fresh_material(asset, created)
+    return text
+
+
+def _base_nodes(nt, uv_name: str, scale, rotation):
+    """Output, UV Map -> Mapping (scale, rotation) and a UV Tangent node: (output, mapping, tangent)."""
     out = nt.nodes.new("ShaderNodeOutputMaterial")
     out.location = (900, 0)
     out.target = "ALL"
@@ -677,6 +684,44 @@ def _build_closure_nodes(asset, source, scale, uv_name, rotation, interpolation,
     tangent.direction_type = "UV_MAP"
     tangent.uv_map = uv_name
     tangent.location = (-300, -600)
+    return out, mapping, tangent
+
+
+def _script_node(nt, text, name: str, label: str):
+    script = nt.nodes.new("ShaderNodeScript")
+    script.name = name
+    script.label = label
+    script.location = (300, 0)
+    script.mode = "INTERNAL"
+    script.script = text
+    bpy_env.compile_script_node(script)
+    return script
+
+
+def _texture_node(nt, mapping, img, interpolation: str, y: float, name: str):
+    node = nt.nodes.new("ShaderNodeTexImage")
+    node.name = name
+    node.image = img
+    node.interpolation = interpolation
+    node.extension = "REPEAT"
+    node.location = (-400, y)
+    nt.links.new(mapping.outputs["Vector"], node.inputs["Vector"])
+    return node
+
+
+def _link_latents(nt, script, nodes) -> None:
+    for g, node in enumerate(nodes):
+        nt.links.new(node.outputs["Color"], script.inputs[f"Latents{g}"])
+        if f"Latents{g}Alpha" in script.inputs:
+            nt.links.new(node.outputs["Alpha"], script.inputs[f"Latents{g}Alpha"])
+
+
+def _build_closure_nodes(asset, source, scale, uv_name, rotation, interpolation, created, image_dir):
+    latent_images = _latent_images(asset, created, image_dir)
+    mean_img = _ensure_image(image_names(asset)[-2], _rgba(asset.whitening.mean), created, image_dir)
+    text = _shader_text(asset, source, created)
+    mat, nt = fresh_material(asset, created)
+    out, mapping, tangent = _base_nodes(nt, uv_name, scale, rotation)
     # The signed UV bitangent: a tangent-space Normal Map of (0, 1, 0) is sign * (n x t), Cycles' own sign.
     bitangent = nt.nodes.new("ShaderNodeNormalMap")
     bitangent.name = "NBTF Bitangent"
@@ -684,30 +729,12 @@ def _build_closure_nodes(asset, source, scale, uv_name, rotation, interpolation,
     bitangent.uv_map = uv_name
     bitangent.inputs["Color"].default_value = (0.5, 1.0, 0.5, 1.0)
     bitangent.location = (-300, -800)
-    script = nt.nodes.new("ShaderNodeScript")
-    script.name = "NBTF Closures"
-    script.label = f"Neural BTF {asset.name} (closures)"
-    script.location = (300, 0)
-    script.mode = "INTERNAL"
-    script.script = text
-    bpy_env.compile_script_node(script)
-    y = 300
-    for g, img in enumerate(latent_images + [mean_img]):
-        node = nt.nodes.new("ShaderNodeTexImage")
-        node.image = img
-        node.interpolation = interpolation
-        node.extension = "REPEAT"
-        node.location = (-400, y)
-        y -= 280
-        nt.links.new(mapping.outputs["Vector"], node.inputs["Vector"])
-        if img is mean_img:
-            node.name = "NBTF StatsMean"
-            nt.links.new(node.outputs["Color"], script.inputs["StatsMean"])
-            continue
-        node.name = f"NBTF Latents{g}"
-        nt.links.new(node.outputs["Color"], script.inputs[f"Latents{g}"])
-        if f"Latents{g}Alpha" in script.inputs:
-            nt.links.new(node.outputs["Alpha"], script.inputs[f"Latents{g}Alpha"])
+    script = _script_node(nt, text, "NBTF Closures", f"Neural BTF {asset.name} (closures)")
+    nodes = [_texture_node(nt, mapping, img, interpolation, 300 - 280 * g, f"NBTF Latents{g}")
+             for g, img in enumerate(latent_images)]
+    _link_latents(nt, script, nodes)
+    mean_node = _texture_node(nt, mapping, mean_img, interpolation, 300 - 280 * len(nodes), "NBTF StatsMean")
+    nt.links.new(mean_node.outputs["Color"], script.inputs["StatsMean"])
     nt.links.new(tangent.outputs["Tangent"], script.inputs["Tangent"])
     nt.links.new(bitangent.outputs["Normal"], script.inputs["Bitangent"])
     script.inputs["Rotation"].default_value = float(rotation)
@@ -749,70 +776,20 @@ def _remove_created(created: list) -> None:
 def _build_neural(asset, obj, lights, mode, scene, source, scale, uv_name, shadows, ambient_strength, rotation,
                   interpolation, created, image_dir=None, pca=None, suns=(), area_samples=2,
                   slot: int = 0) -> bpy.types.Material:
-    k = asset.latents.shape[2]
     names = image_names(asset)
-    latent_images = []
-    for g in range((k + 3) // 4):
-        group = asset.latents[..., 4 * g:4 * g + 4]
-        latent_images.append(_ensure_image(names[g], _rgba(group, 0.0), created, image_dir))
+    latent_images = _latent_images(asset, created, image_dir)
     mean_img = _ensure_image(names[-2], _rgba(asset.whitening.mean), created, image_dir)
     std_img = _ensure_image(names[-1], _rgba(asset.whitening.std), created, image_dir)
-
-    text = bpy.data.texts.get(text_name(asset))
-    if text is None:
-        text = bpy.data.texts.new(text_name(asset))
-        created.append(text)
-    text.clear()
-    text.write(source)
-
+    text = _shader_text(asset, source, created)
     mat, nt = fresh_material(asset, created)
-
-    out = nt.nodes.new("ShaderNodeOutputMaterial")
-    out.location = (900, 0)
-    out.target = "ALL"
-    uv = nt.nodes.new("ShaderNodeUVMap")
-    uv.uv_map = uv_name
-    uv.location = (-900, 0)
-    mapping = nt.nodes.new("ShaderNodeMapping")
-    mapping.vector_type = "POINT"
-    mapping.inputs["Scale"].default_value = (scale[0], scale[1], 1.0)
-    mapping.inputs["Rotation"].default_value = (0.0, 0.0, float(rotation))
-    mapping.location = (-700, 0)
-    nt.links.new(uv.outputs["UV"], mapping.inputs["Vector"])
-    tangent = nt.nodes.new("ShaderNodeTangent")
-    tangent.direction_type = "UV_MAP"
-    tangent.uv_map = uv_name
-    tangent.location = (-300, -600)
-
-    script = nt.nodes.new("ShaderNodeScript")
-    script.name = "NBTF Decoder"
-    script.label = f"Neural BTF {asset.name}"
-    script.location = (300, 0)
-    script.mode = "INTERNAL"
-    script.script = text
-    bpy_env.compile_script_node(script)
-
-    def tex_node(img, y):
-        node = nt.nodes.new("ShaderNodeTexImage")
-        node.image = img
-        node.interpolation = interpolation
-        node.extension = "REPEAT"
-        node.location = (-400, y)
-        nt.links.new(mapping.outputs["Vector"], node.inputs["Vector"])
-        return node
-
-    y = 300
-    for g, img in enumerate(latent_images):
-        node = tex_node(img, y)
-        node.name = f"NBTF Latents{g}"
-        y -= 280
-        nt.links.new(node.outputs["Color"], script.inputs[f"Latents{g}"])
-        if f"Latents{g}Alpha" in script.inputs:
-            nt.links.new(node.outputs["Alpha"], script.inputs[f"Latents{g}Alpha"])
-    mean_node = tex_node(mean_img, y)
-    mean_node.name = "NBTF StatsMean"
-    std_node = tex_node(std_img, y - 280)
-    std_node.name = "NBTF StatsStd"
+    out, mapping, tangent = _base_nodes(nt, uv_name, scale, rotation)
+    script = _script_node(nt, text, "NBTF Decoder", f"Neural BTF {asset.name}")
+    nodes = [_texture_node(nt, mapping, img, interpolation, 300 - 280 * g, f"NBTF Latents{g}")
+             for g, img in enumerate(latent_images)]
+    _link_latents(nt, script, nodes)
+    y = 300 - 280 * len(nodes)
+    mean_node = _texture_node(nt, mapping, mean_img, interpolation, y, "NBTF StatsMean")
+    std_node = _texture_node(nt, mapping, std_img, interpolation, y - 280, "NBTF StatsStd")
     nt.links.new(mean_node.outputs["Color"], script.inputs["StatsMean"])
     nt.links.new(std_node.outputs["Color"], script.inputs["StatsStd"])
     nt.links.new(tangent.outputs["Tangent"], script.inputs["Tangent"])

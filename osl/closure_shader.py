@@ -63,7 +63,16 @@ except ImportError:  # `osl` imported as a top-level package (repository root on
         LobeDecoderWeights,
     )
 
-from .generator import _activation_body, _array, _f, _param, latent_sockets, sanitize_identifier, sanitize_text
+from .generator import (
+    COMMON_HELPERS,
+    _activation_body,
+    _array,
+    _f,
+    _param,
+    latent_sockets,
+    sanitize_identifier,
+    sanitize_text,
+)
 
 MAX_COLOR = 1e6
 GGX_ETA = 1.5   # unused by Cycles' plain "ggx" reflection (no Fresnel), but the closure takes one
@@ -75,20 +84,7 @@ class ClosureShaderOptions:
     asset_name: str = ""
 
 
-_HELPERS = """\
-float nbtf_activation(float x)
-{
-    %(act)s
-}
-
-vector nbtf_normalize(vector d)
-{
-    float len = length(d);
-    if (!(len > 1e-12))
-        return vector(0.0);
-    return d / len;
-}
-
+_HELPERS = COMMON_HELPERS + """
 float nbtf_raw(float x)
 {
     return isnan(x) ? 0.0 : clamp(x, -%(raw_clamp)s, %(raw_clamp)s);
@@ -113,13 +109,6 @@ vector nbtf_tilt(float r0, float r1)
     float s1 = f * r1;
     float r2 = s0 * s0 + s1 * s1;
     return vector(2.0 * s0, 2.0 * s1, 1.0 - r2) / (1.0 + r2);
-}
-
-float nbtf_finite(float x, float hi)
-{
-    if (isnan(x))
-        return 0.0;
-    return clamp(x, 0.0, hi);
 }
 
 /* Cycles' ensure_valid_specular_reflection (kernel/closure/bsdf_util.h): bend N so that the mirror

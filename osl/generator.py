@@ -336,7 +336,9 @@ def _activation_body(name: str) -> str:
     raise ValueError(f"unknown activation {name!r}; known: {', '.join(ACTIVATIONS)}")
 
 
-_HELPERS = """\
+# Helpers every generated shader holds (the closure shader too): the activation, a guarded normalize, a
+# finite clamp. %(act)s is the activation body.
+COMMON_HELPERS = """\
 float nbtf_activation(float x)
 {
     %(act)s
@@ -351,6 +353,15 @@ vector nbtf_normalize(vector d)
     return d / len;
 }
 
+float nbtf_finite(float x, float hi)
+{
+    if (isnan(x))
+        return 0.0;
+    return clamp(x, 0.0, hi);
+}
+"""
+
+_HELPERS = COMMON_HELPERS + """
 /* Stereographic projection of a tangent-space direction, z clamped to >= 0 first. */
 void nbtf_stereographic(vector d, output float s0, output float s1)
 {
@@ -366,13 +377,6 @@ float nbtf_inverse_log(float z)
     float v = isnan(z) ? %(log_min)s : z;
     v = clamp(v, %(log_min)s, %(log_max)s);
     return max(exp(v) - %(log_eps)s, 0.0);
-}
-
-float nbtf_finite(float x, float hi)
-{
-    if (isnan(x))
-        return 0.0;
-    return clamp(x, 0.0, hi);
 }
 
 color nbtf_finite_color(color c, float hi)

@@ -52,6 +52,41 @@ def activation(x: np.ndarray, name: str) -> np.ndarray:
     raise ValueError(f"unknown activation {name!r}; known: {', '.join(ACTIVATIONS)}")
 
 
+def check_layers(weights, biases, n_in: int, n_out: int, what: str) -> None:
+    """Shapes and finiteness of an MLP's layers (torch Linear layout); ValueError naming ``what``."""
+    if len(weights) != len(biases) or not weights:
+        raise ValueError(f"{what}: need as many bias vectors as weight matrices, at least one")
+    expected_in = n_in
+    for i, (w, b) in enumerate(zip(weights, biases)):
+        if w.ndim != 2 or b.ndim != 1 or w.shape[0] != b.shape[0]:
+            raise ValueError(f"{what} layer {i}: weight {w.shape} and bias {b.shape} disagree")
+        if w.shape[1] != expected_in:
+            raise ValueError(f"{what} layer {i}: expects {w.shape[1]} inputs, previous layer gives {expected_in}")
+        if not (np.all(np.isfinite(w)) and np.all(np.isfinite(b))):
+            raise ValueError(f"{what} layer {i}: non-finite weights")
+        expected_in = w.shape[0]
+    if expected_in != n_out:
+        raise ValueError(f"{what}: last layer gives {expected_in} outputs, expected {n_out}")
+
+
+def layers_to_arrays(weights, biases) -> dict[str, np.ndarray]:
+    out = {}
+    for i, (w, b) in enumerate(zip(weights, biases)):
+        out[f"W{i}"] = np.asarray(w, dtype=np.float32)
+        out[f"b{i}"] = np.asarray(b, dtype=np.float32)
+    return out
+
+
+def layers_from_arrays(arrays, what: str) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    n = sum(1 for k in arrays if k.startswith("W"))
+    try:
+        ws = [np.asarray(arrays[f"W{i}"], dtype=np.float32) for i in range(n)]
+        bs = [np.asarray(arrays[f"b{i}"], dtype=np.float32) for i in range(n)]
+    except KeyError as exc:
+        raise ValueError(f"{what}: missing array {exc}") from None
+    return ws, bs
+
+
 @dataclasses.dataclass
 class DecoderWeights:
     """Weights of the decoder MLP.
@@ -72,19 +107,7 @@ class DecoderWeights:
     def validate(self) -> None:
         if self.activation not in ACTIVATIONS:
             raise ValueError(f"decoder: unknown activation {self.activation!r}")
-        if len(self.weights) != len(self.biases) or not self.weights:
-            raise ValueError("decoder: need as many bias vectors as weight matrices, at least one")
-        expected_in = self.latent_dim + 4
-        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
-            if w.ndim != 2 or b.ndim != 1 or w.shape[0] != b.shape[0]:
-                raise ValueError(f"decoder layer {i}: weight {w.shape} and bias {b.shape} disagree")
-            if w.shape[1] != expected_in:
-                raise ValueError(f"decoder layer {i}: expects {w.shape[1]} inputs, previous layer gives {expected_in}")
-            if not (np.all(np.isfinite(w)) and np.all(np.isfinite(b))):
-                raise ValueError(f"decoder layer {i}: non-finite weights")
-            expected_in = w.shape[0]
-        if expected_in != 3:
-            raise ValueError(f"decoder: last layer gives {expected_in} outputs, expected 3 (RGB)")
+        check_layers(self.weights, self.biases, self.latent_dim + 4, 3, "decoder")
 
     @property
     def hidden_widths(self) -> list[int]:
@@ -99,20 +122,11 @@ class DecoderWeights:
                 "inputs": "latent + stereographic(wi) + stereographic(wo)", "outputs": 3}
 
     def to_arrays(self) -> dict[str, np.ndarray]:
-        out = {}
-        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
-            out[f"W{i}"] = np.asarray(w, dtype=np.float32)
-            out[f"b{i}"] = np.asarray(b, dtype=np.float32)
-        return out
+        return layers_to_arrays(self.weights, self.biases)
 
     @classmethod
     def from_arrays(cls, arrays, latent_dim: int, activation_name: str) -> DecoderWeights:
-        n = sum(1 for k in arrays if k.startswith("W"))
-        try:
-            ws = [np.asarray(arrays[f"W{i}"], dtype=np.float32) for i in range(n)]
-            bs = [np.asarray(arrays[f"b{i}"], dtype=np.float32) for i in range(n)]
-        except KeyError as exc:
-            raise ValueError(f"decoder: missing array {exc}") from None
+        ws, bs = layers_from_arrays(arrays, "decoder")
         return cls(latent_dim, ws, bs, activation_name)
 
 

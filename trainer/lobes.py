@@ -52,7 +52,7 @@ import math
 
 import numpy as np
 
-from .decoder import ACTIVATIONS, mlp_forward, stereographic
+from .decoder import ACTIVATIONS, check_layers, layers_from_arrays, layers_to_arrays, mlp_forward, stereographic
 
 RAMP_KNOTS = 8
 RAW_CLAMP = 30.0
@@ -131,21 +131,7 @@ class LobeDecoderWeights:
     def validate(self) -> None:
         if self.activation not in ACTIVATIONS:
             raise ValueError(f"lobe decoder: unknown activation {self.activation!r}")
-        if len(self.weights) != len(self.biases) or not self.weights:
-            raise ValueError("lobe decoder: need as many bias vectors as weight matrices, at least one")
-        expected = self.latent_dim + 2
-        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
-            if w.ndim != 2 or b.ndim != 1 or w.shape[0] != b.shape[0]:
-                raise ValueError(f"lobe decoder layer {i}: weight {w.shape} and bias {b.shape} disagree")
-            if w.shape[1] != expected:
-                raise ValueError(f"lobe decoder layer {i}: expects {w.shape[1]} inputs, previous layer gives "
-                                 f"{expected}")
-            if not (np.all(np.isfinite(w)) and np.all(np.isfinite(b))):
-                raise ValueError(f"lobe decoder layer {i}: non-finite weights")
-            expected = w.shape[0]
-        if expected != self.layout.n_outputs:
-            raise ValueError(f"lobe decoder: last layer gives {expected} outputs, the layout needs "
-                             f"{self.layout.n_outputs}")
+        check_layers(self.weights, self.biases, self.latent_dim + 2, self.layout.n_outputs, "lobe decoder")
 
     @property
     def hidden_widths(self) -> list[int]:
@@ -161,20 +147,11 @@ class LobeDecoderWeights:
                 "outputs": self.layout.n_outputs}
 
     def to_arrays(self) -> dict[str, np.ndarray]:
-        out = {}
-        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
-            out[f"W{i}"] = np.asarray(w, dtype=np.float32)
-            out[f"b{i}"] = np.asarray(b, dtype=np.float32)
-        return out
+        return layers_to_arrays(self.weights, self.biases)
 
     @classmethod
     def from_arrays(cls, arrays, latent_dim: int, layout: LobeLayout, activation_name: str) -> LobeDecoderWeights:
-        n = sum(1 for k in arrays if k.startswith("W"))
-        try:
-            ws = [np.asarray(arrays[f"W{i}"], dtype=np.float32) for i in range(n)]
-            bs = [np.asarray(arrays[f"b{i}"], dtype=np.float32) for i in range(n)]
-        except KeyError as exc:
-            raise ValueError(f"lobe decoder: missing array {exc}") from None
+        ws, bs = layers_from_arrays(arrays, "lobe decoder")
         return cls(latent_dim, layout, ws, bs, activation_name)
 
 
