@@ -459,6 +459,17 @@ def _clear_switch(mat) -> None:
             del mat[key]
 
 
+def _check_compiles(source: str) -> None:
+    """The generated source compiles and the script node can be compiled (oslquery); else MaterialError."""
+    ok, messages = bpy_env.compile_osl_source(source)
+    if not ok:
+        raise MaterialError(f"the generated OSL shader does not compile:\n{messages}")
+    try:
+        bpy_env.ensure_oslquery()
+    except bpy_env.OSLCompileError as exc:
+        raise MaterialError(str(exc)) from exc
+
+
 def _closure_shader_source(asset) -> str:
     if getattr(asset, "lobe_decoder", None) is None:
         raise MaterialError(f"asset {asset.name!r} has no lobe decoder, which closure mode needs: fit one "
@@ -584,13 +595,7 @@ def build_material(asset, obj, lights=None, mode: str | None = None, representat
         source = generator.generate_osl(asset.decoder, specs, options)
     except ValueError as exc:
         raise MaterialError(f"cannot generate the shader: {exc}") from exc
-    ok, messages = bpy_env.compile_osl_source(source)
-    if not ok:
-        raise MaterialError(f"the generated OSL shader does not compile:\n{messages}")
-    try:
-        bpy_env.ensure_oslquery()
-    except bpy_env.OSLCompileError as exc:
-        raise MaterialError(str(exc)) from exc
+    _check_compiles(source)
 
     created = []
     try:
@@ -622,13 +627,7 @@ def _build_closure_material(asset, obj, representation, fallback_asset, scene, r
             raise MaterialError(f"image folder {image_dir!r} does not exist or is not writable")
     if not bpy_env.osl_available():
         raise MaterialError("this Blender has no OSL support; closure mode needs Cycles with OSL (CPU)")
-    ok, messages = bpy_env.compile_osl_source(source)
-    if not ok:
-        raise MaterialError(f"the generated OSL shader does not compile:\n{messages}")
-    try:
-        bpy_env.ensure_oslquery()
-    except bpy_env.OSLCompileError as exc:
-        raise MaterialError(str(exc)) from exc
+    _check_compiles(source)
     created: list = []
     try:
         mat = _build_closure_nodes(asset, source, scale, uv_name, rotation, interpolation, created, image_dir)

@@ -70,6 +70,7 @@ from .generator import (
     _f,
     _param,
     latent_sockets,
+    mlp_loops,
     sanitize_identifier,
     sanitize_text,
 )
@@ -227,19 +228,8 @@ def generate_closure_shader(dec: LobeDecoderWeights, options: ClosureShaderOptio
         x[{k}] = u[0] / (1.0 + z);
         x[{k + 1}] = u[1] / (1.0 + z);
     }}""")
-    src, dst = "x", "y"
-    n_layers = len(dec.weights)
-    for i in range(n_layers):
-        nin, nout = widths[i], widths[i + 1]
-        value = "nbtf_activation(acc)" if i < n_layers - 1 else "nbtf_raw(acc)"
-        body.append(f"""    for (int o = 0; o < {nout}; ++o) {{ /* layer {i}: {nin} -> {nout} */
-        float acc = b{i}[o];
-        int row = o * {nin};
-        for (int i = 0; i < {nin}; ++i)
-            acc += W{i}[row + i] * {src}[i];
-        {dst}[o] = {value};
-    }}""")
-        src, dst = dst, src
+    loops, src = mlp_loops(dec.weights, k + 2, "nbtf_raw(acc)", "    ")
+    body.extend(loops)
     body.append(f"""
     color scale = color(0.0);
     for (int c = 0; c < 3; ++c) {{

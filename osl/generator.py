@@ -76,6 +76,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import re
+import textwrap
 
 import numpy as np
 
@@ -399,6 +400,30 @@ float nbtf_spot_attenuation(vector to_surface, vector spot_direction, float spot
 """
 
 
+def mlp_loops(weights, n_in: int, last_value: str, indent: str) -> tuple[list[str], str]:
+    """OSL loops of an MLP over the constant arrays W{i}, b{i} (torch Linear layout, row-major), ping-ponging
+    between the arrays ``x`` (input) and ``y``: (lines, name of the array holding the output).
+
+    ``last_value`` wraps the last layer's ``acc`` (e.g. ``"acc"``); the others get ``nbtf_activation``. Loops
+    over constant arrays compile fast and run as fast as unrolled code (docs/rendering.md).
+    """
+    widths = [n_in] + [w.shape[0] for w in weights]
+    lines, src, dst = [], "x", "y"
+    for i in range(len(weights)):
+        nin, nout = widths[i], widths[i + 1]
+        value = "nbtf_activation(acc)" if i < len(weights) - 1 else last_value
+        block = f"""for (int o = 0; o < {nout}; ++o) {{ /* layer {i}: {nin} -> {nout} */
+    float acc = b{i}[o];
+    int row = o * {nin};
+    for (int i = 0; i < {nin}; ++i)
+        acc += W{i}[row + i] * {src}[i];
+    {dst}[o] = {value};
+}}"""
+        lines.append(textwrap.indent(block, indent))
+        src, dst = dst, src
+    return lines, src
+
+
 def _param(decl: str, help_text: str, extra: str = "") -> str:
     meta = f'string help = "{sanitize_text(help_text, 200)}"'
     if extra:
@@ -421,7 +446,6 @@ def generate_osl(decoder: DecoderWeights, lights: list[LightSpec], options: Gene
         raise ValueError("key_lights mode needs at least one light")
 
     k = decoder.latent_dim
-    n_layers = len(decoder.weights)
     n_entries = sum(1 if options.mode == "key_closure" else light.n_points for light in lights)
     max_width = max([k + 4] + [w.shape[0] for w in decoder.weights])
     shader = sanitize_identifier(options.shader_name)
@@ -605,21 +629,9 @@ def generate_osl(decoder: DecoderWeights, lights: list[LightSpec], options: Gene
         nbtf_stereographic(wi, x[{k}], x[{k + 1}]);
         x[{k + 2}] = so0;
         x[{k + 3}] = so1;""")
-    widths = [k + 4] + [w.shape[0] for w in decoder.weights]
-    src, dst = "x", "y"
-    for i in range(n_layers):
-        # y = act(W x + b), W (nout, nin) row-major (torch Linear layout): loops over constant arrays
-        # (a helper function taking the arrays measured the same cost, within noise).
-        nin, nout = widths[i], widths[i + 1]
-        value = "nbtf_activation(acc)" if i < n_layers - 1 else "acc"
-        body.append(f"""        for (int o = 0; o < {nout}; ++o) {{ /* layer {i}: {nin} -> {nout} */
-            float acc = b{i}[o];
-            int row = o * {nin};
-            for (int i = 0; i < {nin}; ++i)
-                acc += W{i}[row + i] * {src}[i];
-            {dst}[o] = {value};
-        }}""")
-        src, dst = dst, src
+    # y = act(W x + b): a helper function taking the arrays measured the same cost, within noise
+    loops, src = mlp_loops(decoder.weights, k + 4, "acc", "        ")
+    body.extend(loops)
     body.append(f"""        color value = color(nbtf_inverse_log({src}[0] * StatsStd[0] + StatsMean[0]),
                             nbtf_inverse_log({src}[1] * StatsStd[1] + StatsMean[1]),
                             nbtf_inverse_log({src}[2] * StatsStd[2] + StatsMean[2]));""")
