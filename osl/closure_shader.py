@@ -251,7 +251,7 @@ def generate_closure_shader(dec: LobeDecoderWeights, options: ClosureShaderOptio
         body.append(f"        for (int j = 0; j < {RAMP_KNOTS}; ++j)")
         body.append("            for (int c = 0; c < 3; ++c)")
         body.append(f"                knots[j][c] = nbtf_finite(nbtf_softplus({src}[{ks.start} + 3 * j + c]) "
-                    f"* scale[c], {_f(MAX_COLOR)});")
+                    f"* scale[c] * (j / {_f(RAMP_KNOTS - 1)}), {_f(MAX_COLOR)});   /* 0 at the horizon */")
         # The weight carries the colour (Cycles' denoising albedo and passes read it), the knots the shape.
         body.append("        color w = color(0.0);")
         body.append(f"        for (int j = 0; j < {RAMP_KNOTS}; ++j)")

@@ -54,17 +54,16 @@ def mods():
 def lambert_asset(lobes, albedo=ALBEDO, size: int = 8, latent_dim: int = 4, seed: int = 2):
     """A closure-mode asset that is a Lambertian of ``albedo``: one ramp on the normal, no GGX.
 
-    The last (only) layer has zero weights, and biases with ``softplus(b) * exp(mean) = a * i / 7``
-    for knot i (knot 0: -30, the head's clamp, ~1e-13); the whitening mean is uniform, so one bias
-    set serves every texel.
+    The last (only) layer has zero weights, and biases with ``softplus(b) * exp(mean) = a``: the head
+    scales knot i by i / 7, so the ramp is ``a * cos``; the whitening mean is uniform, so one bias set
+    serves every texel.
     """
     asset = bs.random_asset(size, latent_dim=latent_dim, hidden=(8,), seed=seed, uniform=True)
     mean = asset.whitening.mean[0, 0].astype(np.float64)
     assert np.all(asset.whitening.mean == asset.whitening.mean[0, 0])
     layout = lobes.LobeLayout(1, False)
-    knots = np.asarray(albedo, dtype=np.float64)[None, :] * (np.arange(lobes.RAMP_KNOTS)[:, None] / 7.0)
-    bias = np.full((lobes.RAMP_KNOTS, 3), -lobes.RAW_CLAMP)
-    bias[1:] = np.log(np.expm1(knots[1:] / np.exp(mean)))
+    knots = np.broadcast_to(np.asarray(albedo, dtype=np.float64), (lobes.RAMP_KNOTS, 3))
+    bias = np.log(np.expm1(knots / np.exp(mean)))
     weight = np.zeros((layout.n_outputs, latent_dim + 2), dtype=np.float32)
     asset.lobe_decoder = lobes.LobeDecoderWeights(latent_dim, layout, [weight], [bias.reshape(-1).astype(np.float32)])
     return asset

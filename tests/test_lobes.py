@@ -74,6 +74,28 @@ def test_ramp_zero_with_linear_knots_is_lambert():
     np.testing.assert_allclose(f, a[None] * wi[:, 2:3] / np.pi, rtol=1e-9, atol=1e-12)
 
 
+def test_ramps_fall_to_zero_at_grazing_light_whatever_the_decoder():
+    """Knot i carries i / 7: no ramp can glow where captures have no light (beyond 75 degrees in UBO2014)."""
+    rng = np.random.default_rng(9)
+    dec = random_lobe_decoder(lobes, latent_dim=4, seed=4, ramps=3, specular=False, scale=3.0)
+    z = rng.normal(size=(64, 4))
+    mean = rng.normal(-1.0, 0.5, size=(64, 3))
+    params = lobes.lobe_params(dec.layout, lobes.evaluate_raw(dec, z, [0.0, 0.0, 1.0]), mean)
+    assert np.all(params["ramp_colors"][:, :, 0] == 0.0)
+    theta, phi = np.meshgrid(np.radians(np.arange(0.0, 80.0, 10.0)), np.radians(np.arange(0.0, 360.0, 30.0)))
+    lights = directions_from_angles(theta.ravel(), phi.ravel())
+    peak = np.max([lobes.reflectance(params, wi, [0, 0, 1.0]) for wi in lights], axis=0)     # (64, 3)
+    for az in np.radians(np.arange(0.0, 360.0, 30.0)):   # tilted ramps: Cycles' bump term damps them at Ng
+        wi = directions_from_angles(np.radians([89.9]), np.array([az]))[0]
+        assert np.all(lobes.reflectance(params, wi, [0, 0, 1.0]) <= 0.02 * peak + 1e-12)
+    # equal raw knots on ramp 0 are a Lambertian: f_cos proportional to cos(theta_i)
+    raw = np.zeros((1, lobes.LobeLayout(1, False).n_outputs))
+    p1 = lobes.lobe_params(lobes.LobeLayout(1, False), raw, np.zeros((1, 3)))
+    cos = np.array([0.2, 0.5, 0.9])
+    f = np.stack([lobes.reflectance(p1, [np.sqrt(1 - c * c), 0.0, c], [0, 0, 1.0])[0] for c in cos])
+    np.testing.assert_allclose(f[:, 0] / cos, f[0, 0] / cos[0], rtol=1e-9)
+
+
 def test_below_horizon_is_zero():
     dec = random_lobe_decoder(lobes, latent_dim=4, seed=1)
     rng = np.random.default_rng(3)

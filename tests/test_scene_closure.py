@@ -58,8 +58,11 @@ PRINCIPLED = {"roughness": 0.4, "sheen_weight": 0.5, "sheen_roughness": 0.5}
 TEST_SIZE = 8
 TEST_SPEC = "ubo2014:every=6"
 TEST_TEXEL_MM = 100.0     # 0.8 m per texture repeat: a texel spans ~2-3 pixels on the sphere
-TEST_FIT = {"latent": 8, "layers": 3, "width": 64, "holdout": 0.1, "max_minutes": 2.0, "seed": 0,
-            "neural": {"max_steps": 2500, "progress": False}}
+# Step budgets (deterministic; ~85 s on 2 quiet cores): the paper's decoder 3 x 64, 3000 steps of 8192
+# samples, then the lobe decoder, 4000 steps of 512 views x 8 lights. max_minutes is only a safety cap.
+TEST_FIT = {"latent": 8, "layers": 3, "width": 64, "holdout": 0.1, "max_minutes": 10.0, "seed": 0,
+            "neural": {"max_steps": 3000, "batch_size": 8192, "progress": False},
+            "lobe": {"max_steps": 4000, "batch_views": 512, "progress": False}}
 
 
 # -- the asset ---------------------------------------------------------------------------------------
@@ -80,7 +83,8 @@ def fit_principled_asset(workdir, *, size: int, spec: str, texel_size_mm: float,
                          principled: dict | None = None, albedo_seed: int = 0) -> dict:
     """Capture, fit and write the asset; returns paths, the albedo, timings and held-out RMSEs.
 
-    ``spec``: a ``parse_spec`` string or an ``AngularSampling``; ``fit``: ``FitOptions`` fields (``neural``/``lobe`` dicts included). Resets the bpy scene.
+    ``spec``: a ``parse_spec`` string or an ``AngularSampling``; ``fit``: ``FitOptions`` fields
+    (``neural``/``lobe`` dicts included). Resets the bpy scene.
     """
     import principled_btf as pb  # noqa: PLC0415
 
@@ -106,7 +110,9 @@ def fit_principled_asset(workdir, *, size: int, spec: str, texel_size_mm: float,
     t_fit = time.perf_counter() - t0
     path = write_asset(asset, os.path.join(workdir, "principled.nbtf"), overwrite=True)
     training = asset.manifest["training"]
-    return {"asset_path": str(path), "source": str(src), "albedo": albedo, "principled": principled,
+    max_theta = float(np.degrees(np.arccos(np.clip(np.min(sampling.light_dirs[:, 2]), -1.0, 1.0))))
+    return {"max_light_theta_deg": max_theta, "asset_path": str(path), "source": str(src), "albedo": albedo,
+            "principled": principled,
             "n_configs": dataset.n_configs, "seconds_capture": t_capture, "seconds_fit": t_fit,
             "holdout": training.get("holdout"), "holdout_closure": training.get("holdout_closure"),
             "options": dataclasses.asdict(options)}
@@ -153,6 +159,47 @@ def _reference(kind: str, albedo, uv_scale, principled: dict):
     return assign
 
 
+def sphere_cosines(name: str, resolution: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per pixel centre: (cos between the sphere's normal and scene ``name``'s first sun or NaN, cos to the view).
+
+    The harness's geometry (unit sphere at the origin, its camera: 50 mm lens, 36 mm sensor, row 0 = top).
+    """
+    import scene_harness as sh  # noqa: PLC0415
+
+    d = np.asarray(sh.CAMERA_DIRECTION, np.float64)
+    d /= np.linalg.norm(d)
+    cam = sh.CAMERA_DISTANCE * d
+    fwd = -d
+    right = np.cross(fwd, [0.0, 0.0, 1.0])
+    right /= np.linalg.norm(right)
+    up = np.cross(right, fwd)
+    c = (np.arange(resolution) + 0.5) / resolution * 2.0 - 1.0
+    x, y = np.meshgrid(c, -c)
+    half = 18.0 / 50.0
+    rays = fwd + (x[..., None] * right + y[..., None] * up) * half
+    rays /= np.linalg.norm(rays, axis=-1, keepdims=True)
+    b = rays @ cam
+    t = -b - np.sqrt(np.maximum(b * b - (cam @ cam - 1.0), 0.0))
+    normal = cam + t[..., None] * rays
+    cos_v = -np.sum(rays * normal, axis=-1)
+    suns = sh.SCENES[name]["suns"]
+    if not suns:
+        return np.full(cos_v.shape, np.nan), cos_v
+    sun = np.asarray(suns[0][0], np.float64)
+    return normal @ (sun / np.linalg.norm(sun)), cos_v
+
+
+def grazing_share(name: str, btf, ref, ref2, mask, max_light_theta_deg: float) -> float:
+    """Share of the excess squared error (beyond noise) on pixels lit by the sun beyond the sampled light thetas."""
+    cos_i, _ = sphere_cosines(name, mask.shape[0])
+    if np.all(np.isnan(cos_i)):
+        return float("nan")
+    excess = np.mean((np.asarray(btf, np.float64) - ref) ** 2 - (np.asarray(ref2, np.float64) - ref) ** 2, axis=-1)
+    graze = mask & (cos_i < np.cos(np.radians(max_light_theta_deg)))
+    total = float(excess[mask].sum())
+    return float(excess[graze].sum()) / total if total > 0 else float("nan")
+
+
 def scene_errors(name: str, fitted: dict, resolution: int | None = None, keep_images: bool = False) -> dict:
     """Render scene ``name`` with closure mode, Principled (seeds 0, 1) and Diffuse; the relative RMSEs."""
     import scene_harness as sh  # noqa: PLC0415
@@ -173,6 +220,7 @@ def scene_errors(name: str, fitted: dict, resolution: int | None = None, keep_im
            "diffuse": sh.relative_rmse_beyond_noise(diffuse, ref, ref2, mask),
            "noise": sh.relative_noise(ref, ref2, mask), "uv_scale": uv_scale, "pixels": int(mask.sum()),
            "mean_ratio_btf": float(np.mean(btf[mask]) / np.mean(ref[mask])),
+           "grazing_share": grazing_share(name, btf, ref, ref2, mask, fitted["max_light_theta_deg"]),
            "seconds_btf": t_btf, "seconds": time.perf_counter() - t0}
     if keep_images:
         out["images"] = {"btf": btf, "principled": ref, "principled_seed1": ref2, "diffuse": diffuse,
@@ -182,13 +230,18 @@ def scene_errors(name: str, fitted: dict, resolution: int | None = None, keep_im
 
 def format_table(rows: list[dict]) -> str:
     lines = ["| scene | closure vs Principled | Diffuse vs Principled | closure / Diffuse | noise | "
-             "mean closure / Principled | pass |",
-             "|---|---|---|---|---|---|---|"]
+             "mean closure / Principled | grazing share | pass |",
+             "|---|---|---|---|---|---|---|---|"]
     for r in rows:
         ratio = r["btf"] / r["diffuse"] if r["diffuse"] > 0 else math.inf
         lines.append(f"| {r['scene']} | {r['btf']:.4f} | {r['diffuse']:.4f} | {ratio:.2f} | {r['noise']:.4f} | "
-                     f"{r['mean_ratio_btf']:.3f} | {'yes' if accepted(r) else 'NO'} |")
+                     f"{r['mean_ratio_btf']:.3f} | {_share(r.get('grazing_share'))} | "
+                     f"{'yes' if accepted(r) else 'NO'} |")
     return "\n".join(lines)
+
+
+def _share(v) -> str:
+    return "" if v is None or not math.isfinite(v) else f"{v:.2f}"
 
 
 def accepted(row: dict) -> bool:

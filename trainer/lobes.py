@@ -34,6 +34,11 @@ Head (all finite for every finite or non-finite raw value; raw is clamped to
 * colours (ramp knots, GGX tint) = ``exp(clip(mean, LOG_MIN, LOG_MAX)) * softplus(raw)``,
   ``mean`` the texel's whitening mean (log units, per channel): the network
   works relative to the texel's typical reflectance, and a colour is >= 0;
+  ramp knot i is further scaled by ``i / 7`` (:data:`KNOT_FALLOFF`), so every
+  ramp is 0 at its axis' horizon and equal raw knots are a Lambertian: BTF
+  captures rarely sample the light beyond 75 degrees (UBO2014), and without the
+  falloff the knots there were unconstrained and grazing light glowed (a sphere
+  under a sun 1.4 to 8 x too bright past 85 degrees, measured);
 * roughness ``alpha = ALPHA_MIN + (ALPHA_MAX - ALPHA_MIN) * sigmoid(raw)``;
 * tilts: a raw pair r becomes the stereographic offset
   ``s = TILT_S_MAX * tanh(|r|) * r / |r|`` (|r| guarded by TILT_EPS), so the
@@ -63,6 +68,7 @@ TILT_S_MAX = math.tan(math.radians(TILT_MAX_DEG) / 2.0)   # stereographic radius
 COLOR_LOG_MIN = math.log(1e-3)     # = preprocess.LOG_MIN: the colour scale of a black texel
 COLOR_LOG_MAX = math.log(1e6)      # = preprocess.LOG_MAX
 MAX_RAMPS = 8
+KNOT_FALLOFF = np.arange(RAMP_KNOTS) / (RAMP_KNOTS - 1.0)   # knot i of a ramp is scaled by i / 7
 TILT_EPS = 1e-12
 
 
@@ -215,7 +221,7 @@ def lobe_params(layout: LobeLayout, raw: np.ndarray, mean: np.ndarray) -> dict[s
                 axes.append(np.broadcast_to(np.array([0.0, 0.0, 1.0]), (n, 3)))
             else:
                 axes.append(tilt(raw[:, sl[f"ramp{r}_tilt"]]))
-            knots = softplus(raw[:, sl[f"ramp{r}_knots"]]).reshape(n, RAMP_KNOTS, 3)
+            knots = softplus(raw[:, sl[f"ramp{r}_knots"]]).reshape(n, RAMP_KNOTS, 3) * KNOT_FALLOFF[:, None]
             colors.append(knots * scale[:, None, :])
         out["ramp_axes"] = np.stack(axes, axis=1)
         out["ramp_colors"] = np.stack(colors, axis=1)

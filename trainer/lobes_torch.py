@@ -35,6 +35,7 @@ from .lobes import (
     ALPHA_MIN,
     COLOR_LOG_MAX,
     COLOR_LOG_MIN,
+    KNOT_FALLOFF,
     RAMP_KNOTS,
     RAW_CLAMP,
     TILT_EPS,
@@ -114,6 +115,7 @@ def lobe_params(layout: LobeLayout, raw: torch.Tensor, mean: torch.Tensor) -> di
     sl = layout.slices()
     n = raw.shape[0]
     sp = torch.nn.functional.softplus
+    falloff = torch.as_tensor(KNOT_FALLOFF, dtype=raw.dtype)[:, None]
     out: dict[str, torch.Tensor] = {}
     if layout.ramps:
         axes, colors = [], []
@@ -122,7 +124,7 @@ def lobe_params(layout: LobeLayout, raw: torch.Tensor, mean: torch.Tensor) -> di
                 axes.append(torch.tensor([0.0, 0.0, 1.0], dtype=raw.dtype).expand(n, 3))
             else:
                 axes.append(tilt(raw[:, sl[f"ramp{r}_tilt"]]))
-            knots = sp(raw[:, sl[f"ramp{r}_knots"]]).reshape(n, RAMP_KNOTS, 3)
+            knots = sp(raw[:, sl[f"ramp{r}_knots"]]).reshape(n, RAMP_KNOTS, 3) * falloff
             colors.append(knots * scale[:, None, :])
         out["ramp_axes"] = torch.stack(axes, dim=1)
         out["ramp_colors"] = torch.stack(colors, dim=1)
