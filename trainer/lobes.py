@@ -76,7 +76,7 @@ TILT_EPS = 1e-12
 class LobeLayout:
     """Which closures the lobe decoder feeds, and where their parameters sit in its raw output."""
 
-    ramps: int = 3
+    ramps: int = 1
     specular: bool = True
 
     def __post_init__(self) -> None:

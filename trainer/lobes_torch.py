@@ -173,7 +173,7 @@ class LobeConfig:
     latent_dim: int = 8
     hidden: list[int] = dataclasses.field(default_factory=lambda: [64, 64])
     activation: str = "relu"
-    ramps: int = 3
+    ramps: int = 1
     specular: bool = True
     batch_views: int = 2048          # (texel, view) pairs per step
     lights_per_view: int = 8         # configurations per pair (product samplings)
