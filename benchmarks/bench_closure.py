@@ -43,7 +43,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--layouts", default="3g,1g,0g,3", help="lobe sets: R ramps, 'g' = with the GGX lobe")
     p.add_argument("--latents", default="frozen",
                    help="comma-separated: frozen (the neural fit's, shared), finetune (start there, train), own")
-    p.add_argument("--lobe-hidden", type=int, nargs="+", default=(64, 64))
+    p.add_argument("--lobe-hidden", default="64x64", help="comma-separated lobe decoder widths, e.g. 16x16,32x32")
     p.add_argument("--compile", default="on", help="torch.compile of the lobe fit: on, off or auto")
     p.add_argument("--holdout", type=float, default=0.2)
     p.add_argument("--principled", action="store_true", help="also a BTF captured from a Principled BSDF (bpy)")
@@ -96,21 +96,22 @@ def run(argv=None) -> int:
             res = {"neural": evaluate_asset(neural, hold_ds), "pca": evaluate_asset(pca, hold_ds)}
             train = prepare(ds, train_idx)
             hold = prepare(ds, hold_idx, whitening=train.whitening)
-            for spec in args.layouts.split(","):
-                for how in args.latents.split(","):
-                    ramps, ggx = _parse_layout(spec.strip())
-                    cfg = LobeConfig(latent_dim=8, ramps=ramps, specular=ggx, max_minutes=args.lobe_minutes,
-                                     hidden=list(args.lobe_hidden), progress=False, compile=args.compile)
-                    t1 = time.perf_counter()
-                    fit = fit_lobes(train.values, train.light_dirs, train.view_dirs, train.whitening.mean,
-                                    train.whitening.std, cfg, latents=None if how == "own" else neural.latents,
-                                    train_latents=how != "frozen",
-                                    val=(hold.values, hold.light_dirs, hold.view_dirs))
-                    asset = dataclasses.replace(neural, lobe_decoder=fit.decoder, latents=fit.latents)
-                    r = evaluate_asset(asset, hold_ds, closure=True)
-                    r["fit_s"] = time.perf_counter() - t1
-                    r["steps"] = fit.stats["steps"]
-                    res[f"closure {spec} {how} ({r['steps']} steps)"] = r
+            for spec, how, hidden in ((sp, h, hd) for sp in args.layouts.split(",") for h in args.latents.split(",")
+                                      for hd in args.lobe_hidden.split(",")):
+                ramps, ggx = _parse_layout(spec.strip())
+                cfg = LobeConfig(latent_dim=8, ramps=ramps, specular=ggx, max_minutes=args.lobe_minutes,
+                                 hidden=[int(w) for w in hidden.split("x")], progress=False,
+                                 compile=args.compile)
+                t1 = time.perf_counter()
+                fit = fit_lobes(train.values, train.light_dirs, train.view_dirs, train.whitening.mean,
+                                train.whitening.std, cfg, latents=None if how == "own" else neural.latents,
+                                train_latents=how != "frozen",
+                                val=(hold.values, hold.light_dirs, hold.view_dirs))
+                asset = dataclasses.replace(neural, lobe_decoder=fit.decoder, latents=fit.latents)
+                r = evaluate_asset(asset, hold_ds, closure=True)
+                r["fit_s"] = time.perf_counter() - t1
+                r["steps"] = fit.stats["steps"]
+                res[f"closure {spec} {hidden} {how} ({r['steps']} steps)"] = r
             res["neural"]["fit_s"] = t_neural
             rows.append((label, res))
             print(f"{label}: done", file=sys.stderr)

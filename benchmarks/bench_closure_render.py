@@ -35,7 +35,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--samples", type=int, nargs=2, default=(2, 6), metavar=("S1", "S2"))
     p.add_argument("--lights", type=int, nargs="+", default=(1, 4, 16))
     p.add_argument("--latents", type=int, default=8)
-    p.add_argument("--lobe-hidden", type=int, nargs="+", default=(64, 64), help="closure mode's lobe decoder")
+    p.add_argument("--lobe-hidden", type=int, nargs="+", default=(32, 32),
+                   help="closure mode's lobe decoder (default: fit's and the Balanced preset's)")
     p.add_argument("--ramps", type=int, default=1)
     p.add_argument("--key-hidden", type=int, nargs="+", default=(64, 64, 64),
                    help="the exact key-light decoder (default: the Balanced preset, 3 x 64)")

@@ -41,7 +41,7 @@ NEURAL = [  # (label, latent, layers, width)
 ]
 PCA = [4, 8, 16, 32]
 PRESET_OF = {"N(8) 2x32": "FAST", "N(8) 3x64": "BALANCED", "N(8) 4x106": "ACCURATE"}
-LOBES = {32: (2, 32), 64: (2, 64), 106: (3, 64)}   # decoder width -> lobe decoder (layers, width), as presets.py
+LOBES = {32: (2, 16, 1), 64: (2, 32, 1), 106: (2, 64, 3)}   # decoder width -> lobe (layers, width, ramps): presets.py
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -75,7 +75,7 @@ def fit_all(args, out: pathlib.Path) -> list[dict]:
                           name=label.replace(" ", "_").replace("(", "").replace(")", ""))
         if method == "neural":
             opts.layers, opts.width = layers, width
-            opts.lobe_layers, opts.lobe_width = LOBES[width]
+            opts.lobe_layers, opts.lobe_width, opts.lobe_ramps = LOBES[width]
             opts.max_minutes = minutes / (1.0 - opts.lobe_share)   # the paper's decoder keeps its budget
             opts.neural = {"progress": False}
         print(f"fitting {label}", file=sys.stderr, flush=True)

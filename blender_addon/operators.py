@@ -401,7 +401,7 @@ class NBTF_OT_fit_lobes(bpy.types.Operator):
         p = presets.PRESETS[s.preset]
         try:
             cmd = runner.lobes_command(python, s.asset_path, src, self.max_minutes,
-                                       p.get("lobe_layers", 2), p.get("lobe_width", 64))
+                                       p.get("lobe_layers", 2), p.get("lobe_width", 32), p.get("lobe_ramps", 1))
         except USER_ERRORS as exc:
             return _fail(self, f"Cannot start the trainer: {exc}", s)
         return _start_trainer(self, context, material, cmd, s.asset_path, "Fitting closures")

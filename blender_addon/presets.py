@@ -18,17 +18,17 @@ from __future__ import annotations
 PRESETS: dict[str, dict] = {
     "FAST": {
         "label": "Fast",
-        "latent": 8, "layers": 2, "width": 32, "max_minutes": 2.0, "lobe_layers": 2, "lobe_width": 32,
+        "latent": 8, "layers": 2, "width": 32, "max_minutes": 2.0, "lobe_layers": 2, "lobe_width": 16, "lobe_ramps": 1,
         "osl_us_per_eval": 0.41, "psnr_db": 24.43, "train_minutes": 1.0,   # sweep: N(8) 2x32
     },
     "BALANCED": {
         "label": "Balanced",
-        "latent": 8, "layers": 3, "width": 64, "max_minutes": 10.0, "lobe_layers": 2, "lobe_width": 64,
+        "latent": 8, "layers": 3, "width": 64, "max_minutes": 10.0, "lobe_layers": 2, "lobe_width": 32, "lobe_ramps": 1,
         "osl_us_per_eval": 4.75, "psnr_db": 26.54, "train_minutes": 1.0,   # sweep: N(8) 3x64
     },
     "ACCURATE": {
         "label": "Accurate",
-        "latent": 8, "layers": 4, "width": 106, "max_minutes": 30.0, "lobe_layers": 3, "lobe_width": 64,
+        "latent": 8, "layers": 4, "width": 106, "max_minutes": 30.0, "lobe_layers": 2, "lobe_width": 64, "lobe_ramps": 3,
         "osl_us_per_eval": 17.56, "psnr_db": 27.66, "train_minutes": 1.0,  # sweep: N(8) 4x106, the paper's size
     },
 }

@@ -70,7 +70,8 @@ def fit_command(python: str, src: str | os.PathLike, out: str | os.PathLike, pre
     if method == "neural":
         cmd += ["--layers", str(int(opts["layers"])), "--width", str(int(opts["width"]))]
         if "lobe_layers" in opts:   # closure mode's lobe decoder (fit adds one by default)
-            cmd += ["--lobe-layers", str(int(opts["lobe_layers"])), "--lobe-width", str(int(opts["lobe_width"]))]
+            cmd += ["--lobe-layers", str(int(opts["lobe_layers"])), "--lobe-width", str(int(opts["lobe_width"])),
+                    "--lobe-ramps", str(int(opts.get("lobe_ramps", 1)))]
     if opts.get("max_minutes"):
         cmd += ["--max-minutes", f"{float(opts['max_minutes']):g}"]
     crop = opts.get("crop")
@@ -89,12 +90,13 @@ def fit_command(python: str, src: str | os.PathLike, out: str | os.PathLike, pre
 
 
 def lobes_command(python: str, asset: str | os.PathLike, src: str | os.PathLike, max_minutes: float = 3.0,
-                  lobe_layers: int = 2, lobe_width: int = 64, progress: bool = True) -> list[str]:
+                  lobe_layers: int = 2, lobe_width: int = 32, lobe_ramps: int = 1, progress: bool = True) -> list[str]:
     """Argument list of ``python -m trainer lobes ASSET SRC``: closure mode's lobe decoder for a neural asset."""
     if not python:
         raise TrainerStartError("no trainer interpreter set (Preferences > Add-ons > Neural BTF)")
     cmd = [str(python), "-m", "trainer", "lobes", os.fspath(asset), os.fspath(src), "--max-minutes",
-           f"{float(max_minutes):g}", "--lobe-layers", str(int(lobe_layers)), "--lobe-width", str(int(lobe_width))]
+           f"{float(max_minutes):g}", "--lobe-layers", str(int(lobe_layers)), "--lobe-width", str(int(lobe_width)),
+           "--lobe-ramps", str(int(lobe_ramps))]
     if progress:
         cmd.append("--progress-jsonl")
     return cmd

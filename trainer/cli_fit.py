@@ -50,7 +50,7 @@ class FitOptions:
     lobes: bool = True
     lobe_share: float = 0.3            # fraction of max_minutes the lobe fit gets (the neural fit the rest)
     lobe_layers: int = 2
-    lobe_width: int = 64
+    lobe_width: int = 32               # 2 x 32: within 1.4 x the paper's decoder, below PCA(8) (bench_closure)
     lobe_ramps: int = 1
     lobe: dict = dataclasses.field(default_factory=dict)    # extra LobeConfig fields (e.g. max_steps)
     quiet: bool = False
@@ -249,7 +249,7 @@ def options_from_args(args) -> FitOptions:
                       holdout=args.holdout, max_minutes=args.max_minutes, crop=parse_crop(args.crop),
                       seed=args.seed, sanitize=args.sanitize, checkpoint=getattr(args, "checkpoint", None),
                       lobes=not getattr(args, "no_lobes", False), lobe_share=getattr(args, "lobe_share", 0.3),
-                      lobe_layers=getattr(args, "lobe_layers", 2), lobe_width=getattr(args, "lobe_width", 64),
+                      lobe_layers=getattr(args, "lobe_layers", 2), lobe_width=getattr(args, "lobe_width", 32),
                       lobe_ramps=getattr(args, "lobe_ramps", 1),
                       name=pathlib.Path(args.out).stem)
 
@@ -455,7 +455,7 @@ def add_subcommands(subparsers) -> None:
     f.add_argument("--lobe-share", type=float, default=0.3, metavar="F",
                    help="fraction of --max-minutes for the closure-mode lobe decoder (default 0.3)")
     f.add_argument("--lobe-layers", type=int, default=2, metavar="N", help="lobe decoder hidden layers")
-    f.add_argument("--lobe-width", type=int, default=64, metavar="W", help="lobe decoder units per hidden layer")
+    f.add_argument("--lobe-width", type=int, default=32, metavar="W", help="lobe decoder units per hidden layer")
     f.add_argument("--lobe-ramps", type=int, default=1, metavar="R",
                    help="diffuse_ramp lobes (0..8; ramp 0 on the normal, the others tilted)")
     f.add_argument("--progress-jsonl", action="store_true",
@@ -468,7 +468,7 @@ def add_subcommands(subparsers) -> None:
     lo.add_argument("--out", default=None, help="write here instead of replacing ASSET")
     lo.add_argument("--max-minutes", type=float, default=3.0, metavar="M")
     lo.add_argument("--lobe-layers", type=int, default=2, metavar="N")
-    lo.add_argument("--lobe-width", type=int, default=64, metavar="W")
+    lo.add_argument("--lobe-width", type=int, default=32, metavar="W")
     lo.add_argument("--lobe-ramps", type=int, default=1, metavar="R")
     lo.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
     lo.add_argument("--json", action="store_true")

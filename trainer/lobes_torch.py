@@ -171,7 +171,7 @@ class LobeConfig:
     """Everything that defines a lobe fit; saved in the asset's manifest."""
 
     latent_dim: int = 8
-    hidden: list[int] = dataclasses.field(default_factory=lambda: [64, 64])
+    hidden: list[int] = dataclasses.field(default_factory=lambda: [32, 32])
     activation: str = "relu"
     ramps: int = 1
     specular: bool = True
