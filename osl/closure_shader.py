@@ -69,6 +69,7 @@ from .generator import (
     _array,
     _f,
     _param,
+    latent_params,
     latent_sockets,
     mlp_loops,
     sanitize_identifier,
@@ -148,14 +149,7 @@ def generate_closure_shader(dec: LobeDecoderWeights, options: ClosureShaderOptio
     widths = [k + 2] + [w.shape[0] for w in dec.weights]
     max_width = max(widths)
 
-    params = []
-    for sock, typ, idx in latent_sockets(k):
-        which = ", ".join(str(i) for i in idx)
-        if typ == "color":
-            params.append(_param(f"color {sock} = color(0.0)",
-                                 f"Latents {which} (Image Texture Color; Non-Color float image)"))
-        else:
-            params.append(_param(f"float {sock} = 0.0", f"Latent {which} (Image Texture Alpha; Channel Packed)"))
+    params = latent_params(k)
     params.append(_param("color StatsMean = color(0.0)", "Per-texel mean of the log ABRDF: the colour scale"))
     params.append(_param("normal Normal = N", "Shading normal"))
     params.append(_param("vector Tangent = vector(0.0)",

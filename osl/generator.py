@@ -290,6 +290,19 @@ def latent_sockets(latent_dim: int) -> list[tuple[str, str, list[int]]]:
     return out
 
 
+def latent_params(latent_dim: int) -> list[str]:
+    """The shader parameter declarations of the latent sockets (both shaders read the same images)."""
+    params = []
+    for sock, typ, idx in latent_sockets(latent_dim):
+        which = ", ".join(str(i) for i in idx)
+        if typ == "color":
+            params.append(_param(f"color {sock} = color(0.0)",
+                                 f"Latents {which} (Image Texture Color; Non-Color float image)"))
+        else:
+            params.append(_param(f"float {sock} = 0.0", f"Latent {which} (Image Texture Alpha; Channel Packed)"))
+    return params
+
+
 def light_sockets(index: int, kind: str) -> dict[str, str]:
     """Role -> socket name of light ``index``.
 
@@ -451,14 +464,7 @@ def generate_osl(decoder: DecoderWeights, lights: list[LightSpec], options: Gene
     shader = sanitize_identifier(options.shader_name)
     closure = options.mode == "key_closure"
 
-    params = []
-    for sock, typ, idx in latent_sockets(k):
-        which = ", ".join(str(i) for i in idx)
-        if typ == "color":
-            params.append(_param(f"color {sock} = color(0.0)",
-                                 f"Latents {which} (Image Texture Color; Non-Color float image)"))
-        else:
-            params.append(_param(f"float {sock} = 0.0", f"Latent {which} (Image Texture Alpha; Channel Packed)"))
+    params = latent_params(k)
     params.append(_param("color StatsMean = color(0.0)", "Per-texel mean of the log ABRDF (whitening)"))
     params.append(_param("color StatsStd = color(1.0)", "Per-texel standard deviation of the log ABRDF (whitening)"))
     params.append(_param("normal Normal = N", "Shading normal"))

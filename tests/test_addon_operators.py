@@ -258,7 +258,7 @@ def test_load_asset(scene, neural_asset):
     assert bpy.ops.nbtf.load_asset(filepath=str(neural_asset / "manifest.json")) == {"FINISHED"}
     s = scene.active_material.nbtf
     assert s.asset_path == str(neural_asset) and s.representation == "NEURAL"
-    assert "neural, k = 4, 8 x 8 texels" == s.asset_summary
+    assert "neural, k = 4, 8 x 8 texels, closures" == s.asset_summary   # fit adds the lobe decoder
 
 
 @pytest.fixture
