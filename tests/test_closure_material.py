@@ -217,3 +217,19 @@ def test_light_reaches_the_diffuse_and_glossy_passes(mods, tmp_path):
     assert total("Diffuse Direct") > 0.0
     assert total("Glossy Direct") > 0.0
     assert total("Emission") == 0.0
+
+
+def test_extreme_latents_and_statistics_render_finite_and_non_negative(mods, tmp_path):
+    """Latents of +-1e6 and whitening means of +-80 (exp overflows float32): the head clamps, nothing escapes."""
+    material, _ = mods
+    asset = lobe_asset(mods, seed=17)
+    rng = np.random.default_rng(0)
+    asset.latents = (rng.choice([-1e6, 1e6, 0.0], size=asset.latents.shape)).astype(np.float32)
+    asset.whitening.mean[...] = rng.choice([-80.0, 80.0, 0.0], size=asset.whitening.mean.shape)
+    scene, plane, _ = bs.reset_scene(8)
+    bs.add_sun(scene, bs.direction(89.0, 10.0), strength=1.0)   # grazing light too
+    material.build_material(asset, plane)
+    img = bs.render_rgb(scene, tmp_path)
+    assert np.all(np.isfinite(img)) and np.all(img >= 0.0)
+    ref = reference(mods, asset, bs.direction(89.0, 10.0), [0.0, 0.0, 1.0])
+    assert np.all(np.isfinite(ref)) and np.all(ref >= 0.0)
