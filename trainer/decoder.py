@@ -87,8 +87,26 @@ def layers_from_arrays(arrays, what: str) -> tuple[list[np.ndarray], list[np.nda
     return ws, bs
 
 
+class MLPLayers:
+    """What both decoders' weight classes share: ``weights`` and ``biases`` in torch Linear layout."""
+
+    weights: list[np.ndarray]
+    biases: list[np.ndarray]
+
+    @property
+    def hidden_widths(self) -> list[int]:
+        return [w.shape[0] for w in self.weights[:-1]]
+
+    @property
+    def n_parameters(self) -> int:
+        return int(sum(w.size + b.size for w, b in zip(self.weights, self.biases)))
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        return layers_to_arrays(self.weights, self.biases)
+
+
 @dataclasses.dataclass
-class DecoderWeights:
+class DecoderWeights(MLPLayers):
     """Weights of the decoder MLP.
 
     ``weights[i]`` has shape (out_i, in_i) (torch's Linear layout), ``biases[i]``
@@ -109,20 +127,9 @@ class DecoderWeights:
             raise ValueError(f"decoder: unknown activation {self.activation!r}")
         check_layers(self.weights, self.biases, self.latent_dim + 4, 3, "decoder")
 
-    @property
-    def hidden_widths(self) -> list[int]:
-        return [w.shape[0] for w in self.weights[:-1]]
-
-    @property
-    def n_parameters(self) -> int:
-        return int(sum(w.size + b.size for w, b in zip(self.weights, self.biases)))
-
     def architecture(self) -> dict:
         return {"latent_dim": self.latent_dim, "hidden": self.hidden_widths, "activation": self.activation,
                 "inputs": "latent + stereographic(wi) + stereographic(wo)", "outputs": 3}
-
-    def to_arrays(self) -> dict[str, np.ndarray]:
-        return layers_to_arrays(self.weights, self.biases)
 
     @classmethod
     def from_arrays(cls, arrays, latent_dim: int, activation_name: str) -> DecoderWeights:

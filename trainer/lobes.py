@@ -57,7 +57,7 @@ import math
 
 import numpy as np
 
-from .decoder import ACTIVATIONS, check_layers, layers_from_arrays, layers_to_arrays, mlp_forward, stereographic
+from .decoder import ACTIVATIONS, MLPLayers, check_layers, layers_from_arrays, mlp_forward, stereographic
 
 RAMP_KNOTS = 8
 RAW_CLAMP = 30.0
@@ -119,7 +119,7 @@ class LobeLayout:
 
 
 @dataclasses.dataclass
-class LobeDecoderWeights:
+class LobeDecoderWeights(MLPLayers):
     """Weights of the lobe decoder MLP (torch Linear layout: ``weights[i]`` (out, in)).
 
     Input ``latent_dim + 2`` (latents, stereographic(wo)); output ``layout.n_outputs``.
@@ -139,21 +139,10 @@ class LobeDecoderWeights:
             raise ValueError(f"lobe decoder: unknown activation {self.activation!r}")
         check_layers(self.weights, self.biases, self.latent_dim + 2, self.layout.n_outputs, "lobe decoder")
 
-    @property
-    def hidden_widths(self) -> list[int]:
-        return [w.shape[0] for w in self.weights[:-1]]
-
-    @property
-    def n_parameters(self) -> int:
-        return int(sum(w.size + b.size for w, b in zip(self.weights, self.biases)))
-
     def architecture(self) -> dict:
         return {"latent_dim": self.latent_dim, "hidden": self.hidden_widths, "activation": self.activation,
                 "inputs": "latent + stereographic(wo)", "layout": self.layout.to_json(),
                 "outputs": self.layout.n_outputs}
-
-    def to_arrays(self) -> dict[str, np.ndarray]:
-        return layers_to_arrays(self.weights, self.biases)
 
     @classmethod
     def from_arrays(cls, arrays, latent_dim: int, layout: LobeLayout, activation_name: str) -> LobeDecoderWeights:

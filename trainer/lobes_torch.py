@@ -43,7 +43,7 @@ from .lobes import (
     LobeDecoderWeights,
     LobeLayout,
 )
-from .models import _activate, stereographic
+from .models import layer_arrays, load_layers, mlp_forward, stereographic
 from .neural import lr_at
 from .preprocess import LOG_EPS
 from .progress import progress
@@ -63,13 +63,7 @@ class LobeDecoder(nn.Module):
         self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in zip(widths[:-1], widths[1:]))
 
     def forward(self, inputs: torch.Tensor) -> torch.Tensor:
-        h = inputs
-        last = len(self.layers) - 1
-        for i, layer in enumerate(self.layers):
-            h = layer(h)
-            if i < last:
-                h = _activate(h, self.activation)
-        return h
+        return mlp_forward(self.layers, self.activation, inputs)
 
     def raw(self, latents: torch.Tensor, wo: torch.Tensor) -> torch.Tensor:
         so = stereographic(wo.to(latents.dtype))
@@ -78,17 +72,12 @@ class LobeDecoder(nn.Module):
         return self(torch.cat([latents, so], dim=1))
 
     def to_weights(self) -> LobeDecoderWeights:
-        ws = [layer.weight.detach().cpu().numpy().astype(np.float32, copy=True) for layer in self.layers]
-        bs = [layer.bias.detach().cpu().numpy().astype(np.float32, copy=True) for layer in self.layers]
-        return LobeDecoderWeights(self.latent_dim, self.layout, ws, bs, self.activation)
+        return LobeDecoderWeights(self.latent_dim, self.layout, *layer_arrays(self.layers), self.activation)
 
     @classmethod
     def from_weights(cls, dec: LobeDecoderWeights) -> LobeDecoder:
         module = cls(dec.latent_dim, dec.layout, dec.hidden_widths, dec.activation)
-        with torch.no_grad():
-            for layer, w, b in zip(module.layers, dec.weights, dec.biases):
-                layer.weight.copy_(torch.as_tensor(np.asarray(w, dtype=np.float32)))
-                layer.bias.copy_(torch.as_tensor(np.asarray(b, dtype=np.float32)))
+        load_layers(module.layers, dec.weights, dec.biases)
         return module
 
 
@@ -398,7 +387,7 @@ def fit_lobes(train: np.ndarray, light_dirs: np.ndarray, view_dirs: np.ndarray, 
             losses = []
             if v is not None and v < best:
                 best = v
-                best_state = (copy.deepcopy(decoder.state_dict()), lat.detach().clone())
+                best_state = (copy.deepcopy(decoder.state_dict()), lat.detach().clone() if train_latents else None)
             emit({"event": "val", "step": step, "seconds": history[-1][0], "train_loss": history[-1][2],
                   "val_loss": v})
         now = time.perf_counter()
@@ -416,8 +405,9 @@ def fit_lobes(train: np.ndarray, light_dirs: np.ndarray, view_dirs: np.ndarray, 
         best, best_state = v, None
     if best_state is not None:
         decoder.load_state_dict(best_state[0])
-        with torch.no_grad():
-            lat.data.copy_(best_state[1]) if isinstance(lat, nn.Parameter) else None
+        if best_state[1] is not None:   # trained latents go back with their decoder
+            with torch.no_grad():
+                lat.copy_(best_state[1])
     bar.close()
     stats = {"steps": step, "seconds": time.perf_counter() - t0, "stopped": stopped, "threads": threads,
              "train_loss": history[-1][2], "best_val_loss": best if math.isfinite(best) else None,

@@ -78,6 +78,30 @@ def _activate(x: torch.Tensor, name: str) -> torch.Tensor:
     raise ValueError(f"unknown activation {name!r}; known: {', '.join(ACTIVATIONS)}")
 
 
+def mlp_forward(layers: nn.ModuleList, activation_name: str, h: torch.Tensor) -> torch.Tensor:
+    """Both decoders' MLP: the Linear layers, the activation after all but the last (``decoder.mlp_forward``)."""
+    last = len(layers) - 1
+    for i, layer in enumerate(layers):
+        h = layer(h)
+        if i < last:
+            h = _activate(h, activation_name)
+    return h
+
+
+def layer_arrays(layers: nn.ModuleList) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """float32 copies of the layers' (weights, biases), torch Linear layout."""
+    ws = [layer.weight.detach().cpu().numpy().astype(np.float32, copy=True) for layer in layers]
+    bs = [layer.bias.detach().cpu().numpy().astype(np.float32, copy=True) for layer in layers]
+    return ws, bs
+
+
+def load_layers(layers: nn.ModuleList, weights, biases) -> None:
+    with torch.no_grad():
+        for layer, w, b in zip(layers, weights, biases):
+            layer.weight.copy_(torch.as_tensor(np.asarray(w, dtype=np.float32)))
+            layer.bias.copy_(torch.as_tensor(np.asarray(b, dtype=np.float32)))
+
+
 class Decoder(nn.Module):
     """MLP ``[latent, stereo(wi), stereo(wo)] -> RGB`` (whitened log space); see ``trainer.decoder``."""
 
@@ -100,13 +124,7 @@ class Decoder(nn.Module):
 
     def forward(self, inputs: torch.Tensor) -> torch.Tensor:
         """``inputs`` (N, k + 4) = [latents, stereo(wi), stereo(wo)] -> (N, 3)."""
-        h = inputs
-        last = len(self.layers) - 1
-        for i, layer in enumerate(self.layers):
-            h = layer(h)
-            if i < last:
-                h = _activate(h, self.activation)
-        return h
+        return mlp_forward(self.layers, self.activation, inputs)
 
     def decode(self, latents: torch.Tensor, wi: torch.Tensor, wo: torch.Tensor) -> torch.Tensor:
         """Latents (N, k), unit directions (N, 3) or (3,) -> (N, 3); like ``trainer.decoder.evaluate``."""
@@ -116,17 +134,12 @@ class Decoder(nn.Module):
         return self(torch.cat([latents, si, so], dim=1))
 
     def to_weights(self) -> DecoderWeights:
-        ws = [layer.weight.detach().cpu().numpy().astype(np.float32, copy=True) for layer in self.layers]
-        bs = [layer.bias.detach().cpu().numpy().astype(np.float32, copy=True) for layer in self.layers]
-        return DecoderWeights(self.latent_dim, ws, bs, self.activation)
+        return DecoderWeights(self.latent_dim, *layer_arrays(self.layers), self.activation)
 
     @classmethod
     def from_weights(cls, dec: DecoderWeights) -> Decoder:
         module = cls(dec.latent_dim, dec.hidden_widths, dec.activation)
-        with torch.no_grad():
-            for layer, w, b in zip(module.layers, dec.weights, dec.biases):
-                layer.weight.copy_(torch.as_tensor(np.asarray(w, dtype=np.float32)))
-                layer.bias.copy_(torch.as_tensor(np.asarray(b, dtype=np.float32)))
+        load_layers(module.layers, dec.weights, dec.biases)
         return module
 
 
