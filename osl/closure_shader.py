@@ -70,7 +70,7 @@ from .generator import (
     _f,
     _param,
     latent_params,
-    latent_sockets,
+    latent_reads,
     mlp_loops,
     sanitize_identifier,
     sanitize_text,
@@ -187,13 +187,7 @@ def generate_closure_shader(dec: LobeDecoderWeights, options: ClosureShaderOptio
     if (dot(iv, ng) > 0.0)
         n = nbtf_normalize(nbtf_valid_normal(ng, iv, n));
     /* Tangent frame (t, b, n), b = sign * (n x t): the sign is the UV map's handedness. */
-    vector t = nbtf_normalize(Tangent - n * dot(n, Tangent));
-    if (length(t) == 0.0)
-        t = nbtf_normalize(dPdu - n * dot(n, dPdu));
-    if (length(t) == 0.0) {{
-        vector a = fabs(n[0]) < 0.9 ? vector(1.0, 0.0, 0.0) : vector(0.0, 1.0, 0.0);
-        t = nbtf_normalize(a - n * dot(n, a));
-    }}
+    vector t = nbtf_tangent(n, Tangent, dPdu);
     /* Seen from behind, Cycles flips the normal and, with it, the Normal Map node's bitangent; the BTF frame
        stays on the texture's +u and +v, so a back face shows the BTF mirrored, like its texel layout. */
     float handed = dot(cross(n, t), Bitangent) < 0.0 ? -1.0 : 1.0;
@@ -210,18 +204,8 @@ def generate_closure_shader(dec: LobeDecoderWeights, options: ClosureShaderOptio
     float woz = max(wo[2], 0.0);
     float x[{max_width}];
     float y[{max_width}];""")
-    for sock, typ, idx in latent_sockets(k):
-        if typ == "color":
-            for c, j in enumerate(idx):
-                body.append(f"    x[{j}] = {sock}[{c}];")
-        else:
-            body.append(f"    x[{idx[0]}] = {sock};")
-    body.append(f"""    {{
-        vector u = nbtf_normalize(wo);
-        float z = max(u[2], 0.0);
-        x[{k}] = u[0] / (1.0 + z);
-        x[{k + 1}] = u[1] / (1.0 + z);
-    }}""")
+    body.extend(latent_reads(k, "x"))
+    body.append(f"    nbtf_stereographic(wo, x[{k}], x[{k + 1}]);")
     loops, src = mlp_loops(dec.weights, k + 2, "nbtf_raw(acc)", "    ")
     body.extend(loops)
     body.append(f"""

@@ -303,6 +303,17 @@ def latent_params(latent_dim: int) -> list[str]:
     return params
 
 
+def latent_reads(latent_dim: int, array: str) -> list[str]:
+    """OSL lines copying the latent sockets into ``array[0 .. latent_dim - 1]``."""
+    lines = []
+    for sock, typ, idx in latent_sockets(latent_dim):
+        if typ == "color":
+            lines += [f"    {array}[{j}] = {sock}[{c}];" for c, j in enumerate(idx)]
+        else:
+            lines.append(f"    {array}[{idx[0]}] = {sock};")
+    return lines
+
+
 def light_sockets(index: int, kind: str) -> dict[str, str]:
     """Role -> socket name of light ``index``.
 
@@ -373,9 +384,7 @@ float nbtf_finite(float x, float hi)
         return 0.0;
     return clamp(x, 0.0, hi);
 }
-"""
 
-_HELPERS = COMMON_HELPERS + """
 /* Stereographic projection of a tangent-space direction, z clamped to >= 0 first. */
 void nbtf_stereographic(vector d, output float s0, output float s1)
 {
@@ -384,6 +393,22 @@ void nbtf_stereographic(vector d, output float s0, output float s1)
     s0 = u[0] / (1.0 + z);
     s1 = u[1] / (1.0 + z);
 }
+
+/* The frame's x axis: the UV tangent made orthogonal to n, else dPdu, else any perpendicular. */
+vector nbtf_tangent(vector n, vector tangent, vector dpdu)
+{
+    vector t = nbtf_normalize(tangent - n * dot(n, tangent));
+    if (length(t) == 0.0)
+        t = nbtf_normalize(dpdu - n * dot(n, dpdu));
+    if (length(t) == 0.0) {
+        vector a = fabs(n[0]) < 0.9 ? vector(1.0, 0.0, 0.0) : vector(0.0, 1.0, 0.0);
+        t = nbtf_normalize(a - n * dot(n, a));
+    }
+    return t;
+}
+"""
+
+_HELPERS = COMMON_HELPERS + """
 
 /* inverse_log of one de-whitened channel: NaN -> LOG_MIN, clamp, exp, minus LOG_EPS, >= 0. */
 float nbtf_inverse_log(float z)
@@ -532,13 +557,7 @@ def generate_osl(decoder: DecoderWeights, lights: list[LightSpec], options: Gene
         n = nbtf_normalize(N);
     if (length(n) == 0.0)
         n = vector(0.0, 0.0, 1.0);
-    vector t = nbtf_normalize(Tangent - n * dot(n, Tangent));
-    if (length(t) == 0.0)
-        t = nbtf_normalize(dPdu - n * dot(n, dPdu));
-    if (length(t) == 0.0) {{
-        vector a = fabs(n[0]) < 0.9 ? vector(1.0, 0.0, 0.0) : vector(0.0, 1.0, 0.0);
-        t = nbtf_normalize(a - n * dot(n, a));
-    }}
+    vector t = nbtf_tangent(n, Tangent, dPdu);
     vector bt = cross(n, t);
     float cr = cos(Rotation);
     float sr = sin(Rotation);
@@ -553,12 +572,7 @@ def generate_osl(decoder: DecoderWeights, lights: list[LightSpec], options: Gene
     float x[{max_width}];
     float y[{max_width}];
     float lat[{k}];""")
-    for sock, typ, idx in latent_sockets(k):
-        if typ == "color":
-            for c, j in enumerate(idx):
-                body.append(f"    lat[{j}] = {sock}[{c}];")
-        else:
-            body.append(f"    lat[{idx[0]}] = {sock};")
+    body.extend(latent_reads(k, "lat"))
     body.append(f"""    float so0, so1;
     nbtf_stereographic(wo, so0, so1);
 
