@@ -190,15 +190,23 @@ def fit_asset(dataset, method: str, options: FitOptions | None = None, log=None)
                                      f"{res['skipped_nonfinite']:,} non-finite values (NaN or Inf) in the "
                                      "source's held-out configurations; pass --sanitize to replace them by 0")
             training["sanitized_values"] += int(res["skipped_nonfinite"])
-        keys = ("rmse", "rmse_preprocessed", "psnr", "relative_rmse", "n_samples")
-        training["holdout"] = {k: res[k] for k in keys}
+        training["holdout"] = {k: res[k] for k in HOLDOUT_KEYS}
         note(f"held-out configurations: rmse {res['rmse']:.5g}, preprocessed {res['rmse_preprocessed']:.5g}")
         if asset.lobe_decoder is not None:
-            res = evaluate_asset(asset, dataset.with_sampling_subset(hold_idx), closure=True)
-            training["holdout_closure"] = {k: res[k] for k in keys}
-            note(f"held-out configurations, closure mode: rmse {res['rmse']:.5g}, "
-                 f"preprocessed {res['rmse_preprocessed']:.5g}")
+            training["holdout_closure"] = _holdout_closure(asset, dataset, hold_idx, note)
     return asset
+
+
+HOLDOUT_KEYS = ("rmse", "rmse_preprocessed", "psnr", "relative_rmse", "n_samples")
+
+
+def _holdout_closure(asset: Asset, dataset, hold_idx, note) -> dict:
+    """Closure mode's metrics on the held-out configurations, under the keys of ``training.holdout``."""
+    from .evaluate import evaluate_asset
+
+    res = evaluate_asset(asset, dataset.with_sampling_subset(hold_idx), closure=True)
+    note(f"held-out configurations, closure mode: rmse {res['rmse']:.5g}, preprocessed {res['rmse_preprocessed']:.5g}")
+    return {k: res[k] for k in HOLDOUT_KEYS}
 
 
 def _fit_lobes(train, hold, latents, options: FitOptions, note, log, minutes: float | None = None):
@@ -266,13 +274,18 @@ def fit_command(args) -> int:
         log({"event": "stage", "message": "reading the source"})
     dataset = _open(args.src)
     asset = fit_asset(dataset, args.method, options, log=log)
+    return _write_and_report(asset, out, args.overwrite, log, args.json)
+
+
+def _write_and_report(asset: Asset, out, overwrite: bool, log, json_doc: bool) -> int:
+    """Write the asset (atomically), tell the add-on's runner and the user, emit --json."""
     if log is not None:
         log({"event": "stage", "message": "writing the asset"})
-    path = write_asset(asset, out, overwrite=args.overwrite)
+    path = write_asset(asset, out, overwrite=overwrite)
     say(f"wrote {path}")
     if log is not None:
         log({"event": "done", "asset": str(path)})
-    if args.json:
+    if json_doc:
         _emit(info_document(asset))
     return 0
 
@@ -315,21 +328,9 @@ def lobes_command(args) -> int:
     training = asset.manifest.setdefault("training", {})
     training.setdefault("fit", {})["lobes"] = stats
     if hold_idx.size:
-        from .evaluate import evaluate_asset
-        res = evaluate_asset(asset, dataset.with_sampling_subset(hold_idx), closure=True)
-        training["holdout_closure"] = {k: res[k] for k in ("rmse", "rmse_preprocessed", "psnr", "relative_rmse",
-                                                           "n_samples")}
-        say(f"held-out configurations, closure mode: rmse {res['rmse']:.5g}")
+        training["holdout_closure"] = _holdout_closure(asset, dataset, hold_idx, say)
     asset.manifest["coefficients"] = coefficient_counts(asset)
-    if log is not None:
-        log({"event": "stage", "message": "writing the asset"})
-    path = write_asset(asset, out, overwrite=True)
-    say(f"wrote {path}")
-    if log is not None:
-        log({"event": "done", "asset": str(path)})
-    if args.json:
-        _emit(info_document(asset))
-    return 0
+    return _write_and_report(asset, out, True, log, args.json)
 
 
 def progress_jsonl_logger(max_minutes: float):
