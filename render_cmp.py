@@ -660,17 +660,17 @@ def run(argv: list[str]) -> int:
                 img, info = reference, {"seconds": aov_info["seconds"], "seconds_per_sample": None,
                                         "note": "AOV pass render time + numpy evaluation"}
             else:
+                if it["method"] != "lambert":
+                    material_mod = material_mod or addon_module("blender_addon.material")
                 if it["method"] == "lambert":
                     mat = lambert_material(bpy, mean_albedo(ds))
                     # the BTF materials exclude the cloth from the key light (they add it themselves);
                     # the diffuse BSDF needs Cycles to light it
                     light.light_linking.receiver_collection = None
                 elif it["method"] == "closure":
-                    material_mod = material_mod or addon_module("blender_addon.material")
                     # Cycles lights it (the sun, the world); the builder drops our key-light linking
                     mat = material_mod.build_material(it["asset"], obj, mode="closure", uv_scale=1.0)
                 else:
-                    material_mod = material_mod or addon_module("blender_addon.material")
                     # the cloth's UVs already carry the tiling, so the material uses them as they are
                     mat = material_mod.build_material(it["asset"], obj, lights=[light], mode="key_lights",
                                                       representation=it["method"], uv_scale=1.0,

@@ -43,7 +43,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--layouts", default="3g,1g,0g,3", help="lobe sets: R ramps, 'g' = with the GGX lobe")
     p.add_argument("--latents", default="frozen",
                    help="comma-separated: frozen (the neural fit's, shared), finetune (start there, train), own")
-    p.add_argument("--lobe-hidden", default="64x64", help="comma-separated lobe decoder widths, e.g. 16x16,32x32")
+    p.add_argument("--lobe-hidden", default="32x32",
+                   help="comma-separated lobe decoder widths, e.g. 16x16,64x64 (default: fit's 2 x 32)")
     p.add_argument("--compile", default="on", help="torch.compile of the lobe fit: on, off or auto")
     p.add_argument("--holdout", type=float, default=0.2)
     p.add_argument("--principled", action="store_true", help="also a BTF captured from a Principled BSDF (bpy)")
@@ -127,11 +128,9 @@ def run(argv=None) -> int:
             lines.append(f"| {label} | {name} | {r['rmse']:.5f} | {r['rmse_preprocessed']:.4f} | "
                          f"{r['rmse'] / n:.2f} | {r['rmse'] / p:.2f} |")
     text = "\n".join(lines)
-    print(text)
-    if args.markdown:
-        with open(args.markdown, "w", encoding="utf-8") as f:
-            f.write(text + "\n")
-    return 0
+    import bench_render  # noqa: PLC0415  (beside this file; imports bpy_scene only)
+
+    return bench_render.print_table(text, args.markdown)
 
 
 if __name__ == "__main__":

@@ -46,6 +46,11 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _ratio(a: float, b: float) -> float:
+    """a / b, NaN when b is 0 (a render too short for the CPU clock)."""
+    return a / b if b > 0 else float("nan")
+
+
 def _scene(r: int, n_lights: int, threads: int):
     scene, plane, _ = bs.reset_scene(r)
     scene.render.threads = threads
@@ -94,18 +99,14 @@ def run(argv: list[str] | None = None) -> int:
              "", "| lights | Principled | closure mode | x Principled | exact key lights | x Principled |",
              "|---:|---:|---:|---:|---:|---:|"]
     for n, base, closure, key_cost in table:
-        lines.append(f"| {n} | {base:.3f} | {closure:.3f} | {closure / base:.2f} | {key_cost:.3f} | "
-                     f"{key_cost / base:.2f} |")
+        lines.append(f"| {n} | {base:.3f} | {closure:.3f} | {_ratio(closure, base):.2f} | {key_cost:.3f} | "
+                     f"{_ratio(key_cost, base):.2f} |")
     first, last = table[0], table[-1]
     lines.append("")
-    lines.append(f"Growth from {first[0]} to {last[0]} lights: closure mode x{last[2] / first[2]:.2f}, "
-                 f"exact key lights x{last[3] / first[3]:.2f}, Principled x{last[1] / first[1]:.2f}")
+    lines.append(f"Growth from {first[0]} to {last[0]} lights: closure mode x{_ratio(last[2], first[2]):.2f}, "
+                 f"exact key lights x{_ratio(last[3], first[3]):.2f}, Principled x{_ratio(last[1], first[1]):.2f}")
     text = "\n".join(lines)
-    print(text)
-    if args.markdown:
-        with open(args.markdown, "w", encoding="utf-8") as f:
-            f.write(text + "\n")
-    return 0
+    return br.print_table(text, args.markdown)
 
 
 if __name__ == "__main__":

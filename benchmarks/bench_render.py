@@ -46,6 +46,15 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def print_table(text: str, markdown: str | None) -> int:
+    """Print a benchmark's table and, with ``--markdown``, write it there too; exit status 0."""
+    print(text)
+    if markdown:
+        with open(markdown, "w", encoding="utf-8") as f:
+            f.write(text + "\n")
+    return 0
+
+
 def _principled(plane):
     import bpy
 
@@ -122,11 +131,7 @@ def run(argv: list[str] | None = None) -> int:
         rel = cost / base if base > 0 else float("nan")
         lines.append(f"| {name} | {shading} | {cost:.3f} | {rel:.2f} |")
     text = "\n".join(lines)
-    print(text)
-    if args.markdown:
-        with open(args.markdown, "w", encoding="utf-8") as f:
-            f.write(text + "\n")
-    return 0
+    return print_table(text, args.markdown)
 
 
 def main() -> None:

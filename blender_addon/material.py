@@ -459,6 +459,16 @@ def _clear_switch(mat) -> None:
             del mat[key]
 
 
+def _check_image_dir(image_dir):
+    """None (pack the images), or a writable folder as a str; else MaterialError."""
+    if image_dir is None:
+        return None
+    image_dir = os.fspath(image_dir)
+    if not os.path.isdir(image_dir) or not os.access(image_dir, os.W_OK):
+        raise MaterialError(f"image folder {image_dir!r} does not exist or is not writable")
+    return image_dir
+
+
 def _check_compiles(source: str) -> None:
     """The generated source compiles and the script node can be compiled (oslquery); else MaterialError."""
     ok, messages = bpy_env.compile_osl_source(source)
@@ -562,10 +572,7 @@ def build_material(asset, obj, lights=None, mode: str | None = None, representat
     if not lights and not suns:
         raise MaterialError("nothing to model: no lights and the world is black (world_directions found no light)")
     scale = _uv_scale(asset, obj, uv_scale)
-    if image_dir is not None:
-        image_dir = os.fspath(image_dir)
-        if not os.path.isdir(image_dir) or not os.access(image_dir, os.W_OK):
-            raise MaterialError(f"image folder {image_dir!r} does not exist or is not writable")
+    image_dir = _check_image_dir(image_dir)
 
     pca = None
     if pca_asset is not None:
@@ -621,10 +628,7 @@ def _build_closure_material(asset, obj, representation, fallback_asset, scene, r
     if not math.isfinite(float(rotation)):
         raise MaterialError("rotation must be finite")
     scale = _uv_scale(asset, obj, uv_scale)
-    if image_dir is not None:
-        image_dir = os.fspath(image_dir)
-        if not os.path.isdir(image_dir) or not os.access(image_dir, os.W_OK):
-            raise MaterialError(f"image folder {image_dir!r} does not exist or is not writable")
+    image_dir = _check_image_dir(image_dir)
     if not bpy_env.osl_available():
         raise MaterialError("this Blender has no OSL support; closure mode needs Cycles with OSL (CPU)")
     _check_compiles(source)

@@ -17,3 +17,11 @@ os.environ.setdefault("OMP_NUM_THREADS", "2")
 def rng():
     import numpy as np
     return np.random.default_rng(1234)
+
+
+@pytest.fixture(scope="module")
+def mods():
+    """(blender_addon.material, trainer.lobes) of the extension package, for the closure-mode bpy tests."""
+    import bpy_scene as bs
+
+    return bs.load("blender_addon.material"), bs.load("trainer.lobes")

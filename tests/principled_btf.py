@@ -312,28 +312,12 @@ def capture_principled(out_dir, albedo: np.ndarray, sampling, *, roughness: floa
 # -- reference materials -------------------------------------------------------------------------------
 
 def albedo_image(albedo: np.ndarray, name: str = "NBTF albedo"):
-    """A float, Non-Color, packed Blender image holding ``albedo`` (H, W, 3), row 0 = top (flipped in)."""
-    import bpy  # noqa: PLC0415
-
+    """A float, Non-Color, packed Blender image holding ``albedo`` (H, W, 3), row 0 = top: written by the
+    add-on's own image writer (``material._ensure_image``), so texels land where the BTF material's do."""
     a = _check_albedo(albedo).astype(np.float32)
-    h, w = a.shape[:2]
-    img = bpy.data.images.get(name)
-    if img is not None and (tuple(img.size) != (w, h) or not img.is_float):
-        bpy.data.images.remove(img)
-        img = None
-    if img is None:
-        img = bpy.data.images.new(name, w, h, alpha=True, float_buffer=True, is_data=True)
-    img.colorspace_settings.is_data = True
-    img.colorspace_settings.name = "Non-Color"
-    img.alpha_mode = "CHANNEL_PACKED"
-    if hasattr(img, "use_half_precision"):
-        img.use_half_precision = False
-    rgba = np.ones((h, w, 4), np.float32)
+    rgba = np.ones(a.shape[:2] + (4,), np.float32)
     rgba[..., :3] = a
-    img.pixels.foreach_set(np.ascontiguousarray(np.flipud(rgba)).ravel())
-    img.update()
-    img.pack()
-    return img
+    return bs.load("blender_addon.material")._ensure_image(name, rgba, [])
 
 
 def _albedo_chain(nt, image, uv_scale, uv_map: str = ""):

@@ -30,7 +30,7 @@ import os
 import bpy_scene as bs
 import numpy as np
 import pytest
-from test_closure_shadows import ALBEDO, lambert_asset, node_material, rel_rmse, surface
+from test_closure_shadows import ALBEDO, _print, lambert_asset, node_material, rel_rmse, surface
 
 pytestmark = [pytest.mark.bpy, pytest.mark.skipif(not bs.have_bpy_osl(), reason="needs bpy with Cycles OSL")]
 
@@ -38,16 +38,6 @@ RES = 16
 AGREE = 0.01          # relative RMSE over the lit plane, closure vs Diffuse BSDF (same seed)
 LIT = 1e-3            # lit: brighter than this fraction of the brightest pixel
 ALBEDO_AGREE = 0.05   # denoising albedo, closure vs Diffuse BSDF
-
-
-def _print(msg: str) -> None:
-    if os.environ.get("NBTF_PRINT_ERRORS"):
-        print(msg)
-
-
-@pytest.fixture(scope="module")
-def mods():
-    return bs.load("blender_addon.material"), bs.load("trainer.lobes")
 
 
 # -- lights -----------------------------------------------------------------------------------------

@@ -24,11 +24,6 @@ ABS = 1e-5
 _assert_close = functools.partial(bs.assert_close, rel=REL, abs_=ABS)
 
 
-@pytest.fixture(scope="module")
-def mods():
-    return bs.load("blender_addon.material"), bs.load("trainer.lobes")
-
-
 def lobe_asset(mods, seed=3, **kw):
     asset = bs.random_asset(8, latent_dim=6, hidden=(16, 16), seed=seed)
     return with_lobes(asset, mods[1], seed=seed, **kw)

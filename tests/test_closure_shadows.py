@@ -45,11 +45,6 @@ def _print(msg: str) -> None:
         print(msg)
 
 
-@pytest.fixture(scope="module")
-def mods():
-    return bs.load("blender_addon.material"), bs.load("trainer.lobes")
-
-
 # -- helpers ---------------------------------------------------------------------------------------
 def lambert_asset(lobes, albedo=ALBEDO, size: int = 8, latent_dim: int = 4, seed: int = 2):
     """A closure-mode asset that is a Lambertian of ``albedo``: one ramp on the normal, no GGX.
