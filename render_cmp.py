@@ -39,7 +39,7 @@ if str(ROOT) not in sys.path:  # running as a script, not as the extension
 
 import numpy as np  # noqa: E402
 
-METHODS = ("reference", "closure", "neural", "pca", "lambert")
+METHODS = ("reference", "closure", "closure_nodes", "neural", "pca", "lambert")
 AOVS = ("uv", "normal", "tangent", "incoming")
 PACKAGE_ALIAS = "neural_btf"
 
@@ -57,7 +57,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="render_cmp.py", description="render one scene with each BTF representation")
     p.add_argument("--src", help="BTF source (image folder, .btf, .zip, .binary); default: the embedded fabric")
     p.add_argument("--asset", action="append", default=[], help="a .nbtf asset (repeatable)")
-    p.add_argument("--methods", default="reference,closure,neural,pca,lambert",
+    p.add_argument("--methods", default="reference,closure,closure_nodes,neural,pca,lambert",
                    help=f"comma-separated subset of {', '.join(METHODS)}")
     p.add_argument("--samples", type=int, default=16)
     p.add_argument("--resolution", default="256x192", help="WxH pixels")
@@ -121,8 +121,8 @@ def validate(args) -> dict:
             assets.append(asset_mod.read_asset(a))
         except errors_mod.NBTFError as exc:
             raise CmpError(f"cannot use asset: {exc}") from None
-    if any(m in methods for m in ("closure", "neural", "pca")) and not assets:
-        methods = [m for m in methods if m not in ("closure", "neural", "pca")]
+    if any(m in methods for m in ("closure", "closure_nodes", "neural", "pca")) and not assets:
+        methods = [m for m in methods if m not in ("closure", "closure_nodes", "neural", "pca")]
     out = pathlib.Path(args.out).resolve()
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -585,6 +585,11 @@ def plan(cfg) -> list[dict]:
             for a in cfg["assets"]:
                 if a.method == "neural" and a.lobe_decoder is not None:
                     items.append({"method": m, "label": f"closure({a.latents.shape[-1]}) {a.name}", "asset": a})
+        elif m == "closure_nodes":   # the same material without OSL: its closure node group (GPU, EEVEE)
+            for a in cfg["assets"]:
+                if a.method == "neural" and getattr(a, "closure_tables", None) is not None:
+                    items.append({"method": m, "label": f"closure nodes({a.latents.shape[-1]}) {a.name}",
+                                  "asset": a})
         elif m in ("neural", "pca"):
             for a in cfg["assets"]:
                 if a.method == m:
@@ -667,7 +672,7 @@ def run(argv: list[str]) -> int:
                     # the BTF materials exclude the cloth from the key light (they add it themselves);
                     # the diffuse BSDF needs Cycles to light it
                     light.light_linking.receiver_collection = None
-                elif it["method"] == "closure":
+                elif it["method"] in ("closure", "closure_nodes"):
                     # Cycles lights it (the sun, the world); the builder drops our key-light linking
                     mat = material_mod.build_material(it["asset"], obj, mode="closure", uv_scale=1.0)
                 else:
@@ -676,7 +681,13 @@ def run(argv: list[str]) -> int:
                                                       representation=it["method"], uv_scale=1.0,
                                                       world_directions=args.env_directions if args.env > 0 else 0)
                 assign(obj, mat)
-                info = render_to_exr(bpy, scene, exr, args.samples)
+                osl = scene.cycles.shading_system
+                if it["method"] == "closure_nodes":
+                    scene.cycles.shading_system = False   # SVM, as GPU Cycles renders it
+                try:
+                    info = render_to_exr(bpy, scene, exr, args.samples)
+                finally:
+                    scene.cycles.shading_system = osl
                 img = read_rgba(exr)
                 if it.get("asset") is not None:
                     counts = it["asset"].manifest.get("coefficients", {})

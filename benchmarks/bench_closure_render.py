@@ -7,7 +7,9 @@
 Method as benchmarks/bench_render.py: a plane filling an orthographic frame,
 random latents from float image textures (OSL cannot fold them), the process
 CPU time at two sample counts, ``(t(S2) - t(S1)) / ((S2 - S1) * pixels)``.
-Every material renders under OSL, at each light count (suns in distinct
+The OSL columns render under OSL; the SVM columns render the same closure
+material with OSL off (its closure node group: what GPU Cycles runs) against
+a Principled BSDF under SVM. At each light count (suns in distinct
 directions, total strength fixed). Closure mode runs the lobe decoder once per
 shading point whatever the number of lights; the exact key-light mode runs the
 paper's decoder once per modeled light. Ratios are against the Principled BSDF
@@ -82,25 +84,33 @@ def run(argv: list[str] | None = None) -> int:
                            hidden=tuple(args.lobe_hidden), ramps=args.ramps)
         material.build_material(asset, plane, mode="closure")
         closure = br._per_sample(scene, s1, s2, args.repeats, pixels) * 1e6
+        scene.cycles.shading_system = False          # the same material: its closure node group (SVM)
+        nodes = br._per_sample(scene, s1, s2, args.repeats, pixels) * 1e6
+
+        scene, plane = _scene(r, n, args.threads)
+        scene.cycles.shading_system = False
+        br._principled(plane)
+        base_svm = br._per_sample(scene, s1, s2, args.repeats, pixels) * 1e6
 
         scene, plane = _scene(r, n, args.threads)
         asset = bs.random_asset(r, latent_dim=args.latents, hidden=tuple(args.key_hidden), seed=1,
                                 name="bench key")
         material.build_material(asset, plane, mode="key_lights")
         key = br._per_sample(scene, s1, s2, args.repeats, pixels) * 1e6
-        table.append((n, base, closure, key))
-        print(f"{n} lights: principled {base:.3f}, closure {closure:.3f}, key lights {key:.3f} us/sample",
-              file=sys.stderr)
+        table.append((n, base, closure, key, base_svm, nodes))
+        print(f"{n} lights: principled {base:.3f}, closure {closure:.3f}, key lights {key:.3f}; SVM: principled "
+              f"{base_svm:.3f}, node group {nodes:.3f} us/sample", file=sys.stderr)
 
     lob = "x".join(str(h) for h in args.lobe_hidden)
     key = "x".join(str(h) for h in args.key_hidden)
     lines = [f"Render cost per camera sample (CPU us), {r} x {r} px, samples {s1} -> {s2}, {args.threads} threads, "
              f"OSL; closure mode: lobe decoder {lob}, {args.ramps} ramps + GGX; exact key lights: decoder {key}",
-             "", "| lights | Principled | closure mode | x Principled | exact key lights | x Principled |",
-             "|---:|---:|---:|---:|---:|---:|"]
-    for n, base, closure, key_cost in table:
+             "", "| lights | Principled | closure mode | x Principled | exact key lights | x Principled | "
+             "Principled (SVM) | closure node group (SVM) | x Principled (SVM) |",
+             "|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for n, base, closure, key_cost, base_svm, nodes in table:
         lines.append(f"| {n} | {base:.3f} | {closure:.3f} | {_ratio(closure, base):.2f} | {key_cost:.3f} | "
-                     f"{_ratio(key_cost, base):.2f} |")
+                     f"{_ratio(key_cost, base):.2f} | {base_svm:.3f} | {nodes:.3f} | {_ratio(nodes, base_svm):.2f} |")
     first, last = table[0], table[-1]
     lines.append("")
     lines.append(f"Growth from {first[0]} to {last[0]} lights: closure mode x{_ratio(last[2], first[2]):.2f}, "

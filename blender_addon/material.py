@@ -91,6 +91,7 @@ REPRESENTATIONS = ("neural", "pca", "both")
 _KIND = {"SUN": "sun", "POINT": "point", "SPOT": "spot", "AREA": "area"}
 SWITCH_NODE = "NBTF Representation"
 SWITCH_PROP = "nbtf_pca"
+BACKEND_NODE = "NBTF Backend"
 MAX_WORLD_DIRECTIONS = 64
 CLOSURE_MODE = "closure"
 MODES = (CLOSURE_MODE, *generator.MODES)
@@ -617,11 +618,16 @@ def build_material(asset, obj, lights=None, mode: str | None = None, representat
 def _build_closure_material(asset, obj, representation, fallback_asset, scene, rotation, uv_scale, uv_map,
                             interpolation, image_dir, slot) -> bpy.types.Material:
     """Closure mode: validate everything, then build (see the module docstring)."""
-    if representation != "neural" or fallback_asset is not None:
-        raise MaterialError("closure mode renders the neural asset's lobe decoder; the PCA fallback node group "
-                            "is emission-based and goes with the Exact Key Lights mode")
+    from . import closure_nodes  # noqa: PLC0415
+
+    if representation not in ("neural", "pca") or fallback_asset is not None:
+        raise MaterialError("closure mode renders the neural asset's lobes: representation 'neural' (OSL where the "
+                            "scene renders with OSL, else the closure node group) or 'pca' (the node group always); "
+                            "a PCA fallback asset goes with the Exact Key Lights mode")
     _validate_asset(asset, "neural")
+    with_osl = bpy_env.osl_available()
     source = _closure_shader_source(asset)
+    closure_nodes.check_tables(asset)
     uv_name = _validate_object(obj, uv_map)
     slot = _check_slot(obj, slot)
     check_simplify(scene)
@@ -629,26 +635,46 @@ def _build_closure_material(asset, obj, representation, fallback_asset, scene, r
         raise MaterialError("rotation must be finite")
     scale = _uv_scale(asset, obj, uv_scale)
     image_dir = _check_image_dir(image_dir)
-    if not bpy_env.osl_available():
-        raise MaterialError("this Blender has no OSL support; closure mode needs Cycles with OSL (CPU)")
-    _check_compiles(source)
+    if with_osl:
+        _check_compiles(source)
     created: list = []
     try:
-        mat = _build_closure_nodes(asset, source, scale, uv_name, rotation, interpolation, created, image_dir)
+        mat = _build_closure_nodes(asset, source if with_osl else None, scale, uv_name, rotation, interpolation,
+                                   created, image_dir)
         mat["nbtf_asset"] = asset.name
         mat["nbtf_mode"] = CLOSURE_MODE
         mat["nbtf_lights"] = []
         mat["nbtf_world_directions"] = 0
-        mat["nbtf_representation"] = "neural"
-        _clear_switch(mat)
+        mat["nbtf_representation"] = "both"
+        mat[SWITCH_PROP] = 1.0 if representation == "pca" else 0.0
+        _switch_ui(mat)
+        mat.node_tree.nodes[SWITCH_NODE].outputs[0].default_value = mat[SWITCH_PROP]
         _assign_slot(obj, mat, slot)
         # Our own receiver collections from an earlier key-light build would still exclude the object.
         _update_light_linking(scene, obj, [], CLOSURE_MODE, created)
-        scene.cycles.shading_system = True  # script nodes need OSL; the device is left as it is
+        if with_osl and osl_runs_on(scene):
+            scene.cycles.shading_system = True   # the script node where OSL runs; the device is left as it is
         return mat
     except Exception:
         _remove_created(created)
         raise
+
+
+def osl_runs_on(scene) -> bool:
+    """Whether Cycles can run OSL on ``scene``'s device: the CPU, or a GPU through OptiX (no other GPU back end)."""
+    if scene.cycles.device != "GPU":
+        return True
+    try:
+        prefs = bpy.context.preferences.addons["cycles"].preferences
+        return prefs.compute_device_type == "OPTIX"
+    except (KeyError, AttributeError):
+        return False
+
+
+def _switch_ui(mat) -> None:
+    ui = mat.id_properties_ui(SWITCH_PROP)
+    ui.update(min=0.0, max=1.0, soft_min=0.0, soft_max=1.0, step=100,
+              description="BTF representation: 0 = Neural OSL (CPU), 1 = PCA fallback (GPU, EEVEE)")
 
 
 def _latent_images(asset, created, image_dir) -> list:
@@ -720,9 +746,11 @@ def _link_latents(nt, script, nodes) -> None:
 
 
 def _build_closure_nodes(asset, source, scale, uv_name, rotation, interpolation, created, image_dir):
-    latent_images = _latent_images(asset, created, image_dir)
-    mean_img = _ensure_image(image_names(asset)[-2], _rgba(asset.whitening.mean), created, image_dir)
-    text = _shader_text(asset, source, created)
+    """The closure material: the OSL closure shader (if ``source``) and the closure node group, mixed by
+    ``IsOSL x (1 - switch)``: the script's IsOSL output is 1 under OSL, and under SVM and EEVEE, which drop a
+    script node's links, the Math node's own default 0 takes its place, so the node group renders."""
+    from . import closure_nodes  # noqa: PLC0415
+
     mat, nt = fresh_material(asset, created)
     out, mapping, tangent = _base_nodes(nt, uv_name, scale, rotation)
     # The signed UV bitangent: a tangent-space Normal Map of (0, 1, 0) is sign * (n x t), Cycles' own sign.
@@ -732,16 +760,46 @@ def _build_closure_nodes(asset, source, scale, uv_name, rotation, interpolation,
     bitangent.uv_map = uv_name
     bitangent.inputs["Color"].default_value = (0.5, 1.0, 0.5, 1.0)
     bitangent.location = (-300, -800)
-    script = _script_node(nt, text, "NBTF Closures", f"Neural BTF {asset.name} (closures)")
-    nodes = [_texture_node(nt, mapping, img, interpolation, 300 - 280 * g, f"NBTF Latents{g}")
-             for g, img in enumerate(latent_images)]
-    _link_latents(nt, script, nodes)
-    mean_node = _texture_node(nt, mapping, mean_img, interpolation, 300 - 280 * len(nodes), "NBTF StatsMean")
-    nt.links.new(mean_node.outputs["Color"], script.inputs["StatsMean"])
-    nt.links.new(tangent.outputs["Tangent"], script.inputs["Tangent"])
-    nt.links.new(bitangent.outputs["Normal"], script.inputs["Bitangent"])
-    script.inputs["Rotation"].default_value = float(rotation)
-    nt.links.new(script.outputs["BSDF"], out.inputs["Surface"])
+    group = closure_nodes.build_group(asset, interpolation, created, image_dir)
+    gnode = closure_nodes.add_group_node(nt, group, mapping, tangent, bitangent, rotation)
+
+    switch = nt.nodes.new("ShaderNodeValue")
+    switch.name = SWITCH_NODE
+    switch.label = "Representation: 0 Neural OSL (where OSL runs), 1 node group"
+    switch.location = (300, 400)   # set by set_representation (no driver: closure mode reads nothing live)
+    neural = nt.nodes.new("ShaderNodeMath")
+    neural.operation = "SUBTRACT"
+    neural.inputs[0].default_value = 1.0
+    neural.location = (450, 400)
+    nt.links.new(switch.outputs[0], neural.inputs[1])
+    backend = nt.nodes.new("ShaderNodeMath")
+    backend.name = BACKEND_NODE
+    backend.label = "OSL x neural (0 without OSL)"
+    backend.operation = "MULTIPLY"
+    backend.inputs[0].default_value = 0.0          # what SVM and EEVEE see: the script's link is dropped
+    backend.location = (600, 300)
+    nt.links.new(neural.outputs[0], backend.inputs[1])
+    mix = nt.nodes.new("ShaderNodeMixShader")
+    mix.name = "NBTF Mix"
+    mix.location = (750, 0)
+    nt.links.new(backend.outputs[0], mix.inputs["Fac"])
+    nt.links.new(gnode.outputs["BSDF"], mix.inputs[1])
+    nt.links.new(mix.outputs["Shader"], out.inputs["Surface"])
+    if source is not None:
+        latent_images = _latent_images(asset, created, image_dir)
+        mean_img = _ensure_image(image_names(asset)[-2], _rgba(asset.whitening.mean), created, image_dir)
+        text = _shader_text(asset, source, created)
+        script = _script_node(nt, text, "NBTF Closures", f"Neural BTF {asset.name} (closures)")
+        nodes = [_texture_node(nt, mapping, img, interpolation, 300 - 280 * g, f"NBTF Latents{g}")
+                 for g, img in enumerate(latent_images)]
+        _link_latents(nt, script, nodes)
+        mean_node = _texture_node(nt, mapping, mean_img, interpolation, 300 - 280 * len(nodes), "NBTF StatsMean")
+        nt.links.new(mean_node.outputs["Color"], script.inputs["StatsMean"])
+        nt.links.new(tangent.outputs["Tangent"], script.inputs["Tangent"])
+        nt.links.new(bitangent.outputs["Normal"], script.inputs["Bitangent"])
+        script.inputs["Rotation"].default_value = float(rotation)
+        nt.links.new(script.outputs["IsOSL"], backend.inputs[0])
+        nt.links.new(script.outputs["BSDF"], mix.inputs[2])
     return mat
 
 

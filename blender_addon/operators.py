@@ -207,17 +207,18 @@ def build_for(context, obj, settings, slot: int | None = None):
     from ``settings.representation``.
     """
     from . import material as material_mod  # noqa: PLC0415
-    asset, fallback, representation = resolve_assets(settings)
-    lights = modeled_lights(context.scene, settings)
     mode = properties.MODE_ARGUMENT[settings.lighting_mode]
-    world = settings.world_directions if settings.lighting_mode == "KEY_LIGHTS" else 0
-    if mode == material_mod.CLOSURE_MODE:
-        if settings.representation == "PCA":
-            # the PCA node group is emission-based: shown through the key-light mode
+    primary = read_asset(settings.asset_path) if settings.asset_path else None
+    if mode == material_mod.CLOSURE_MODE and primary is not None and primary.method == "neural":
+        # one material, OSL closures and the closure node group; Representation PCA shows the node group
+        asset, fallback, lights, world = primary, None, None, 0
+        representation = "pca" if settings.representation == "PCA" else "neural"
+    else:
+        asset, fallback, representation = resolve_assets(settings)
+        if mode == material_mod.CLOSURE_MODE:   # a PCA asset alone: its emission group needs modeled lights
             mode = "key_lights"
-            lights = modeled_lights(context.scene, settings, "KEY_LIGHTS")
-        else:   # the closures alone; the Neural / PCA switch belongs to the key-light modes
-            representation, fallback, lights = "neural", None, None
+        lights = modeled_lights(context.scene, settings, "KEY_LIGHTS" if mode == "key_lights" else None)
+        world = settings.world_directions if settings.lighting_mode == "KEY_LIGHTS" else 0
     mat = material_mod.build_material(asset, obj, lights=lights, mode=mode, representation=representation, slot=slot,
                                       scene=context.scene, fallback_asset=fallback,
                                       area_samples=settings.area_samples, world_directions=world,
@@ -531,7 +532,10 @@ class NBTF_OT_build_material(bpy.types.Operator):
         if built != source:
             properties.copy_settings(source.nbtf, built.nbtf)
         if built.get("nbtf_mode") == "closure":
-            built.nbtf.set_status(f"Built {built.name} (closures: Cycles lights it like any material)")
+            from . import panels  # noqa: PLC0415
+
+            built.nbtf.set_status(f"Built {built.name} (closures, lit like any material; "
+                                  f"{panels.backend_line(context.scene)})")
         else:
             n = len(modeled_lights(context.scene, built.nbtf))
             built.nbtf.set_status(f"Built {built.name} ({describe_build(built)}, {n} modeled light"

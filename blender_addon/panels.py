@@ -99,9 +99,8 @@ def draw_settings(layout, context) -> None:
     draw_representation(box, material)
     box.prop(s, "lighting_mode")
     if s.lighting_mode == "CLOSURE":
-        box.label(text="Lit by Cycles: every light, the world, bounces", icon="LIGHT_SUN")
-        if context.scene.render.engine != "CYCLES" or not context.scene.cycles.shading_system:
-            box.label(text="Closures need Cycles with Open Shading Language (CPU)", icon="ERROR")
+        box.label(text="Lit by the renderer: every light, the world, bounces", icon="LIGHT_SUN")
+        box.label(text=backend_line(context.scene), icon="INFO")
     else:
         box.prop(s, "key_light")
     if s.lighting_mode == "KEY_LIGHTS":
@@ -150,6 +149,19 @@ def fallback_op(layout, text: str) -> None:
     props = layout.operator(operators.NBTF_OT_load_asset.bl_idname, text=text, icon="FILE_FOLDER")
     if props is not None:  # a real UILayout returns the operator's properties (a test's recording layout: None)
         props.as_fallback = True
+
+
+def backend_line(scene) -> str:
+    """Which back end of the closure material renders ``scene``, in one line (and what it lacks)."""
+    from . import material as material_mod  # noqa: PLC0415
+
+    if scene.render.engine == "CYCLES":
+        if scene.cycles.shading_system and material_mod.osl_runs_on(scene):
+            return "Cycles OSL: the lobe decoder's closures"
+        return "Cycles without OSL: the closure node group (diffuse ramps as Lambert)"
+    if scene.render.engine.startswith("BLENDER_EEVEE"):
+        return "EEVEE: the closure node group; its probes treat indirect specular as diffuse"
+    return f"{scene.render.engine}: no closure material support (black or default shading)"
 
 
 def draw_representation(layout, material) -> None:

@@ -19,10 +19,30 @@ Representation:
   is ``n^2 x n^2`` pixels, tiles stacked upwards; inside a tile pixel
   ``(x, y) = (lx + n * vx, ly + n * vy)`` holds configuration (light grid point
   ``(lx, ly)``, view grid point ``(vx, vy)``) as RGB.
-* Lookup: the nearest grid point (``floor(i + 0.5)`` of the continuous grid
-  index, Closest interpolation): one texture read per component and light.
-  :func:`grid_reference` is the numpy twin of the node group, and at grid
-  directions it equals the numpy PCA reconstruction (``trainer.reconstruct``).
+* Lookup: bilinear on the grid, in the whitened log space the PCA lives in,
+  at the continuous grid index ``i = clamp((s + 1) (n - 1) / 2, 0, n - 1)``
+  per axis (``s`` the stereographic coordinate of the direction,
+  :func:`grid_coords`). The light axis uses the atlas' Linear interpolation:
+  inside a tile the light neighbours ``lx``, ``lx + 1`` (and ``ly``, ``ly + 1``)
+  of one view grid point are neighbouring pixels, so a read at pixel
+  ``lx_cont + n * vx + 0.5`` interpolates the light grid exactly while
+  ``lx_cont`` stays in ``[0, n - 1]`` (at ``n - 1`` the next pixel weighs 0; the
+  same keeps ``ly`` inside its tile). The view axis is manual: the four view
+  grid points around ``(vx_cont, vy_cont)`` (``floor`` and ``floor + 1``, clamped
+  to ``n - 1``) with bilinear weights, so four atlas reads per component and
+  light, summed before the de-whitening and the inverse log. At grid
+  directions this is the grid value (the nearest lookup of earlier versions
+  gave saw-tooth bands between them). Cycles' SVM stack caps the texture
+  reads of one shader: a group past :data:`SVM_STACK_BUDGET` (many lights or
+  area samples, large k; :func:`view_bilinear_fits`, recorded as the group's
+  ``nbtf_view_bilinear``) reads the nearest view grid point instead, one read
+  per component and light (the light lookup stays bilinear). EEVEE samples
+  the atlas with the GPU's own Linear filter: as exact as the driver's (the
+  software GL context of the test machine is off by up to a few per cent,
+  see ``benchmarks/check_eevee_pca.py``), where Cycles interpolates exactly.
+  :func:`grid_reference` is the numpy twin of the node group (its
+  ``view_bilinear`` as the group's), and at grid directions it equals the numpy
+  PCA reconstruction (``trainer.reconstruct``).
 
 Lighting modes (like the OSL shader; see ``osl.generator``): ``key_lights``
 (sun, point, spot and area lights (through the same sample points as the
@@ -47,6 +67,15 @@ from ..trainer.decoder import horizon_mask, stereographic
 from ..trainer.preprocess import LOG_EPS, LOG_MAX, LOG_MIN, Whitening
 
 DEFAULT_GRID = PCA_GRID_N  # 9, odd: the grid holds the normal direction exactly
+# Cycles' SVM stack (255 floats) bounds the group: in Blender 5.0.1 every image texture node holds about 3
+# slots for the whole shader, however the reads are ordered or chained, and each light direction a few more.
+# Measured with the bilinear view (4 atlas reads per component and light direction), with T texture nodes
+# and E light directions: k = 1: E = 7 renders, 8 does not; k = 2: 5 / 6; k = 4: 3 / 4; k = 7: 2 renders,
+# k = 8 with 2 does not; E = 1: k = 16 renders, 17 does not; all fit ``3 T + 4 E + 25 <= 255``.
+# Past SVM_STACK_BUDGET (that bound less about 10 slots) the group reads the nearest view grid point
+# instead (1 atlas read per component and light direction; the light lookup stays bilinear), otherwise
+# Cycles would render the material black ("out of SVM stack space").
+SVM_STACK_BUDGET = 220
 PCA_KINDS = ("sun", "point", "spot", "area")
 REEXPORT_HINT = ("re-export the asset with the trainer of this version (python -m trainer fit ..., or "
                  "trainer.asset.write_asset, which stores the PCA grid atlas in pca_basis.npz) to render the "
@@ -64,12 +93,49 @@ def grid_directions(n: int) -> np.ndarray:
     return pca_grid_directions(n)
 
 
+def grid_coords(dirs: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Continuous grid index (ix, iy) in ``[0, n - 1]`` of tangent-space directions (..., 3), float64."""
+    s = stereographic(dirs)
+    i = np.clip((s + 1.0) * (n - 1) / 2.0, 0.0, n - 1)
+    return i[..., 0], i[..., 1]
+
+
 def grid_index(dirs: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
     """Nearest grid point (ix, iy) of tangent-space directions (..., 3)."""
-    s = stereographic(dirs)
-    i = np.floor((s + 1.0) * (n - 1) / 2.0 + 0.5)
-    i = np.clip(i, 0, n - 1).astype(np.int64)
-    return i[..., 0], i[..., 1]
+    ix, iy = grid_coords(dirs, n)
+    return (np.clip(np.floor(ix + 0.5), 0, n - 1).astype(np.int64),
+            np.clip(np.floor(iy + 0.5), 0, n - 1).astype(np.int64))
+
+
+def bilinear_corners(dirs: np.ndarray, n: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The four grid points around each direction (..., 3): [(flat index iy * n + ix, weight)], weights sum to 1.
+
+    ``floor`` and ``floor + 1`` (clamped to ``n - 1``) of :func:`grid_coords` per axis, bilinear weights.
+    """
+    corners = []
+    axes = []
+    for c in grid_coords(dirs, n):
+        i0 = np.floor(c)
+        f = c - i0
+        i0 = i0.astype(np.int64)
+        axes.append(((i0, 1.0 - f), (np.minimum(i0 + 1, n - 1), f)))
+    for iy, wy in axes[1]:
+        for ix, wx in axes[0]:
+            corners.append((iy * n + ix, wx * wy))
+    return corners
+
+
+def texture_count(k: int, n_entries: int, view_bilinear: bool = True) -> int:
+    """Image texture nodes of the node group: the atlas reads (4, or 1 with the nearest view, per component
+    and light direction), the ``ceil(k / 4)`` coefficient maps and the two whitening statistics."""
+    return (4 if view_bilinear else 1) * (k + 1) * n_entries + (k + 3) // 4 + 2
+
+
+def view_bilinear_fits(k: int, n_entries: int) -> bool:
+    """Whether the node group affords the bilinear view lookup within :data:`SVM_STACK_BUDGET` (the
+    measured SVM stack cost ``3 T + 4 E``, T texture nodes, E light directions); ``n_entries``: the light
+    directions (an area light counts its sample points, a world direction counts 1)."""
+    return 3 * texture_count(k, n_entries, True) + 4 * n_entries <= SVM_STACK_BUDGET
 
 
 def resample_basis(asset, n: int = DEFAULT_GRID) -> np.ndarray:
@@ -148,15 +214,23 @@ def atlas_pixels(grid: np.ndarray, n: int) -> np.ndarray:
     return out
 
 
-def grid_reference(asset, grid: np.ndarray, n: int, wi: np.ndarray, wo: np.ndarray) -> np.ndarray:
-    """Linear RGB (H, W, 3) the node group computes (before E and the cosine), directions (3,) or (H, W, 3)."""
+def grid_reference(asset, grid: np.ndarray, n: int, wi: np.ndarray, wo: np.ndarray,
+                   view_bilinear: bool = True) -> np.ndarray:
+    """Linear RGB (H, W, 3) the node group computes (before E and the cosine), directions (3,) or (H, W, 3):
+    the grid bilinear over light and view (:func:`bilinear_corners`) in whitened log space, then inverted;
+    ``view_bilinear=False``: the nearest view grid point (a group past :data:`SVM_STACK_BUDGET`)."""
     H, W, k = asset.pca_coeffs.shape
     wi = np.broadcast_to(np.asarray(wi, np.float64), (H, W, 3)).reshape(-1, 3)
     wo = np.broadcast_to(np.asarray(wo, np.float64), (H, W, 3)).reshape(-1, 3)
-    lx, ly = grid_index(wi, n)
-    vx, vy = grid_index(wo, n)
-    li, vi = ly * n + lx, vy * n + vx
-    comps = grid[:, li, vi].astype(np.float64)  # (k+1, N, 3)
+    if view_bilinear:
+        view_corners = bilinear_corners(wo, n)
+    else:
+        vx, vy = grid_index(wo, n)
+        view_corners = [(vy * n + vx, np.ones(vx.shape))]
+    comps = 0.0
+    for li, wl in bilinear_corners(wi, n):  # the atlas' Linear interpolation in the node group
+        for vi, wv in view_corners:  # the manual four view reads (or the nearest one)
+            comps = comps + grid[:, li, vi].astype(np.float64) * (wl * wv)[None, :, None]  # (k+1, N, 3)
     c = asset.pca_coeffs.reshape(-1, k).astype(np.float64)
     y = comps[0] + np.einsum("nk,knc->nc", c, comps[1:])
     wh = Whitening(asset.whitening.mean.reshape(-1, 3), asset.whitening.std.reshape(-1, 3))
@@ -246,10 +320,13 @@ def _build_group(asset, lights, mode, uv_scale, uv_map, rotation, images, atlas_
             stype = {"color": "NodeSocketColor", "spot_size": "NodeSocketFloat",
                      "spot_blend": "NodeSocketFloat"}.get(role, "NodeSocketVector")
             ng.interface.new_socket(sock_name, in_out="INPUT", socket_type=stype)
+    k = asset.pca_coeffs.shape[2]
+    n_entries = sum(1 if kind != "area" else (1 if mode == "key_closure" else area_samples ** 2) for kind in kinds)
+    view_bilinear = view_bilinear_fits(k, n_entries)
+    ng["nbtf_view_bilinear"] = view_bilinear
     nb = _Nodes(ng)
     gin = nb.new("NodeGroupInput")
     gout = nb.new("NodeGroupOutput")
-    k = asset.pca_coeffs.shape[2]
     comps = k + 1
     t = n * n
 
@@ -290,7 +367,8 @@ def _build_group(asset, lights, mode, uv_scale, uv_map, rotation, images, atlas_
         return (nb.vmath("DOT_PRODUCT", vec, t_rot), nb.vmath("DOT_PRODUCT", vec, b_rot),
                 nb.vmath("DOT_PRODUCT", vec, nrm))
 
-    def grid_ij(comp_xyz):
+    def grid_coords_nodes(comp_xyz):
+        """Continuous grid index (ix, iy) in [0, n - 1] of a tangent-space direction (as :func:`grid_coords`)."""
         x, y, z = comp_xyz
         unit = nb.vmath("NORMALIZE", nb.combine(x, y, z))
         ux, uy, uz = nb.separate(unit)
@@ -298,24 +376,46 @@ def _build_group(asset, lights, mode, uv_scale, uv_map, rotation, images, atlas_
         out = []
         for u in (ux, uy):
             s = nb.math("DIVIDE", u, denom)
-            i = nb.math("FLOOR", nb.math("ADD", nb.math("MULTIPLY", nb.math("ADD", s, 1.0), (n - 1) / 2.0), 0.5))
+            i = nb.math("MULTIPLY", nb.math("ADD", s, 1.0), (n - 1) / 2.0)
             out.append(nb.math("MINIMUM", nb.math("MAXIMUM", i, 0.0), float(n - 1)))
         return out, uz
 
+    def view_axis(i):
+        """[(floor, 1 - frac), (floor + 1 clamped to n - 1, frac)] of a continuous view grid index;
+        [(nearest, 1)] past the SVM stack budget (:func:`view_bilinear_fits`)."""
+        if not view_bilinear:
+            return [(nb.math("FLOOR", nb.math("ADD", i, 0.5)), None)]
+        i0 = nb.math("FLOOR", i)
+        frac = nb.math("SUBTRACT", i, i0)
+        i1 = nb.math("MINIMUM", nb.math("ADD", i0, 1.0), float(n - 1))
+        return [(i0, nb.math("SUBTRACT", 1.0, frac)), (i1, frac)]
+
     wo_l = local(nb.vmath("NORMALIZE", geo.outputs["Incoming"]))
-    (vx, vy), wo_z = grid_ij(wo_l)
-    view_x = nb.math("MULTIPLY", vx, float(n))
-    view_y = nb.math("MULTIPLY", vy, float(n))
+    (vx_c, vy_c), wo_z = grid_coords_nodes(wo_l)
+    # the view grid points around the view direction: pixel offsets of their cells and bilinear weights
+    view_corners = []
+    for vy, wy in view_axis(vy_c):
+        for vx, wx in view_axis(vx_c):
+            w = None if wx is None else nb.math("MULTIPLY", wx, wy)
+            view_corners.append((nb.math("MULTIPLY", vx, float(n)), nb.math("MULTIPLY", vy, float(n)), w))
 
     def light_value(wi_world):
         wi_l = local(wi_world)
-        (lx, ly), wi_z = grid_ij(wi_l)
-        u = nb.math("DIVIDE", nb.math("ADD", nb.math("ADD", lx, view_x), 0.5), float(t))
-        y0 = nb.math("ADD", nb.math("ADD", ly, view_y), 0.5)
+        (lx, ly), wi_z = grid_coords_nodes(wi_l)
+        # Linear interpolation between neighbouring pixels = bilinear over the light grid (lx, ly in [0, n - 1])
+        lx_px = nb.math("ADD", lx, 0.5)
+        ly_px = nb.math("ADD", ly, 0.5)
+        reads = [(nb.math("DIVIDE", nb.math("ADD", lx_px, view_x), float(t)), nb.math("ADD", ly_px, view_y), w)
+                 for view_x, view_y, w in view_corners]
         acc = None
         for j in range(comps):
-            v = nb.math("DIVIDE", nb.math("ADD", y0, float(j * t)), float(comps * t))
-            col = nb.image(atlas_img, nb.combine(u, v, 0.0)).outputs["Color"]
+            col = None
+            for u, y0, w in reads:
+                v = nb.math("DIVIDE", nb.math("ADD", y0, float(j * t)), float(comps * t))
+                read = nb.image(atlas_img, nb.combine(u, v, 0.0), interpolation="Linear").outputs["Color"]
+                if w is not None:
+                    read = nb.vmath("SCALE", read, scale=w)
+                col = read if col is None else nb.vmath("ADD", col, read)
             term = col if j == 0 else nb.vmath("SCALE", col, scale=coeffs[j - 1])
             acc = term if acc is None else nb.vmath("ADD", acc, term)
         # de-whiten and inverse log, per channel, as trainer.preprocess.inverse_log

@@ -117,6 +117,16 @@ def tilt_camera(cam, theta_deg: float, phi_deg: float = 0.0, distance: float = 5
     return wo
 
 
+def tilted_view_scene(theta_deg: float, phi_deg: float, size: int = 8):
+    """``reset_scene(size)`` seen by the camera tilted to (theta, phi), the plane scaled 20 x so that it fills
+    the frame and the texels, uniform or not, are seen at one view: returns (scene, plane, wo)."""
+    scene, plane, cam = reset_scene(size)
+    wo = tilt_camera(cam, theta_deg, phi_deg)
+    cam.data.ortho_scale = 0.5
+    plane.scale = (20.0, 20.0, 1.0)
+    return scene, plane, wo
+
+
 def add_sun(scene, direction, strength: float = 1.0, color=(1.0, 1.0, 1.0), name: str = "Sun"):
     """A sun whose light arrives from ``direction`` (world, towards the light)."""
     import bpy  # noqa: PLC0415

@@ -179,7 +179,16 @@ def test_panel_draws_every_state():
         assert any(e[0] == "prop" and e[1] == name for e in log), name
     # closure mode (the default) models no light: no key light to pick, and a line saying Cycles lights it
     assert s.lighting_mode == "CLOSURE" and not any(e[0] == "prop" and e[1] == "key_light" for e in log)
-    assert any(e[0] == "label" and "Lit by Cycles" in e[1] for e in log)
+    assert any(e[0] == "label" and "Lit by the renderer" in e[1] for e in log)
+    # and which back end renders it: the OSL closures, or the node group without OSL / in EEVEE
+    scene = bpy.context.scene
+    scene.render.engine, scene.cycles.device, scene.cycles.shading_system = "CYCLES", "CPU", True
+    assert panels.backend_line(scene).startswith("Cycles OSL")
+    scene.cycles.shading_system = False
+    assert "node group" in panels.backend_line(scene)
+    scene.render.engine = "BLENDER_EEVEE"
+    assert panels.backend_line(scene).startswith("EEVEE: the closure node group")
+    scene.render.engine = "CYCLES"
     s.lighting_mode = "KEY_LIGHTS"
     log = []
     panels.draw_settings(RecordingLayout(log), bpy.context)

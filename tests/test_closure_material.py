@@ -65,10 +65,7 @@ def test_closure_render_follows_the_view(mods, tmp_path, theta_o, phi_o):
     """Uniform texels, a tilted orthographic camera: the decoder sees the view direction."""
     material, _ = mods
     asset = with_lobes(bs.random_asset(8, latent_dim=6, hidden=(16, 16), seed=6, uniform=True), mods[1], seed=6)
-    scene, plane, cam = bs.reset_scene(8)
-    wo = bs.tilt_camera(cam, theta_o, phi_o)
-    cam.data.ortho_scale = 0.5
-    plane.scale = (20.0, 20.0, 1.0)
+    scene, plane, wo = bs.tilted_view_scene(theta_o, phi_o)
     wi = bs.direction(40.0, 120.0)
     bs.add_sun(scene, wi, strength=1.0)
     material.build_material(asset, plane, uv_scale=1.0)

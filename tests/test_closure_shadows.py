@@ -26,7 +26,7 @@ import os
 import bpy_scene as bs
 import numpy as np
 import pytest
-from lobe_assets import with_lobes
+from lobe_assets import attach_tables, with_lobes
 
 pytestmark = [pytest.mark.bpy, pytest.mark.skipif(not bs.have_bpy_osl(), reason="needs bpy with Cycles OSL")]
 
@@ -61,7 +61,7 @@ def lambert_asset(lobes, albedo=ALBEDO, size: int = 8, latent_dim: int = 4, seed
     bias = np.log(np.expm1(knots / np.exp(mean)))
     weight = np.zeros((layout.n_outputs, latent_dim + 2), dtype=np.float32)
     asset.lobe_decoder = lobes.LobeDecoderWeights(latent_dim, layout, [weight], [bias.reshape(-1).astype(np.float32)])
-    return asset
+    return attach_tables(asset, lobes)
 
 
 def node_material(name: str, make):

@@ -139,15 +139,18 @@ def test_pca_spot_matches_numpy(material, pca_nodes, tmp_path, blend, mode):
         assert np.any((atten > 0) & (atten < 1))
     assert np.any(ref[atten > 0] > 0)
     _assert_close(img, ref)
-    # where the direction to the light is a grid direction the node group is the numpy PCA reconstruction;
-    # elsewhere grid_reference is the nearest-grid-point lookup of trainer.reconstruct's grid
-    grid, n = pca_nodes.basis_grid(asset)
+    # the node group is the numpy PCA reconstruction (in whitened log space, trainer.reconstruct.whitened)
+    # at the four grid light directions around the direction to the light, blended bilinearly, then inverted
+    # (WO_TOP is a grid direction: the view lookup is exact)
+    _, n = pca_nodes.basis_grid(asset)
     to_light = m[:3, 3] - texels
-    lx, ly = pca_nodes.grid_index(to_light, n)
-    wi_grid = pca_nodes.grid_directions(n)[ly * n + lx]
     ty, tx = np.meshgrid(np.arange(8), np.arange(8), indexing="ij")
-    numpy_pca = recon.reconstruct(asset, ty.ravel(), tx.ravel(), wi_grid.reshape(-1, 3),
-                                  WO_TOP[None]).reshape(8, 8, 3)
+    y = 0.0
+    for li, w in pca_nodes.bilinear_corners(to_light, n):
+        wi_grid = pca_nodes.grid_directions(n)[li]
+        y = y + w.reshape(-1, 1) * recon.whitened(asset, ty.ravel(), tx.ravel(), wi_grid.reshape(-1, 3),
+                                                  WO_TOP[None])
+    numpy_pca = asset.whitening.inverse(y.reshape(8, 8, 1, 3))[:, :, 0].astype(np.float64)
     d2 = np.sum(to_light ** 2, axis=-1)
     e = 60.0 * np.array([1.0, 0.8, 0.6]) * (atten / (4 * math.pi * d2))[..., None]
     assert asset.cosine_included  # f_cos is the table itself: no cosine at the true direction to undo

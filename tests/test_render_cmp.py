@@ -47,7 +47,10 @@ def test_render_cmp_writes_images_errors_sheet_and_report(small, tmp_path):
     assert f"Report: {out / 'report.md'}" in r.stdout
     rep = json.loads((out / "report.json").read_text())
     methods = [x["method"] for x in rep["renders"]]
-    assert methods == ["reference", "closure", "neural", "pca", "lambert"]   # fit's asset carries the lobes
+    # fit's asset carries the lobes and the closure node group's tables
+    assert methods == ["reference", "closure", "closure_nodes", "neural", "pca", "lambert"]
+    by = {x["method"]: x for x in rep["renders"]}
+    assert by["closure_nodes"]["rmse"] < 1.5 * by["lambert"]["rmse"]   # the node group shows the BTF, not black
     assert all(x["status"] == "done" for x in rep["renders"])
     for x in rep["renders"]:
         assert (out / x["exr"]).is_file() and (out / x["png"]).is_file()

@@ -40,6 +40,7 @@ import zlib
 
 import numpy as np
 
+from .closure_tables import ClosureTables, TableLayout
 from .decoder import ACTIVATIONS, DecoderWeights
 from .errors import AssetError, BTFFormatError, NBTFError, UsageError
 from .lobes import LobeDecoderWeights, LobeLayout
@@ -84,6 +85,9 @@ class Asset:
     pca_grid: np.ndarray | None = None
     # Neural only, optional: the lobe decoder of closure mode (shares ``latents``); see trainer.lobes.
     lobe_decoder: LobeDecoderWeights | None = None
+    # Neural with a lobe decoder, optional: the closure node group's tables (trainer.closure_tables),
+    # computed by the fit (or `python -m trainer tables`), written and read as they are.
+    closure_tables: ClosureTables | None = None
 
     @property
     def k(self) -> int:
@@ -133,6 +137,8 @@ class Asset:
                 raise AssetError(where, "PCA basis or mean holds NaN or Inf")
         if self.lobe_decoder is not None and self.method != "neural":
             raise AssetError(where, "a lobe decoder belongs to a neural asset only (it reads the latent maps)")
+        if self.closure_tables is not None:
+            _check_closure_tables(self.closure_tables, self.lobe_decoder, H, W, where)
         if self.pca_grid is not None:
             if self.method != "pca":
                 raise AssetError(where, "a PCA grid atlas belongs to a PCA asset only")
@@ -407,6 +413,13 @@ def _write_contents(asset: Asset, root: pathlib.Path, half) -> dict:
                                      "arrays": [f"W{i}, b{i}" for i in range(len(lob.weights))],
                                      "layout_doc": "W{i}: (out, in) as torch.nn.Linear, b{i}: (out,), float32; "
                                                    "outputs as trainer.lobes.LobeLayout.slices()"}
+        if asset.closure_tables is not None:
+            tab = asset.closure_tables
+            _write_npz(root / "closure_tables.npz", tab.to_arrays())
+            files["closure_tables"] = {"file": "closure_tables.npz", "views": tab.views, "rank": tab.rank,
+                                       "layout": tab.layout.to_json(),
+                                       "arrays": "mean (H, W, C), coeffs (H, W, rank), basis (rank, views, views, C), "
+                                                 "float32; see trainer.closure_tables"}
     else:
         arrays = {"basis": asset.pca_basis, "mean": asset.pca_mean}
         grid = _grid_for_export(asset)
@@ -707,7 +720,9 @@ def read_asset(path) -> Asset:
             raise AssetError(dpath, f"hidden layer widths {dec.hidden_widths} disagree with the manifest's "
                                     f"architecture.hidden {arch.get('hidden')!r}")
         lobe = _read_lobe_decoder(root, files.get("lobe_decoder"), k) if "lobe_decoder" in files else None
-        asset = Asset(latents=latents, decoder=dec, lobe_decoder=lobe, **kw)
+        tables = _read_closure_tables(root, files.get("closure_tables"), lobe, H, W) \
+            if "closure_tables" in files else None
+        asset = Asset(latents=latents, decoder=dec, lobe_decoder=lobe, closure_tables=tables, **kw)
     else:
         coeffs = _read_map_group(root, files.get("pca_coeffs"), H, W, k, "pca_coeffs")
         pentry = files.get("pca_basis")
@@ -761,6 +776,41 @@ def _read_lobe_decoder(root: pathlib.Path, entry, k: int) -> LobeDecoderWeights:
         raise AssetError(mpath, f"files.lobe_decoder.hidden {entry.get('hidden')!r} disagrees with the widths "
                                 f"{dec.hidden_widths} in {lpath.name}")
     return dec
+
+
+def _check_closure_tables(tables: ClosureTables, lobe: LobeDecoderWeights | None, H: int, W: int, where) -> None:
+    if lobe is None:
+        raise AssetError(where, "closure tables belong to an asset with a lobe decoder")
+    if (tables.layout.ramps, tables.layout.specular) != (lobe.layout.ramps, lobe.layout.specular):
+        raise AssetError(where, f"closure tables are laid out for {tables.layout}, the lobe decoder has {lobe.layout}")
+    if tables.mean.shape[:2] != (H, W):
+        raise AssetError(where, f"closure tables cover {tables.mean.shape[:2]} texels, the maps ({H}, {W})")
+
+
+def _read_closure_tables(root: pathlib.Path, entry, lobe: LobeDecoderWeights | None, H: int,
+                         W: int) -> ClosureTables:
+    """The optional closure tables: errors name the file and the field."""
+    mpath = root / MANIFEST
+    if not isinstance(entry, dict):
+        raise AssetError(mpath, "files.closure_tables must be an object")
+    if lobe is None:
+        raise AssetError(mpath, "files.closure_tables needs files.lobe_decoder")
+    tpath = _safe_file(root, entry.get("file"), "closure_tables")
+    arrays = _load_npz(tpath)
+    missing = [a for a in ("mean", "coeffs", "basis") if a not in arrays]
+    if missing:
+        raise AssetError(tpath, f"needs arrays {', '.join(missing)} (has {', '.join(sorted(arrays))})")
+    try:
+        tables = ClosureTables(TableLayout.for_lobes(lobe.layout), *(arrays[a].astype(np.float32)
+                                                                     for a in ("mean", "coeffs", "basis")))
+    except ValueError as exc:
+        raise AssetError(tpath, str(exc)) from None
+    for field, value in (("views", tables.views), ("rank", tables.rank)):
+        if entry.get(field) != value:
+            raise AssetError(mpath, f"files.closure_tables.{field} {entry.get(field)!r} disagrees with "
+                                    f"{tpath.name} ({value})")
+    _check_closure_tables(tables, lobe, H, W, tpath)
+    return tables
 
 
 def asset_files(path) -> list[pathlib.Path]:

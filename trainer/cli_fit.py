@@ -164,6 +164,7 @@ def fit_asset(dataset, method: str, options: FitOptions | None = None, log=None)
         fit_stats["config"] = config.to_json() if hasattr(config, "to_json") else dataclasses.asdict(config)
         if options.lobes:
             asset.lobe_decoder, fit_stats["lobes"] = _fit_lobes(train, hold, asset.latents, options, note, log)
+            fit_stats["closure_tables"] = attach_tables(asset, note, log)
     t_fit = time.perf_counter() - t1
     training = {
         "options": {**dataclasses.asdict(options), "method": method},
@@ -238,6 +239,40 @@ def _fit_lobes(train, hold, latents, options: FitOptions, note, log, minutes: fl
     stats = {k: v for k, v in res.stats.items() if k != "history"}
     stats["history"] = res.stats["history"][-50:]
     return res.decoder, stats
+
+
+def attach_tables(asset: Asset, note, log=None, views: int | None = None, rank: int | None = None) -> dict:
+    """The closure node group's tables of ``asset``'s lobe decoder (trainer.closure_tables), attached to it."""
+    from . import closure_tables as ct
+
+    views = ct.DEFAULT_VIEWS if views is None else int(views)
+    rank = ct.DEFAULT_RANK if rank is None else int(rank)
+    if log is not None:
+        log({"event": "stage", "message": "tabulating the closure node group"})
+    t0 = time.perf_counter()
+    asset.closure_tables = ct.compute_tables(asset.lobe_decoder, asset.latents, asset.whitening.mean,
+                                             views=views, rank=rank)
+    seconds = time.perf_counter() - t0
+    note(f"closure node group: {views} x {views} views, rank {rank}, "
+         f"{asset.closure_tables.nbytes() / 1024:.0f} KiB, {seconds:.1f} s")
+    return {"views": views, "rank": rank, "seconds": seconds}
+
+
+def tables_command(args) -> int:
+    """``tables ASSET``: (re)compute the closure node group's tables from the asset's own lobe decoder."""
+    asset = read_asset(args.asset)
+    if asset.lobe_decoder is None:
+        raise UsageError(f"{args.asset}: has no lobe decoder to tabulate; fit one first "
+                         "(`python -m trainer lobes ASSET SRC`)")
+    out = pathlib.Path(args.out) if args.out else pathlib.Path(args.asset)
+    if out.resolve() != pathlib.Path(args.asset).resolve() and out.exists() and not args.overwrite:
+        raise UsageError(f"{out}: already exists; pass --overwrite to replace it")
+    try:
+        stats = attach_tables(asset, say, views=args.views, rank=args.rank)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    asset.manifest.setdefault("training", {}).setdefault("fit", {})["closure_tables"] = stats
+    return _write_and_report(asset, out, True, None, args.json)
 
 
 # -- commands -----------------------------------------------------------------------------------
@@ -327,6 +362,7 @@ def lobes_command(args) -> int:
     asset.lobe_decoder, stats = _fit_lobes(train, hold, asset.latents, options, say, log, minutes=args.max_minutes)
     training = asset.manifest.setdefault("training", {})
     training.setdefault("fit", {})["lobes"] = stats
+    training["fit"]["closure_tables"] = attach_tables(asset, say, log)
     if hold_idx.size:
         training["holdout_closure"] = _holdout_closure(asset, dataset, hold_idx, say)
     asset.manifest["coefficients"] = coefficient_counts(asset)
@@ -475,6 +511,15 @@ def add_subcommands(subparsers) -> None:
     lo.add_argument("--json", action="store_true")
     lo.add_argument("--progress-jsonl", action="store_true", help="machine-readable progress (the add-on)")
     lo.set_defaults(func=lobes_command)
+
+    tb = subparsers.add_parser("tables", help="(re)compute the closure node group's tables of an asset with lobes")
+    tb.add_argument("asset", help="a neural NAME.nbtf with a lobe decoder")
+    tb.add_argument("--out", default=None, help="write here instead of replacing ASSET")
+    tb.add_argument("--views", type=int, default=None, metavar="V", help="view grid size (default 9)")
+    tb.add_argument("--rank", type=int, default=None, metavar="K", help="factorization rank (default 4)")
+    tb.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
+    tb.add_argument("--json", action="store_true")
+    tb.set_defaults(func=tables_command)
 
     e = subparsers.add_parser("eval", help="evaluate an asset at every sample of a BTF source")
     e.add_argument("asset")
