@@ -193,6 +193,16 @@ def _resolve_lights(scene, lights, mode: str, world_directions: int = 0) -> list
             if spread < math.pi - 1e-4:
                 raise MaterialError(f"area light {lo.name!r} has Spread {math.degrees(spread):.1f} degrees; the "
                                     "sample-point model assumes 180 degrees (a Lambertian emitter)")
+        if lo.data.type == "SPOT":
+            scale = lo.scale if lo.parent is None else lo.matrix_world.to_scale()   # (a fresh scale: no update yet)
+            sx, sy = (float(abs(v)) for v in scale[:2])
+            if abs(sx - sy) > 1e-4 * max(sx, sy, 1e-12):
+                raise MaterialError(f"spot light {lo.name!r} is scaled {sx:.3g} x {sy:.3g}: Cycles makes its cone "
+                                    "elliptic, the exact key-light modes model a round cone; scale it uniformly, "
+                                    "or use the lighting mode Closures, which Cycles lights itself")
+        if getattr(lo.data, "node_tree", None) is not None and getattr(lo.data, "use_nodes", False):
+            raise MaterialError(f"light {lo.name!r} has a light node tree, which the exact key-light modes do not "
+                                "model; remove it, or use the lighting mode Closures")
     if len({lo.name for lo in lights}) != len(lights):
         raise MaterialError("the same light is given twice")
     if mode == "key_lights" and not lights and not world_directions:
@@ -318,6 +328,28 @@ def _add_driver(target, path: str, index: int, sources: list[tuple[str, Any, str
     return fc
 
 
+# Area (in units of size x size_y) of an area light's shape: Cycles divides a normalized light's power by it.
+_SHAPE_AREA = {"SQUARE": "s * s", "RECTANGLE": "s * t", "DISK": "0.7853981633974483 * s * s",
+               "ELLIPSE": "0.7853981633974483 * s * t"}
+
+
+def light_power_driver(light_obj, channel: int) -> tuple[list, str]:
+    """(driver sources, simple expression) of a modeled light's colour x strength, channel ``channel``, as Cycles
+    emits it: colour (times the blackbody colour when ``use_temperature``) x energy x 2^exposure, 0 once the
+    light is hidden from render; an area light with ``normalize`` off emits its power per unit area, i.e.
+    its normalized power times its area. Simple expressions only: they run without Python scripts."""
+    data = light_obj.data
+    sources = [("c", data, "LIGHT", f"color[{channel}]"), ("e", data, "LIGHT", "energy"),
+               ("x", data, "LIGHT", "exposure"), ("h", light_obj, "OBJECT", "hide_render"),
+               ("u", data, "LIGHT", "use_temperature"), ("k", data, "LIGHT", f"temperature_color[{channel}]")]
+    expression = "c * e * pow(2, x) * (1 - h) * (k if u else 1)"
+    if data.type == "AREA":
+        sources += [("n", data, "LIGHT", "normalize"), ("s", data, "LIGHT", "size"),
+                    ("t", data, "LIGHT", "size_y")]
+        expression += f" * (1 if n else {_SHAPE_AREA[data.shape]})"
+    return sources, expression
+
+
 def _drive_light(node, index: int, light_obj) -> None:
     kind = _KIND[light_obj.data.type]
     socks = generator.light_sockets(index, kind)
@@ -335,8 +367,8 @@ def _drive_light(node, index: int, light_obj) -> None:
                 _add_driver(sock, "default_value", i, [("v", light_obj, "OBJECT", f"matrix_world[2][{i}]")], "-v")
         elif role == "color":
             for i in range(3):
-                _add_driver(sock, "default_value", i,
-                            [("c", data, "LIGHT", f"color[{i}]"), ("e", data, "LIGHT", "energy")], "c * e")
+                sources, expression = light_power_driver(light_obj, i)
+                _add_driver(sock, "default_value", i, sources, expression)
         elif role in ("axis_u", "axis_v"):
             col = 0 if role == "axis_u" else 1
             size = "size_y" if role == "axis_v" and data.shape in ("RECTANGLE", "ELLIPSE") else "size"
@@ -716,6 +748,17 @@ def _base_nodes(nt, uv_name: str, scale, rotation):
     return out, mapping, tangent
 
 
+def _bitangent_node(nt, uv_name: str):
+    """The signed UV bitangent: a tangent-space Normal Map of (0, 1, 0) is sign * (n x t), Cycles' own sign."""
+    bitangent = nt.nodes.new("ShaderNodeNormalMap")
+    bitangent.name = "NBTF Bitangent"
+    bitangent.space = "TANGENT"
+    bitangent.uv_map = uv_name
+    bitangent.inputs["Color"].default_value = (0.5, 1.0, 0.5, 1.0)
+    bitangent.location = (-300, -800)
+    return bitangent
+
+
 def _script_node(nt, text, name: str, label: str):
     script = nt.nodes.new("ShaderNodeScript")
     script.name = name
@@ -753,13 +796,7 @@ def _build_closure_nodes(asset, source, scale, uv_name, rotation, interpolation,
 
     mat, nt = fresh_material(asset, created)
     out, mapping, tangent = _base_nodes(nt, uv_name, scale, rotation)
-    # The signed UV bitangent: a tangent-space Normal Map of (0, 1, 0) is sign * (n x t), Cycles' own sign.
-    bitangent = nt.nodes.new("ShaderNodeNormalMap")
-    bitangent.name = "NBTF Bitangent"
-    bitangent.space = "TANGENT"
-    bitangent.uv_map = uv_name
-    bitangent.inputs["Color"].default_value = (0.5, 1.0, 0.5, 1.0)
-    bitangent.location = (-300, -800)
+    bitangent = _bitangent_node(nt, uv_name)
     group = closure_nodes.build_group(asset, interpolation, created, image_dir)
     gnode = closure_nodes.add_group_node(nt, group, mapping, tangent, bitangent, rotation)
 
@@ -854,6 +891,7 @@ def _build_neural(asset, obj, lights, mode, scene, source, scale, uv_name, shado
     nt.links.new(mean_node.outputs["Color"], script.inputs["StatsMean"])
     nt.links.new(std_node.outputs["Color"], script.inputs["StatsStd"])
     nt.links.new(tangent.outputs["Tangent"], script.inputs["Tangent"])
+    nt.links.new(_bitangent_node(nt, uv_name).outputs["Normal"], script.inputs["Bitangent"])
     script.inputs["Rotation"].default_value = float(rotation)
     script.inputs["AmbientStrength"].default_value = float(ambient_strength)
     if "Shadows" in script.inputs:

@@ -15,9 +15,13 @@ Sockets (PascalCase; every parameter has a default and ``help`` metadata):
   no alpha socket (unused colour channels are ignored). See
   :func:`latent_sockets`.
 * ``StatsMean``, ``StatsStd`` (color): the whitening statistics of the texel.
-* ``Normal`` (normal, default ``N``) and ``Tangent`` (vector, from a Tangent
-  node in UV-map mode; if zero, ``dPdu`` is used) define the tangent frame
-  ``(t, b = n x t, n)``; ``Rotation`` (radians) turns it about ``n``:
+* ``Normal`` (normal, default ``N``), ``Tangent`` (vector, from a Tangent
+  node in UV-map mode; if zero, ``dPdu`` is used) and ``Bitangent`` (the
+  signed UV bitangent, a tangent-space Normal Map node fed (0.5, 1, 0.5);
+  zero: right-handed) define the tangent frame ``(t, b = h (n x t), n)``, h the
+  UV map's handedness, flipped seen from behind (as ``osl.closure_shader``): a
+  mirrored UV island or a negative object scale mirrors the BTF, a back face
+  shows it mirrored like its texels. ``Rotation`` (radians) turns it about ``n``:
   ``t' = cos(r) t - sin(r) b``, which matches a UV mapping rotated by ``r``.
 * Per light ``i`` (:func:`light_sockets`): sun ``Light{i}Direction`` (world,
   towards the light); point and spot ``Light{i}Position``; spot also
@@ -495,6 +499,8 @@ def generate_osl(decoder: DecoderWeights, lights: list[LightSpec], options: Gene
     params.append(_param("normal Normal = N", "Shading normal"))
     params.append(_param("vector Tangent = vector(0.0)",
                          "Tangent along the UV map's U (Tangent node, UV Map); zero: dPdu"))
+    params.append(_param("vector Bitangent = vector(0.0)",
+                         "Signed UV bitangent (Normal Map node, tangent space, colour 0.5 1 0.5); zero: right-handed"))
     params.append(_param("float Rotation = 0.0", "Material rotation about the normal (radians)",
                          'string unit = "radians"'))
     if not closure:
@@ -551,18 +557,23 @@ def generate_osl(decoder: DecoderWeights, lights: list[LightSpec], options: Gene
         body.append(_array(f"W{i}", np.asarray(w)))
         body.append(_array(f"b{i}", np.asarray(b)))
     body.append(f"""
-    /* Tangent frame: n, t (from the UV tangent, else dPdu, else any perpendicular), b = n x t. */
+    /* Tangent frame: n, t (from the UV tangent, else dPdu, else any perpendicular), b = h (n x t) with the
+       UV map's handedness h (a mirrored island or a negative scale mirrors the BTF), flipped seen from behind
+       like the closure shader's, so the frame stays on the texture's +u and +v. */
     vector n = nbtf_normalize(Normal);
     if (length(n) == 0.0)
         n = nbtf_normalize(N);
     if (length(n) == 0.0)
         n = vector(0.0, 0.0, 1.0);
     vector t = nbtf_tangent(n, Tangent, dPdu);
-    vector bt = cross(n, t);
+    float handed = dot(cross(n, t), Bitangent) < 0.0 ? -1.0 : 1.0;
+    if (backfacing())
+        handed = -handed;
+    vector bt = handed * cross(n, t);
     float cr = cos(Rotation);
     float sr = sin(Rotation);
     vector tr = cr * t - sr * bt;
-    bt = cross(n, tr);
+    bt = handed * cross(n, tr);
     t = tr;
 
     /* Cycles sets I to the direction towards the viewer (sd->wi), not along the ray as the OSL spec says. */
