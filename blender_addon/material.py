@@ -535,6 +535,20 @@ def _check_slot(obj, slot) -> int:
     return slot
 
 
+def _check_other_slots(asset, obj, slot: int, mode: str, other_slots: str) -> None:
+    if other_slots not in ("refuse", "exclude"):
+        raise MaterialError(f"other_slots must be 'refuse' or 'exclude', got {other_slots!r}")
+    if mode != "key_lights" or other_slots == "exclude":
+        return
+    others = sorted({m.name for i, m in enumerate(obj.data.materials)
+                     if i != slot and m is not None and m.name != material_name(asset)})
+    if others:
+        raise MaterialError(f"object {obj.name!r} has other material slots ({', '.join(others)}): the exact key-light "
+                            "mode excludes the whole object from its modeled lights (light linking), so they would "
+                            "lose those lights too. Use the lighting mode Closures (no light linking), or accept it "
+                            "(Exclude Whole Object in the panel, other_slots='exclude')")
+
+
 def _assign_slot(obj, mat, slot: int) -> None:
     slots = obj.data.materials
     if len(slots):
@@ -548,8 +562,8 @@ def build_material(asset, obj, lights=None, mode: str | None = None, representat
                    image_dir=None, *, scene=None, shadows: bool = False, ambient_strength: float = 0.0,
                    rotation: float = 0.0, uv_scale=None, uv_map: str | None = None,
                    interpolation: str = "Closest", fallback_asset=None, area_samples: int = 2,
-                   world_directions: int = 0, pca_grid: int | None = None, slot: int | None = None
-                   ) -> bpy.types.Material:
+                   world_directions: int = 0, pca_grid: int | None = None, slot: int | None = None,
+                   other_slots: str = "refuse") -> bpy.types.Material:
     """Build (or rebuild) the BTF material of ``asset`` on ``obj`` for ``lights`` (default: the scene's).
 
     ``image_dir``: None (default) packs the images into the .blend (exact, as
@@ -559,6 +573,9 @@ def build_material(asset, obj, lights=None, mode: str | None = None, representat
     and the switch (see the module docstring). ``area_samples``: sample points per side of each
     area light (1..4). ``world_directions``: K suns for a constant world (0: none).
     ``pca_grid``: the PCA grid size (None: the asset's stored atlas, else 9).
+    ``other_slots`` (key_lights mode): light linking excludes the whole object from the modeled lights, so
+    an object whose other slots hold other materials is refused (``"refuse"``) unless ``"exclude"``
+    accepts that they lose those lights too.
     Raises :class:`MaterialError` (scene unchanged) on any invalid input.
     """
     scene = scene or bpy.context.scene
@@ -591,6 +608,7 @@ def build_material(asset, obj, lights=None, mode: str | None = None, representat
         raise MaterialError("fallback_asset goes with representation='neural' or 'both', not 'pca'")
     uv_name = _validate_object(obj, uv_map)
     slot = _check_slot(obj, slot)
+    _check_other_slots(asset, obj, slot, mode, other_slots)
     check_simplify(scene)
     if not (math.isfinite(float(ambient_strength)) and math.isfinite(float(rotation))):
         raise MaterialError("ambient_strength and rotation must be finite")
@@ -620,7 +638,7 @@ def build_material(asset, obj, lights=None, mode: str | None = None, representat
             return pca_nodes.build_pca_material(asset, obj, lights, mode=mode, scene=scene, uv_scale=scale,
                                                 uv_map=uv_name, rotation=rotation, ambient_strength=ambient_strength,
                                                 basis=pca[1], created=created, area_samples=area_samples,
-                                                world=suns)
+                                                world=suns, slot=slot)
         except Exception:
             _remove_created(created)
             raise

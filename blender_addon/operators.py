@@ -222,6 +222,7 @@ def build_for(context, obj, settings, slot: int | None = None):
     mat = material_mod.build_material(asset, obj, lights=lights, mode=mode, representation=representation, slot=slot,
                                       scene=context.scene, fallback_asset=fallback,
                                       area_samples=settings.area_samples, world_directions=world,
+                                      other_slots="exclude" if settings.exclude_whole_object else "refuse",
                                       uv_scale=_uv_scale(material_mod, asset, obj, settings.mapping_scale))
     properties.apply_representation(mat, settings.representation)
     return mat

@@ -106,6 +106,11 @@ def draw_settings(layout, context) -> None:
     if s.lighting_mode == "KEY_LIGHTS":
         box.prop(s, "light_collection")
         box.prop(s, "max_lights")
+        others = other_slot_materials(context.object, material)
+        if others:
+            box.label(text=f"Light linking acts on the whole object: {', '.join(others)} would lose the "
+                           "modeled lights", icon="ERROR")
+            box.prop(s, "exclude_whole_object")
     if any(o.data.type == "AREA" for o in operators.modeled_lights(context.scene, s)):
         row = box.row()
         row.enabled = s.lighting_mode == "KEY_LIGHTS"  # the closure mode evaluates an area key light at its centre
@@ -149,6 +154,13 @@ def fallback_op(layout, text: str) -> None:
     props = layout.operator(operators.NBTF_OT_load_asset.bl_idname, text=text, icon="FILE_FOLDER")
     if props is not None:  # a real UILayout returns the operator's properties (a test's recording layout: None)
         props.as_fallback = True
+
+
+def other_slot_materials(obj, material) -> list[str]:
+    """The other materials on ``obj``'s slots (what light linking in the key-light mode would darken)."""
+    if obj is None or getattr(obj, "data", None) is None or not hasattr(obj.data, "materials"):
+        return []
+    return sorted({m.name for m in obj.data.materials if m is not None and m != material})
 
 
 def backend_line(scene) -> str:

@@ -574,8 +574,8 @@ def add_group_node(nt, group, lights, rotation: float, ambient_strength: float, 
 
 def build_pca_material(asset, obj, lights, mode="key_lights", scene=None, uv_scale=(1.0, 1.0), uv_map="UVMap",
                        rotation=0.0, ambient_strength=0.0, grid: int | None = None, basis=None, created=None,
-                       area_samples=2, world=()):
-    """The PCA fallback material (validated inputs come from ``material.build_material``).
+                       area_samples=2, world=(), slot: int = 0):
+    """The PCA fallback material (validated inputs come from ``material.build_material``), in ``slot``.
 
     ``grid``: the grid size (None: the asset's stored atlas, else DEFAULT_GRID); ``basis``: a
     ``(grid array, n)`` pair already obtained from :func:`basis_grid`; ``world``: the world suns
@@ -605,11 +605,6 @@ def build_pca_material(asset, obj, lights, mode="key_lights", scene=None, uv_sca
     mat["nbtf_lights"] = [lo.name for lo in lights]
     mat["nbtf_pca_grid"] = int(n)
     mat["nbtf_world_directions"] = len(world)
-    slots = obj.data.materials
-    if mat.name not in [m.name for m in slots if m is not None]:
-        if len(slots):
-            slots[0] = mat
-        else:
-            slots.append(mat)
+    mat_mod._assign_slot(obj, mat, slot)
     mat_mod._update_light_linking(scene or bpy.context.scene, obj, lights, mode, created)
     return mat

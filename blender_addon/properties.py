@@ -109,6 +109,10 @@ class NBTF_MaterialSettings(bpy.types.PropertyGroup):
     light_collection: bpy.props.PointerProperty(
         name="Lights", type=bpy.types.Collection,
         description="Collection whose lights are modeled (empty: every light of the scene)")
+    exclude_whole_object: bpy.props.BoolProperty(
+        name="Exclude Whole Object",
+        description="Exact Key Lights on an object with other material slots: light linking excludes the whole "
+                    "object from the modeled lights, so its other materials lose them too. Off: Build refuses")
     key_light: bpy.props.PointerProperty(
         name="Key Light", type=bpy.types.Object, poll=_is_light,
         description="The light modeled first, and the one of the Key Light Closure mode (empty: the brightest)")
@@ -150,6 +154,7 @@ COPIED_FIELDS = ("source_path", "source_summary", "source_width", "source_height
                  "fallback_asset_path", "fallback_asset_summary", "texel_size_mm", "preset", "representation",
                  "use_crop", "crop_x", "crop_y", "crop_width", "crop_height", "seed", "lighting_mode",
                  "light_collection", "key_light", "max_lights", "area_samples", "world_directions",
+                 "exclude_whole_object",
                  "mapping_scale", "status", "status_level")
 
 

@@ -193,6 +193,14 @@ def test_panel_draws_every_state():
     log = []
     panels.draw_settings(RecordingLayout(log), bpy.context)
     assert any(e[0] == "prop" and e[1] == "key_light" for e in log)
+    assert not any(e[0] == "prop" and e[1] == "exclude_whole_object" for e in log)   # one material: no choice
+    other = bpy.data.materials.new("Other")
+    obj.data.materials.append(other)     # a second slot: light linking would darken it, the panel says so
+    log = []
+    panels.draw_settings(RecordingLayout(log), bpy.context)
+    assert any(e[0] == "label" and "Other would lose the modeled lights" in e[1] for e in log)
+    assert any(e[0] == "prop" and e[1] == "exclude_whole_object" for e in log)
+    obj.data.materials.pop()
     s.lighting_mode = "CLOSURE"
 
     s.training_state, s.training_log = "FAILED", "Traceback (most recent call last):\nMemoryError: boom"

@@ -72,3 +72,25 @@ def test_key_lights_refuse_an_elliptic_spot_by_name(material):
     with pytest.raises(material.MaterialError, match=r"spot light 'Spot' is scaled 1 x 2.*Closures"):
         material.build_material(lambert_neural_asset(), plane, mode="key_lights")
     assert len(plane.data.materials) == 0
+
+
+def test_key_lights_on_an_object_with_other_slots_need_an_explicit_choice(material, tmp_path):
+    """Light linking excludes the whole object: its other materials would lose the modeled light. Refused by
+    default, naming them; ``other_slots='exclude'`` accepts it; closure mode needs no choice."""
+    import bpy
+
+    scene, plane, _ = bs.reset_scene(RES)
+    bs.add_sun(scene, bs.direction(30.0, 20.0), strength=2.0)
+    other = surface("diffuse", (0.5, 0.5, 0.5))
+    plane.data.materials.append(None)
+    plane.data.materials.append(other)          # slot 1: a second material on the same object
+    asset = lambert_neural_asset()
+    with pytest.raises(material.MaterialError, match=rf"other material slots \({other.name}\).*Closures"):
+        material.build_material(asset, plane, mode="key_lights", slot=0)
+    assert plane.data.materials[0] is None and len(bpy.data.materials) == 1   # nothing built
+    mat = material.build_material(asset, plane, mode="key_lights", slot=0, other_slots="exclude")
+    assert plane.data.materials[0] == mat and plane.data.materials[1] == other
+    sun = bpy.data.objects["Sun"]
+    assert plane.name in sun.light_linking.receiver_collection.objects   # excluded, as accepted
+    with pytest.raises(material.MaterialError, match="other_slots must be"):
+        material.build_material(asset, plane, mode="key_lights", slot=0, other_slots="maybe")
