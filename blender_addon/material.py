@@ -83,6 +83,7 @@ import bpy
 import numpy as np
 
 from ..osl import closure_shader, generator
+from ..trainer.decoder import fade_limits
 from . import bpy_env
 
 PREFIX = "NBTF"
@@ -648,7 +649,8 @@ def build_material(asset, obj, lights=None, mode: str | None = None, representat
     specs = _light_specs(lights, area_samples) + [generator.LightSpec("sun", f"World {j}") for j in range(len(suns))]
     options = generator.GeneratorOptions(mode=mode, cosine_included=bool(asset.cosine_included),
                                          shader_name=f"nbtf_{asset.name}", asset_name=asset.name,
-                                         ambient_strength=float(ambient_strength))
+                                         ambient_strength=float(ambient_strength),
+                                         fade_cos=fade_limits(asset.sampling))
     try:
         source = generator.generate_osl(asset.decoder, specs, options)
     except ValueError as exc:

@@ -63,7 +63,7 @@ import numpy as np
 
 from ..osl import generator
 from ..trainer.asset import PCA_GRID_N, compute_pca_grid, pca_grid_directions, pca_grid_size
-from ..trainer.decoder import horizon_mask, stereographic
+from ..trainer.decoder import fade_limits, horizon_fade, horizon_mask, stereographic
 from ..trainer.preprocess import LOG_EPS, LOG_MAX, LOG_MIN, Whitening
 
 DEFAULT_GRID = PCA_GRID_N  # 9, odd: the grid holds the normal direction exactly
@@ -235,7 +235,8 @@ def grid_reference(asset, grid: np.ndarray, n: int, wi: np.ndarray, wo: np.ndarr
     y = comps[0] + np.einsum("nk,knc->nc", c, comps[1:])
     wh = Whitening(asset.whitening.mean.reshape(-1, 3), asset.whitening.std.reshape(-1, 3))
     lin = wh.inverse(y[:, None, :])[:, 0, :].astype(np.float64)
-    return (lin * horizon_mask(wi, wo)[:, None]).reshape(H, W, 3)
+    fade = horizon_mask(wi, wo) * horizon_fade(wi, wo, fade_limits(asset.sampling))
+    return (lin * fade[:, None]).reshape(H, W, 3)
 
 
 # -- bpy side -------------------------------------------------------------------------------
@@ -398,8 +399,18 @@ def _build_group(asset, lights, mode, uv_scale, uv_map, rotation, images, atlas_
         i1 = nb.math("MINIMUM", nb.math("ADD", i0, 1.0), float(n - 1))
         return [(i0, nb.math("SUBTRACT", 1.0, frac)), (i1, frac)]
 
+    def fade(z, lim):
+        """trainer.decoder.smooth_fade: t = clamp(z / lim, 0, 1), t^2 (3 - 2 t)."""
+        node = nb.new("ShaderNodeMath", operation="DIVIDE", use_clamp=True)
+        nb.feed(node.inputs[0], z)
+        node.inputs[1].default_value = float(lim)
+        t = node.outputs[0]
+        return nb.math("MULTIPLY", nb.math("MULTIPLY", t, t), nb.math("MULTIPLY_ADD", t, -2.0, 3.0))
+
+    fade_cos = fade_limits(asset.sampling)
     wo_l = local(nb.vmath("NORMALIZE", geo.outputs["Incoming"]))
     (vx_c, vy_c), wo_z = grid_coords_nodes(wo_l)
+    view_fade = fade(wo_z, fade_cos[1])
     # the view grid points around the view direction: pixel offsets of their cells and bilinear weights
     view_corners = []
     for vy, wy in view_axis(vy_c):
@@ -434,6 +445,8 @@ def _build_group(asset, lights, mode, uv_scale, uv_map, rotation, images, atlas_
             chans.append(nb.math("MAXIMUM", nb.math("SUBTRACT", nb.math("EXPONENT", cl), LOG_EPS), 0.0))
         value = nb.combine(*chans)
         mask = nb.math("MULTIPLY", nb.math("GREATER_THAN", wi_z, 0.0), nb.math("GREATER_THAN", wo_z, 0.0))
+        # beyond the sampled range, smoothly to 0 at the horizon (trainer.decoder.horizon_fade)
+        mask = nb.math("MULTIPLY", mask, nb.math("MULTIPLY", fade(wi_z, fade_cos[0]), view_fade))
         value = nb.vmath("SCALE", value, scale=mask)
         f_cos = value if asset.cosine_included else nb.vmath("SCALE", value, scale=nb.math("MAXIMUM", wi_z, 0.0))
         return f_cos, wi_z

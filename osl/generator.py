@@ -256,6 +256,9 @@ class GeneratorOptions:
     asset_name: str = ""
     shadow_offset: float = 1e-3
     ambient_strength: float = 0.0
+    # cosines below which the response fades to 0 at the horizon (trainer.decoder.horizon_fade):
+    # the asset's most grazing sampled light and view; (0, 0): no fade
+    fade_cos: tuple[float, float] = (0.0, 0.0)
 
     def validate(self) -> None:
         if self.mode not in MODES:
@@ -264,6 +267,8 @@ class GeneratorOptions:
             raise ValueError("shadow_offset must be finite and >= 0")
         if not math.isfinite(self.ambient_strength):
             raise ValueError("ambient_strength must be finite")
+        if len(self.fade_cos) != 2 or not all(math.isfinite(c) and 0.0 <= c <= 1.0 for c in self.fade_cos):
+            raise ValueError("fade_cos must be two cosines in [0, 1]")
 
 
 def sanitize_identifier(name: str, prefix: str = "nbtf") -> str:
@@ -387,6 +392,13 @@ float nbtf_finite(float x, float hi)
     if (isnan(x))
         return 0.0;
     return clamp(x, 0.0, hi);
+}
+
+/* trainer.decoder.smooth_fade: 1 at and above the cosine lim, smoothstep to 0 at the horizon. */
+float nbtf_fade(float c, float lim)
+{
+    float t = clamp(c / lim, 0.0, 1.0);
+    return t * t * (3.0 - 2.0 * t);
 }
 
 /* Stereographic projection of a tangent-space direction, z clamped to >= 0 first. */
@@ -670,6 +682,10 @@ def generate_osl(decoder: DecoderWeights, lights: list[LightSpec], options: Gene
         body.append("        color f_cos = value;")
     else:
         body.append("        color f_cos = value * wi[2];")
+    fade_i, fade_o = (float(c) for c in options.fade_cos)
+    if fade_i > 0.0 or fade_o > 0.0:   # beyond the sampled range: smoothly to 0 at the horizon
+        body.append(f"        f_cos *= nbtf_fade(wi[2], {_f(max(fade_i, 1e-12))}) * "
+                    f"nbtf_fade(wo[2], {_f(max(fade_o, 1e-12))});")
     if closure:
         body.append(f"        key_albedo = M_PI * f_cos / max(wi[2], {_f(CLOSURE_COS_FLOOR)});")
     else:

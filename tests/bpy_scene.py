@@ -230,7 +230,9 @@ def random_asset(height: int = 8, width: int | None = None, latent_dim: int = 6,
         lat = np.broadcast_to(lat, (height, width, latent_dim)).copy()
         mean = np.broadcast_to(mean, (height, width, 3)).copy()
         std = np.broadcast_to(std, (height, width, 3)).copy()
-    sampling = AngularSampling(np.zeros(1), np.zeros(1), np.zeros(1), np.zeros(1))
+    # the normal and a light and view at 89 degrees: the decoder stands for a capture of the whole hemisphere
+    # (the key-light modes fade beyond the most grazing sampled direction: trainer.decoder.horizon_fade)
+    sampling = AngularSampling.explicit_degrees([(0.0, 0.0, 0.0, 0.0), (89.0, 0.0, 89.0, 0.0)])
     dec = random_decoder(latent_dim, list(hidden), activation, seed, weight_scale)
     return asset_mod.Asset(name, "neural", height, width, sampling, cosine_included, texel_size_mm,
                            Whitening(mean, std), latents=lat, decoder=dec)
@@ -250,6 +252,7 @@ def reference(asset, wi, wo, irradiance) -> np.ndarray:
     value = value * dec_mod.horizon_mask(wi, wo)[:, None]
     if not asset.cosine_included:
         value = value * np.maximum(wi[:, 2:3], 0.0)
+    value = value * dec_mod.horizon_fade(wi, wo, dec_mod.fade_limits(asset.sampling))[:, None]
     e = np.asarray(irradiance, dtype=np.float64)
     if e.ndim >= 2:
         e = e.reshape(H * W, -1)

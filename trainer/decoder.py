@@ -42,6 +42,30 @@ def horizon_mask(wi: np.ndarray, wo: np.ndarray) -> np.ndarray:
     return ((wi[..., 2] > 0.0) & (wo[..., 2] > 0.0)).astype(np.float64)
 
 
+FADE_COS_MIN = 1e-3   # a sampling that reaches the horizon fades only within this cosine of it
+
+
+def fade_limits(sampling) -> tuple[float, float]:
+    """(light, view) cosines of the most grazing sampled directions: the exact key-light modes fade the
+    response to 0 at the horizon beyond them (:func:`horizon_fade`), where the decoder has seen no data."""
+    lo = float(np.min(np.asarray(sampling.light_dirs)[:, 2]))
+    vo = float(np.min(np.asarray(sampling.view_dirs)[:, 2]))
+    return (min(max(lo, FADE_COS_MIN), 1.0), min(max(vo, FADE_COS_MIN), 1.0))
+
+
+def smooth_fade(cos_theta: np.ndarray, cos_limit: float) -> np.ndarray:
+    """1 at and above ``cos_limit``, smoothstep down to 0 at the horizon (and 0 below it)."""
+    t = np.clip(np.asarray(cos_theta, dtype=np.float64) / float(cos_limit), 0.0, 1.0)
+    return t * t * (3.0 - 2.0 * t)
+
+
+def horizon_fade(wi: np.ndarray, wo: np.ndarray, limits: tuple[float, float]) -> np.ndarray:
+    """The exact key-light modes' fade (...,): ``smooth_fade`` of the light's and of the view's cosine."""
+    wi = np.asarray(wi, dtype=np.float64)
+    wo = np.asarray(wo, dtype=np.float64)
+    return smooth_fade(wi[..., 2], limits[0]) * smooth_fade(wo[..., 2], limits[1])
+
+
 def activation(x: np.ndarray, name: str) -> np.ndarray:
     if name == "relu":
         return np.maximum(x, 0.0)
