@@ -560,7 +560,7 @@ def _assign_slot(obj, mat, slot: int) -> None:
 
 
 def build_material(asset, obj, lights=None, mode: str | None = None, representation: str = "neural",
-                   image_dir=None, *, scene=None, shadows: bool = False, ambient_strength: float = 0.0,
+                   image_dir=None, *, scene=None, shadows: bool | None = None, ambient_strength: float = 0.0,
                    rotation: float = 0.0, uv_scale=None, uv_map: str | None = None,
                    interpolation: str = "Closest", fallback_asset=None, area_samples: int = 2,
                    world_directions: int = 0, pca_grid: int | None = None, slot: int | None = None,
@@ -577,9 +577,12 @@ def build_material(asset, obj, lights=None, mode: str | None = None, representat
     ``other_slots`` (key_lights mode): light linking excludes the whole object from the modeled lights, so
     an object whose other slots hold other materials is refused (``"refuse"``) unless ``"exclude"``
     accepts that they lose those lights too.
-    Raises :class:`MaterialError` (scene unchanged) on any invalid input.
+    ``shadows`` (key_lights, OSL): traced shadows of the modeled lights; None (default): on where the scene
+    renders on the CPU (``trace`` needs it). Raises :class:`MaterialError` (scene unchanged) on any invalid input.
     """
     scene = scene or bpy.context.scene
+    if shadows is None:
+        shadows = scene.cycles.device == "CPU"
     if mode is None:   # closures for a neural asset; the PCA group and the switch are emission-based
         mode = CLOSURE_MODE if representation == "neural" and fallback_asset is None else "key_lights"
     if fallback_asset is not None and representation == "neural":

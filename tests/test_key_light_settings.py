@@ -94,3 +94,18 @@ def test_key_lights_on_an_object_with_other_slots_need_an_explicit_choice(materi
     assert plane.name in sun.light_linking.receiver_collection.objects   # excluded, as accepted
     with pytest.raises(material.MaterialError, match="other_slots must be"):
         material.build_material(asset, plane, mode="key_lights", slot=0, other_slots="maybe")
+
+
+
+def test_traced_shadows_are_on_by_default_on_the_cpu_only(material):
+    scene, plane, _ = bs.reset_scene(RES)
+    bs.add_sun(scene, bs.direction(30.0, 20.0))
+    scene.cycles.device = "CPU"
+    mat = material.build_material(lambert_neural_asset(), plane, mode="key_lights")
+    assert mat.node_tree.nodes["NBTF Decoder"].inputs["Shadows"].default_value is True
+    scene.cycles.device = "GPU"          # trace() does not run on the GPU back ends: off there
+    mat = material.build_material(lambert_neural_asset(), plane, mode="key_lights")
+    assert mat.node_tree.nodes["NBTF Decoder"].inputs["Shadows"].default_value is False
+    mat = material.build_material(lambert_neural_asset(), plane, mode="key_lights", shadows=True)
+    assert mat.node_tree.nodes["NBTF Decoder"].inputs["Shadows"].default_value is True
+    scene.cycles.device = "CPU"
