@@ -137,11 +137,15 @@ def modeled_lights(scene, settings, lighting_mode: str | None = None) -> list:
 
 
 def training_output(settings, context) -> str:
-    """Where Train writes the asset: next to the source, else in the library folder, else in the temp folder."""
+    """Where Train writes the asset: next to the source, else in the library folder, else in the temp folder.
+
+    The name carries the method and the preset (``fabric_neural_balanced.nbtf``), so training the PCA
+    fallback never overwrites the neural asset of the same source."""
     src = pathlib.Path(bpy.path.abspath(settings.source_path))
     if src.name == "btf.json":
         src = src.parent
-    name = f"{bpy.path.clean_name(src.stem)}_{settings.preset.lower()}.nbtf"
+    method = properties.REPRESENTATION_ARGUMENT[settings.representation]
+    name = f"{bpy.path.clean_name(src.stem)}_{method}_{settings.preset.lower()}.nbtf"
     for folder in (src.parent, preferences.library_folder(context), bpy.app.tempdir or ""):
         if folder and os.path.isdir(folder) and os.access(folder, os.W_OK):
             return str(pathlib.Path(folder) / name)

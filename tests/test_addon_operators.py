@@ -211,7 +211,12 @@ def test_train_success_updates_progress_and_asset(scene, btf_source, neural_asse
     s = run_timers(mat)
     assert s.training_state == "DONE", s.status
     assert s.training_progress == 1.0 and s.training_loss == pytest.approx(0.025)
-    assert s.asset_path.endswith("fabric_balanced.nbtf") and os.path.isdir(s.asset_path)
+    assert s.asset_path.endswith("fabric_neural_balanced.nbtf") and os.path.isdir(s.asset_path)
+    # the PCA fallback of the same source and preset goes to its own folder: it never overwrites this one
+    s.representation = "PCA"
+    operators = addon_env.submodule("blender_addon.operators")
+    assert operators.training_output(s, bpy.context).endswith("fabric_pca_balanced.nbtf")
+    s.representation = "NEURAL"
     assert "neural, k = 4" in s.asset_summary
     argv = log.read_text().split("\n")
     assert argv[:3] == ["-m", "trainer", "fit"] and argv[3] == str(btf_source)
