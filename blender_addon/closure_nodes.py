@@ -30,7 +30,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..trainer.closure_tables import ClosureTables
-from .pca_nodes import _Nodes
+from .pca_nodes import _Nodes, frame_nodes
 
 GROUP_SUFFIX = "Closures (nodes)"
 REEXPORT_HINT = ("re-export the asset with this version's trainer: `python -m trainer tables ASSET` adds them "
@@ -153,15 +153,7 @@ def _fill_group(ng, tables: ClosureTables, mean_imgs, coeff_imgs, atlas, interpo
     n = geo.outputs["Normal"]
     tan = gin.outputs["Tangent"]
     t = nb.vmath("NORMALIZE", nb.vmath("SUBTRACT", tan, nb.vmath("SCALE", n, scale=nb.vmath("DOT_PRODUCT", n, tan))))
-    nxt = nb.vmath("CROSS_PRODUCT", n, t)
-    mirrored = nb.math("LESS_THAN", nb.vmath("DOT_PRODUCT", nxt, gin.outputs["Bitangent"]), 0.0)
-    flip = nb.math("MULTIPLY_ADD", geo.outputs["Backfacing"], -2.0, 1.0)
-    handed = nb.math("MULTIPLY", nb.math("MULTIPLY_ADD", mirrored, -2.0, 1.0), flip)
-    cr = nb.math("COSINE", gin.outputs["Rotation"])
-    sr = nb.math("SINE", gin.outputs["Rotation"])
-    b0 = nb.vmath("SCALE", nxt, scale=handed)
-    tr = nb.vmath("SUBTRACT", nb.vmath("SCALE", t, scale=cr), nb.vmath("SCALE", b0, scale=sr))
-    bt = nb.vmath("SCALE", nb.vmath("CROSS_PRODUCT", n, tr), scale=handed)
+    tr, bt = frame_nodes(nb, n, t, gin.outputs["Bitangent"], geo.outputs["Backfacing"], gin.outputs["Rotation"])
 
     # view -> grid index -> atlas coordinates of tile (0, 0)
     inc = geo.outputs["Incoming"]

@@ -701,9 +701,9 @@ def _build_closure_material(asset, obj, representation, fallback_asset, scene, r
         mat["nbtf_lights"] = []
         mat["nbtf_world_directions"] = 0
         mat["nbtf_representation"] = "both"
-        mat[SWITCH_PROP] = 1.0 if representation == "pca" else 0.0
+        mat[SWITCH_PROP] = 0.0     # the key first: set_representation switches only a two-back-end material
         _switch_ui(mat)
-        mat.node_tree.nodes[SWITCH_NODE].outputs[0].default_value = mat[SWITCH_PROP]
+        set_representation(mat, 1.0 if representation == "pca" else 0.0)
         _assign_slot(obj, mat, slot)
         # Our own receiver collections from an earlier key-light build would still exclude the object.
         _update_light_linking(scene, obj, [], CLOSURE_MODE, created)
@@ -950,9 +950,7 @@ def _build_neural(asset, obj, lights, mode, scene, source, scale, uv_name, shado
         nt.links.new(mix.outputs["Shader"], out.inputs["Surface"])
         value = float(mat.get(SWITCH_PROP, 0.0))
         mat[SWITCH_PROP] = value
-        ui = mat.id_properties_ui(SWITCH_PROP)
-        ui.update(min=0.0, max=1.0, soft_min=0.0, soft_max=1.0, step=100,
-                  description="BTF representation: 0 = Neural OSL (CPU), 1 = PCA fallback (GPU, EEVEE)")
+        _switch_ui(mat)
         switch.outputs[0].default_value = value
         _add_driver(switch.outputs[0], "default_value", -1, [("v", mat, "MATERIAL", f'["{SWITCH_PROP}"]')], None)
         mat["nbtf_representation"] = "both"

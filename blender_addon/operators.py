@@ -170,8 +170,9 @@ def describe_fallback_into(settings, path: str):
     return asset
 
 
-def resolve_assets(settings):
-    """(asset, fallback_asset or None, representation argument) that Build Material passes on.
+def resolve_assets(settings, primary=None):
+    """(asset, fallback_asset or None, representation argument) that Build Material passes on (``primary``:
+    the main asset if the caller has read it already).
 
     * a neural asset and a PCA fallback: both (the live switch), whatever Representation says;
     * one asset: Representation picks it; PCA with no PCA asset (or Neural with no neural asset) is
@@ -179,7 +180,8 @@ def resolve_assets(settings):
     A PCA asset loaded as the main asset is used as is; a neural representation of it is refused by
     material.build_material ("is a pca asset").
     """
-    primary = read_asset(settings.asset_path) if settings.asset_path else None
+    if primary is None and settings.asset_path:
+        primary = read_asset(settings.asset_path)
     fallback = None
     if settings.fallback_asset_path:
         fallback = read_asset(settings.fallback_asset_path)
@@ -218,7 +220,7 @@ def build_for(context, obj, settings, slot: int | None = None):
         asset, fallback, lights, world = primary, None, None, 0
         representation = "pca" if settings.representation == "PCA" else "neural"
     else:
-        asset, fallback, representation = resolve_assets(settings)
+        asset, fallback, representation = resolve_assets(settings, primary)   # read once
         if mode == material_mod.CLOSURE_MODE:   # a PCA asset alone: its emission group needs modeled lights
             mode = "key_lights"
         lights = modeled_lights(context.scene, settings, "KEY_LIGHTS" if mode == "key_lights" else None)

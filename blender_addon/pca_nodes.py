@@ -300,6 +300,21 @@ class _Nodes:
         return node
 
 
+def frame_nodes(nb, n, tangent, signed_bitangent, backfacing, rotation):
+    """The OSL shaders' tangent frame in nodes (osl.generator, osl.closure_shader): (t, b) with
+    b = h (n x t), h the UV map's handedness (the sign of the signed bitangent, a tangent-space Normal Map of
+    (0, 1, 0), against n x t) flipped seen from behind, both turned by ``rotation`` about n."""
+    nxt = nb.vmath("CROSS_PRODUCT", n, tangent)
+    mirrored = nb.math("LESS_THAN", nb.vmath("DOT_PRODUCT", nxt, signed_bitangent), 0.0)
+    handed = nb.math("MULTIPLY", nb.math("MULTIPLY_ADD", mirrored, -2.0, 1.0),
+                     nb.math("MULTIPLY_ADD", backfacing, -2.0, 1.0))
+    cr = nb.math("COSINE", rotation)
+    sr = nb.math("SINE", rotation)
+    b0 = nb.vmath("SCALE", nxt, scale=handed)
+    t_rot = nb.vmath("SUBTRACT", nb.vmath("SCALE", tangent, scale=cr), nb.vmath("SCALE", b0, scale=sr))
+    return t_rot, nb.vmath("SCALE", nb.vmath("CROSS_PRODUCT", n, t_rot), scale=handed)
+
+
 def _build_group(asset, lights, mode, uv_scale, uv_map, rotation, images, atlas_img, n, name, area_samples=2,
                  n_world=0):
     import bpy  # noqa: PLC0415
@@ -358,19 +373,10 @@ def _build_group(asset, lights, mode, uv_scale, uv_map, rotation, images, atlas_
     geo = nb.new("ShaderNodeNewGeometry")
     nrm = geo.outputs["Normal"]
     tan = nb.new("ShaderNodeTangent", direction_type="UV_MAP", uv_map=uv_map).outputs["Tangent"]
-    # b = h (n x t): the UV map's handedness h from the signed bitangent (a tangent-space Normal Map of
-    # (0, 1, 0)), flipped seen from behind, as the OSL shaders (osl.generator, osl.closure_shader)
     signed = nb.new("ShaderNodeNormalMap", space="TANGENT", uv_map=uv_map)
     signed.inputs["Color"].default_value = (0.5, 1.0, 0.5, 1.0)
-    nxt = nb.vmath("CROSS_PRODUCT", nrm, tan)
-    mirrored = nb.math("LESS_THAN", nb.vmath("DOT_PRODUCT", nxt, signed.outputs["Normal"]), 0.0)
-    handed = nb.math("MULTIPLY", nb.math("MULTIPLY_ADD", mirrored, -2.0, 1.0),
-                     nb.math("MULTIPLY_ADD", geo.outputs["Backfacing"], -2.0, 1.0))
-    bit = nb.vmath("SCALE", nxt, scale=handed)
-    cr = nb.math("COSINE", gin.outputs["Rotation"])
-    sr = nb.math("SINE", gin.outputs["Rotation"])
-    t_rot = nb.vmath("SUBTRACT", nb.vmath("SCALE", tan, scale=cr), nb.vmath("SCALE", bit, scale=sr))
-    b_rot = nb.vmath("SCALE", nb.vmath("CROSS_PRODUCT", nrm, t_rot), scale=handed)
+    t_rot, b_rot = frame_nodes(nb, nrm, tan, signed.outputs["Normal"], geo.outputs["Backfacing"],
+                               gin.outputs["Rotation"])
 
     def local(vec):
         return (nb.vmath("DOT_PRODUCT", vec, t_rot), nb.vmath("DOT_PRODUCT", vec, b_rot),

@@ -25,3 +25,19 @@ def mods():
     import bpy_scene as bs
 
     return bs.load("blender_addon.material"), bs.load("trainer.lobes")
+
+
+@pytest.fixture
+def material():
+    """``blender_addon.material`` of the extension package (bpy tests)."""
+    import bpy_scene as bs
+
+    return bs.load("blender_addon.material")
+
+
+@pytest.fixture
+def pca_nodes():
+    """``blender_addon.pca_nodes`` of the extension package (bpy tests)."""
+    import bpy_scene as bs
+
+    return bs.load("blender_addon.pca_nodes")

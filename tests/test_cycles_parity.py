@@ -30,11 +30,6 @@ ABS = 1e-5
 WO_TOP = np.array([0.0, 0.0, 1.0])
 
 
-@pytest.fixture
-def material():
-    return bs.load("blender_addon.material")
-
-
 _render = bs.render_rgb
 
 
@@ -304,10 +299,6 @@ def test_real_world_scale_from_texel_size(material):
 
 
 # -- PCA fallback node group (SVM, no OSL) ------------------------------------------------------
-
-@pytest.fixture
-def pca_nodes():
-    return bs.load("blender_addon.pca_nodes")
 
 
 @pytest.mark.parametrize("k,mode", [(8, "key_lights"), (5, "key_closure")])

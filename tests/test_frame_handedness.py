@@ -22,11 +22,6 @@ WI = bs.direction(55.0, 20.0)
 _assert_close = functools.partial(bs.assert_close, rel=2e-3, abs_=1e-5)
 
 
-@pytest.fixture(scope="module")
-def material():
-    return bs.load("blender_addon.material")
-
-
 def _mirror_u(plane):
     for loop in plane.data.uv_layers.active.data:
         loop.uv = (1.0 - loop.uv[0], loop.uv[1])

@@ -26,11 +26,6 @@ pytestmark = [pytest.mark.bpy, pytest.mark.skipif(not bs.have_bpy_osl(), reason=
 KEY_CASES = ("sun_exposure", "temperature", "area_unnormalized", "hidden_light", "spot_blend")
 
 
-@pytest.fixture(scope="module")
-def material():
-    return bs.load("blender_addon.material")
-
-
 def lambert_neural_asset(albedo=ALBEDO, size: int = 8):
     eps = bs.load("trainer.preprocess").LOG_EPS
     asset = bs.random_asset(size, latent_dim=4, hidden=(8,), seed=5, uniform=True, cosine_included=False)
@@ -94,7 +89,6 @@ def test_key_lights_on_an_object_with_other_slots_need_an_explicit_choice(materi
     assert plane.name in sun.light_linking.receiver_collection.objects   # excluded, as accepted
     with pytest.raises(material.MaterialError, match="other_slots must be"):
         material.build_material(asset, plane, mode="key_lights", slot=0, other_slots="maybe")
-
 
 
 def test_traced_shadows_are_on_by_default_on_the_cpu_only(material):

@@ -25,11 +25,6 @@ WO_TOP = np.array([0.0, 0.0, 1.0])
 
 
 @pytest.fixture
-def material():
-    return bs.load("blender_addon.material")
-
-
-@pytest.fixture
 def generator():
     return bs.load("osl.generator")
 

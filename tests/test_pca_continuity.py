@@ -34,16 +34,6 @@ POWER = 40.0
 A, B, M = 0.3, -0.3, math.log(0.25)
 
 
-@pytest.fixture
-def material():
-    return bs.load("blender_addon.material")
-
-
-@pytest.fixture
-def pca_nodes():
-    return bs.load("blender_addon.pca_nodes")
-
-
 def _smooth_asset(pca_nodes, n: int = 9):
     """k = 1, uniform texels; the stored grid: log f = M + A s_x + B s_x^2 of the light grid direction."""
     dec = bs.load("trainer.decoder")

@@ -24,16 +24,6 @@ ABS = 1e-4
 WO_TOP = np.array([0.0, 0.0, 1.0])
 
 
-@pytest.fixture
-def material():
-    return bs.load("blender_addon.material")
-
-
-@pytest.fixture
-def pca_nodes():
-    return bs.load("blender_addon.pca_nodes")
-
-
 _render = bs.render_rgb
 
 
