@@ -6,9 +6,21 @@ Run either way (arguments after ``--``):
     blender -b [scene.blend] --python render_cmp.py -- --src BTF --asset A.nbtf ... --out DIR
     python render_cmp.py -- --src BTF --asset A.nbtf ... --out DIR        (bpy module)
 
-Methods: ``reference`` (for a synthetic source the closed-form ground truth, for a
-measured source barycentric interpolation of the measured data), ``neural`` and
-``pca`` (one render per asset given), ``lambert`` (mean albedo, diffuse BSDF).
+    python render_cmp.py                                                     (the bare command)
+
+Methods (modes): ``reference`` (for a synthetic source the closed-form ground truth, for a
+measured source barycentric interpolation of the measured data), ``neural`` (exact key lights:
+the paper's decoder per modeled light, OSL), ``closure`` (closure mode: the lobe decoder's OSL
+closures, lit by Cycles), ``closure_nodes`` (the same closure material with Representation PCA
+and OSL off: its closure node group, SVM), ``pca`` (the raw-BTF PCA: the PCA asset's emission
+node group), ``lambert`` (mean albedo, diffuse BSDF); one render per asset that has the mode.
+
+Without ``--asset`` (the bare command: the embedded synthetic fabric) the asset modes use
+small assets fitted on first use with ``python -m trainer fit`` (a PCA asset and a neural asset
+with lobe decoder and closure tables; the trainer's progress streams to stderr), cached in
+``--cache`` (default ``render_cmp_cache/`` in the current folder), keyed by the source's
+fingerprint and the fit arguments, so a changed source or budget refits; ``--no-fit`` skips
+those modes instead. Modes without an asset are listed in the report as skipped.
 
 The reference is evaluated in numpy at each pixel's shading point, read from a
 Cycles render of the same scene with AOV passes (UV, shading normal, tangent,
@@ -23,14 +35,18 @@ differences are the representations' own.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import importlib
 import importlib.util
 import json
 import math
 import os
 import pathlib
+import re
 import resource
+import shutil
 import sys
+import tempfile
 import time
 
 ROOT = pathlib.Path(__file__).resolve().parent
@@ -42,6 +58,12 @@ import numpy as np  # noqa: E402
 METHODS = ("reference", "closure", "closure_nodes", "neural", "pca", "lambert")
 AOVS = ("uv", "normal", "tangent", "incoming")
 PACKAGE_ALIAS = "neural_btf"
+MODE_NAMES = {"reference": "reference", "closure": "closure mode (OSL)", "closure_nodes": "closure node group",
+              "neural": "exact key lights", "pca": "raw-BTF PCA", "lambert": "Lambertian"}
+ASSET_KIND = {"closure": "neural", "closure_nodes": "neural", "neural": "neural", "pca": "pca"}
+DEFAULT_SOURCE = {"material": "fabric", "size": 32, "sampling": "ubo2014:every=3", "seed": 0}
+FIT_VERSION = 1          # part of every cache key: bump when what a fit means changes
+STALE_TMP_S = 6 * 3600   # a .tmp-* folder in the cache older than this is a killed run's: removed
 
 
 class CmpError(Exception):
@@ -50,7 +72,13 @@ class CmpError(Exception):
 
 # -- arguments ------------------------------------------------------------------------------------
 def script_args(argv: list[str]) -> list[str]:
-    return argv[argv.index("--") + 1:] if "--" in argv else []
+    """The arguments after ``--``; without one, those after the script when Python runs it (``python
+    render_cmp.py --samples 4``), none inside Blender (its own options come first: ``blender -b --python ...``)."""
+    if "--" in argv:
+        return argv[argv.index("--") + 1:]
+    if argv and pathlib.Path(argv[0]).name == pathlib.Path(__file__).name:
+        return argv[1:]
+    return []
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -71,6 +99,20 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a constant white environment of this radiance (0: none)")
     p.add_argument("--env-directions", type=int, default=16, metavar="K",
                    help="directions the BTF materials model the environment with (the reference uses 512)")
+    f = p.add_argument_group("first-use fits (without --asset)")
+    f.add_argument("--cache", default="render_cmp_cache",
+                   help="folder of the fitted assets, keyed by source fingerprint and fit arguments "
+                        "(default: render_cmp_cache in the current folder)")
+    f.add_argument("--no-fit", action="store_true", help="skip the asset modes instead of fitting assets")
+    f.add_argument("--fit-latent", type=int, default=8, metavar="K", help="latents / PCA components (default 8)")
+    f.add_argument("--fit-steps", type=int, default=200, metavar="N", help="neural fit: step budget (default 200)")
+    f.add_argument("--fit-lobe-steps", type=int, default=600, metavar="N",
+                   help="closure mode's lobe fit: step budget (default 600)")
+    f.add_argument("--fit-minutes", type=float, default=4.0, metavar="M",
+                   help="safety cap on the neural fit's time (default 4; the budget is the steps)")
+    f.add_argument("--trainer-python", metavar="PYTHON",
+                   help="interpreter with torch for the fits (default: this one if it has torch, else the "
+                        "checkout's .venv, else python3 on PATH)")
     return p
 
 
@@ -121,22 +163,32 @@ def validate(args) -> dict:
             assets.append(asset_mod.read_asset(a))
         except errors_mod.NBTFError as exc:
             raise CmpError(f"cannot use asset: {exc}") from None
-    if any(m in methods for m in ("closure", "closure_nodes", "neural", "pca")) and not assets:
-        methods = [m for m in methods if m not in ("closure", "closure_nodes", "neural", "pca")]
     out = pathlib.Path(args.out).resolve()
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        probe = out / ".write_probe"
-        probe.write_text("ok")
-        probe.unlink()
-    except OSError as exc:
-        raise CmpError(f"{out}: output folder cannot be written: {exc.strerror or exc}") from None
+    check_writable(out, "output folder")
+    fits = [] if assets or args.no_fit else fit_specs(args, methods)
+    cache = None
+    if fits:
+        if args.fit_latent < 1 or args.fit_steps < 1 or args.fit_lobe_steps < 1 or not args.fit_minutes > 0:
+            raise CmpError("--fit-latent, --fit-steps, --fit-lobe-steps and --fit-minutes must be positive")
+        cache = pathlib.Path(args.cache).resolve()
+        check_writable(cache, "cache folder")
     source = load_source(args.src)
     for a in assets:
         if (a.height, a.width) != (source["dataset"].height, source["dataset"].width):
             raise CmpError(f"{a.path}: asset texel grid {a.width} x {a.height} differs from the source's "
                            f"{source['dataset'].width} x {source['dataset'].height}")
-    return {"methods": methods, "resolution": res, "assets": assets, "out": out, "source": source}
+    return {"methods": methods, "resolution": res, "assets": assets, "out": out, "source": source,
+            "fits": fits, "cache": cache, "no_fit": bool(args.no_fit)}
+
+
+def check_writable(folder: pathlib.Path, what: str) -> None:
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        probe = folder / f".write_probe-{os.getpid()}"
+        probe.write_text("ok")
+        probe.unlink()
+    except OSError as exc:
+        raise CmpError(f"{folder}: {what} cannot be written: {exc.strerror or exc}") from None
 
 
 def load_source(src: str | None) -> dict:
@@ -146,8 +198,9 @@ def load_source(src: str | None) -> dict:
     sampling_mod = addon_module("trainer.sampling")
     try:
         if src is None:
-            ds = synth.make_synthetic("fabric", 32, sampling_mod.parse_spec("ubo2014:every=3"), seed=0)
-            return {"dataset": ds, "ground_truth": ds, "label": ds.source}
+            d = DEFAULT_SOURCE
+            ds = synth.make_synthetic(d["material"], d["size"], sampling_mod.parse_spec(d["sampling"]), seed=d["seed"])
+            return {"dataset": ds, "ground_truth": ds, "label": ds.source, "path": None}
         ds = formats.open_btf(src)
     except errors_mod.NBTFError as exc:
         raise CmpError(str(exc)) from None
@@ -155,7 +208,201 @@ def load_source(src: str | None) -> dict:
         truth = addon_module("trainer.ground_truth").load_ground_truth(src, ds.sampling)
     except errors_mod.NBTFError as exc:
         raise CmpError(str(exc)) from None
-    return {"dataset": ds, "ground_truth": truth, "label": ds.source}
+    return {"dataset": ds, "ground_truth": truth, "label": ds.source, "path": pathlib.Path(src).resolve()}
+
+
+# -- first-use fits (no --asset): small assets, cached -------------------------------------------
+def say(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def fit_specs(args, methods: list[str]) -> list[dict]:
+    """The fits the requested modes need (PCA first: it is quick), each with the trainer's arguments and
+    its cache key (the arguments, hashed with :data:`FIT_VERSION`)."""
+    kinds = {ASSET_KIND[m] for m in methods if m in ASSET_KIND}
+    specs = []
+    for kind in ("pca", "neural"):
+        if kind not in kinds:
+            continue
+        fit_args = ["--method", kind, "--latent", str(args.fit_latent), "--seed", "0"]
+        if kind == "neural":   # with the lobe decoder and the closure tables (fit's default)
+            fit_args += ["--max-steps", str(args.fit_steps), "--lobe-steps", str(args.fit_lobe_steps),
+                         "--max-minutes", f"{args.fit_minutes:g}"]
+        key = hashlib.sha256(json.dumps({"version": FIT_VERSION, "args": fit_args}).encode()).hexdigest()[:10]
+        label = f"{kind}{args.fit_latent}"
+        specs.append({"kind": kind, "label": label, "args": fit_args, "key": key, "folder": f"{label}-{key}"})
+    return specs
+
+
+def source_identity(source: dict) -> dict:
+    """The cache folder of a source: a readable name and a hash of its content fingerprint (a sample of its
+    values, its shape and sampling: ``trainer.asset.source_fingerprint``) and, for a file or folder, the
+    names, sizes and modification times of its files."""
+    fp = addon_module("trainer.asset").source_fingerprint(source["dataset"], n_samples=1024)
+    h = hashlib.sha256(fp["sha256"].encode("ascii"))
+    path = source.get("path")
+    if path is None:
+        d = DEFAULT_SOURCE
+        name = f"{d['material']}{d['size']}"
+    else:
+        name = path.name
+        files = sorted(path.rglob("*")) if path.is_dir() else [path]
+        for f in files:
+            st = f.stat()
+            h.update(f"{f.relative_to(path) if path.is_dir() else f.name}:{st.st_size}:{st.st_mtime_ns}\n".encode())
+    name = re.sub(r"[^A-Za-z0-9._]+", "_", name).strip("._")[:40] or "source"
+    return {"folder": f"{name}-{h.hexdigest()[:12]}", "fingerprint": fp}
+
+
+def trainer_python(arg: str | None) -> str:
+    """The interpreter for ``python -m trainer``: --trainer-python, else this one when it has torch (the
+    bpy module's venv), else the checkout's .venv, else python3 / python on PATH (Blender's own has no torch)."""
+    if arg:
+        p = shutil.which(arg) if os.sep not in arg else arg
+        if not p or not os.path.isfile(p) or not os.access(p, os.X_OK):
+            raise CmpError(f"--trainer-python {arg}: not an executable file")
+        return str(p)
+    if importlib.util.find_spec("torch") is not None:
+        return sys.executable
+    for rel in (pathlib.Path(".venv", "bin", "python"), pathlib.Path(".venv", "Scripts", "python.exe")):
+        if (ROOT / rel).is_file() and os.access(ROOT / rel, os.X_OK):
+            return str(ROOT / rel)
+    found = shutil.which("python3") or shutil.which("python")
+    if not found:
+        raise CmpError("no Python with torch for the first-use fits: pass --trainer-python, --asset or --no-fit")
+    return found
+
+
+def _remove_stale_tmp(folder: pathlib.Path) -> None:
+    now = time.time()
+    for p in folder.glob(".tmp-*"):
+        try:
+            if now - p.stat().st_mtime > STALE_TMP_S:
+                shutil.rmtree(p, ignore_errors=True)
+        except OSError:
+            pass
+
+
+def _cached_asset(path: pathlib.Path):
+    """The asset at ``path`` if it is there and reads back; a broken one is moved aside and removed."""
+    if not path.exists():
+        return None
+    try:
+        return addon_module("trainer.asset").read_asset(path)
+    except addon_module("trainer.errors").NBTFError as exc:
+        say(f"cached asset {path} cannot be used ({exc}): fitting it again")
+        trash = pathlib.Path(tempfile.mkdtemp(prefix=".tmp-broken-", dir=path.parent))
+        os.replace(path, trash / path.name)
+        shutil.rmtree(trash, ignore_errors=True)
+        return None
+
+
+def _publish(tmp: pathlib.Path, dest: pathlib.Path) -> None:
+    """Move a finished ``tmp`` into place in one rename; another run that got there first wins."""
+    try:
+        os.rename(tmp, dest)
+    except OSError:
+        if not dest.exists():
+            raise
+
+
+def _stream(what: str, cmd: list[str], log: pathlib.Path, failed_log: pathlib.Path) -> None:
+    """Run a trainer command, its output streaming to stderr (progress compacted, a line at least every
+    10 s: ``trainer.demo.stream``); on failure its log is kept as ``failed_log``, named in the error."""
+    demo = addon_module("trainer.demo")
+    errors_mod = addon_module("trainer.errors")
+    try:
+        demo.stream(cmd, log, show=say, cwd=ROOT)
+    except errors_mod.NBTFError as exc:
+        m = re.search(r"exit -?\d+", str(exc))
+        try:
+            os.replace(log, failed_log)
+        except OSError:
+            failed_log = log
+        raise CmpError(f"{what} failed ({m.group(0) if m else exc}); its log: {failed_log}") from None
+
+
+def _default_source_on_disk(sdir: pathlib.Path, python: str) -> pathlib.Path:
+    """The embedded fabric written as an image folder for the trainer (once per cache folder)."""
+    folder = sdir / "source"
+    path = folder / "fabric_btf"
+    if path.is_dir() and addon_module("trainer.ground_truth").sidecar_path(path).is_file():
+        return path
+    tmp = pathlib.Path(tempfile.mkdtemp(prefix=".tmp-source-", dir=sdir))
+    try:
+        d = DEFAULT_SOURCE
+        _stream("writing the embedded fabric", [python, "-m", "trainer", "synth", str(tmp / path.name), "--material",
+                d["material"], "--size", str(d["size"]), "--sampling", d["sampling"], "--seed", str(d["seed"])],
+                tmp / "synth.log", sdir / "source.failed.log")
+        _publish(tmp, folder)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return path
+
+
+def ensure_assets(cfg, args) -> list[dict]:
+    """Without --asset: read the cached fits the modes need, fitting the missing ones first (into a
+    ``.tmp-*`` folder renamed into place when done, so the cache never holds a half-written asset).
+    Appends the assets to ``cfg["assets"]``; returns one record per fit for the report."""
+    specs = cfg["fits"]
+    if not specs:
+        return []
+    ident = source_identity(cfg["source"])
+    sdir = cfg["cache"] / ident["folder"]
+    try:
+        sdir.mkdir(parents=True, exist_ok=True)
+        _remove_stale_tmp(sdir)
+        info = {"source": cfg["source"]["label"], "path": str(cfg["source"]["path"] or "(embedded default)"),
+                "fingerprint": ident["fingerprint"], "fits": {s["folder"]: s["args"] for s in specs}}
+        tmp = sdir / f".tmp-source.json-{os.getpid()}"
+        tmp.write_text(json.dumps(info, indent=2) + "\n")
+        os.replace(tmp, sdir / "source.json")
+    except OSError as exc:
+        raise CmpError(f"{sdir}: cache folder cannot be written: {exc.strerror or exc}") from None
+    records, found = [], {}
+    for s in specs:
+        found[s["folder"]] = _cached_asset(sdir / s["folder"] / f"{s['label']}.nbtf")
+    todo = [s for s in specs if found[s["folder"]] is None]
+    for s in specs:
+        if found[s["folder"]] is not None:
+            say(f"using the cached {s['label']} asset: {sdir / s['folder']}")
+    if todo:
+        python = trainer_python(args.trainer_python)
+        src = cfg["source"]["path"]
+        n = len(todo) + (1 if src is None else 0)
+        say(f"no --asset: fitting {', '.join(s['label'] for s in todo)} once, cached in {sdir}")
+        stage = 0
+        try:
+            if src is None:
+                stage += 1
+                say(f"[fit {stage}/{n}] writing the embedded fabric for the trainer")
+                src = _default_source_on_disk(sdir, python)
+            for s in todo:
+                stage += 1
+                say(f"[fit {stage}/{n}] fitting {s['label']} ({' '.join(s['args'])})")
+                t0 = time.perf_counter()
+                tmp = pathlib.Path(tempfile.mkdtemp(prefix=f".tmp-{s['folder']}-", dir=sdir))
+                try:
+                    _stream(f"fitting {s['label']}", [python, "-m", "trainer", "fit", str(src),
+                                                      str(tmp / f"{s['label']}.nbtf"), *s["args"], "--progress-jsonl"],
+                            tmp / "fit.log", sdir / f"{s['folder']}.failed.log")
+                    _publish(tmp, sdir / s["folder"])
+                    (sdir / f"{s['folder']}.failed.log").unlink(missing_ok=True)   # an earlier failure's
+                finally:
+                    shutil.rmtree(tmp, ignore_errors=True)
+                s["seconds"] = time.perf_counter() - t0
+        except OSError as exc:
+            raise CmpError(f"{sdir}: cache folder cannot be written: {exc.strerror or exc}") from None
+    for s in specs:
+        path = sdir / s["folder"] / f"{s['label']}.nbtf"
+        asset = found[s["folder"]] or _cached_asset(path)
+        if asset is None:
+            raise CmpError(f"{path}: the fitted asset cannot be read")
+        cfg["assets"].append(asset)
+        records.append({"label": s["label"], "path": str(path), "cached": found[s["folder"]] is not None,
+                        "fit_seconds": s.get("seconds"), "args": s["args"]})
+    cfg["cache_folder"] = sdir
+    return records
 
 
 # -- scene ------------------------------------------------------------------------------------------
@@ -471,16 +718,11 @@ def reference_image(aov, lights: list[tuple[np.ndarray, np.ndarray]], truth, dat
 
 
 def environment_lights(strength: float, count: int) -> list[tuple[np.ndarray, np.ndarray]]:
-    """A constant white world of radiance ``strength`` as ``2 * count`` directions over the whole sphere.
-
-    ``count`` cosine-weighted directions around +Z and their mirror images around -Z: a tilted
-    surface also sees the world below the horizon (the BTF materials' own K directions cover only
-    the upper hemisphere, an approximation this reference measures).
-    """
+    """A constant white world of radiance ``strength`` as ``2 * count`` directions over the whole sphere
+    (``osl.generator.world_directions_constant``, the set the BTF materials use with fewer directions)."""
     gen = addon_module("osl.generator")
-    dirs, weights = gen.world_directions_constant(count)
-    lower = dirs * np.array([1.0, 1.0, -1.0])
-    return [(d, np.full(3, strength * w)) for d, w in zip(np.concatenate([dirs, lower]), np.tile(weights, 2))]
+    dirs, weights = gen.world_directions_constant(2 * count)
+    return [(d, np.full(3, strength * w)) for d, w in zip(dirs, weights)]
 
 
 # -- report -----------------------------------------------------------------------------------------
@@ -503,22 +745,36 @@ def write_report(out: pathlib.Path, report: dict) -> None:
              f"RMSE over the {report.get('reference_pixels', '?')} pixels that see one surface; "
              f"{report.get('excluded_pixels', '?')} pixels mixing several surfaces (silhouettes, folds) are left "
              "out of the reference and of every RMSE.", "",
-             "| method | status | render s | s / sample | RMSE vs reference | stored coefficients | bytes on disk |",
-             "|---|---|---:|---:|---:|---:|---:|"]
-    for r in report["renders"]:
-        def fmt(key, spec, r=r):
-            v = r.get(key)
-            return format(v, spec) if isinstance(v, (int, float)) and v is not None else "-"
-        lines.append(f"| {r['label']} | {r['status']} | {fmt('seconds', '.2f')} | {fmt('seconds_per_sample', '.4f')} "
-                     f"| {fmt('rmse', '.5f')} | {fmt('coefficients', ',')} | {fmt('bytes_on_disk', ',')} |")
-    missing = [r["label"] for r in report["renders"] if r["status"] != "done"]
+             *report_table(report)]
+    missing = [r["label"] for r in report["renders"] if r["status"] not in ("done", "skipped")]
+    skipped = [f"{r['label']} ({r.get('reason')})" for r in report["renders"] if r["status"] == "skipped"]
     lines += ["", f"Missing: {', '.join(missing)}" if missing else "All renders done.", ""]
+    if skipped:
+        lines += [f"Skipped: {'; '.join(skipped)}.", ""]
+    if report.get("fits"):
+        lines += ["Assets fitted on first use (cache " + str(report.get("cache")) + "): " + "; ".join(
+            f"{f['label']} " + ("cached" if f["cached"] else f"fitted in {f['fit_seconds']:.0f} s")
+            + f" (`fit {' '.join(f['args'])}`)" for f in report["fits"]) + ".", ""]
     for key, title in (("contact_sheet", "Contact sheet"), ("pareto", "Speed / accuracy")):
         if report.get(key):
             lines += [f"![{title}]({os.path.basename(report[key])})", ""]
     tmp = out / "report.md.tmp"  # atomic like report.json: a kill never leaves a half report
     tmp.write_text("\n".join(lines))
     os.replace(tmp, out / "report.md")
+
+
+def report_table(report: dict) -> list[str]:
+    """The markdown table of the renders (report.md; printed at the end of a run)."""
+    lines = ["| method | mode | status | render s | s / sample | RMSE vs reference | stored coefficients "
+             "| bytes on disk |", "|---|---|---|---:|---:|---:|---:|---:|"]
+    for r in report["renders"]:
+        def fmt(key, spec, r=r):
+            v = r.get(key)
+            return format(v, spec) if isinstance(v, (int, float)) and v is not None else "-"
+        lines.append(f"| {r['label']} | {r.get('mode', '-')} | {r['status']} | {fmt('seconds', '.2f')} "
+                     f"| {fmt('seconds_per_sample', '.4f')} | {fmt('rmse', '.5f')} | {fmt('coefficients', ',')} "
+                     f"| {fmt('bytes_on_disk', ',')} |")
+    return lines
 
 
 def contact_sheet(out: pathlib.Path, renders: list[dict]) -> str | None:
@@ -578,9 +834,15 @@ def pareto_plot(out: pathlib.Path, renders: list[dict]) -> str | None:
 
 
 # -- main -------------------------------------------------------------------------------------------
+SKIP_REASONS = {"closure": "no neural asset with a lobe decoder", "closure_nodes": "no neural asset with closure "
+                "tables", "neural": "no neural asset", "pca": "no PCA asset"}
+
+
 def plan(cfg) -> list[dict]:
+    """One item per render; a requested mode that no asset has is one ``skip`` item (listed, not rendered)."""
     items = []
     for m in cfg["methods"]:
+        before = len(items)
         if m == "closure":   # closure mode: the neural assets' lobe decoders, lit by Cycles
             for a in cfg["assets"]:
                 if a.method == "neural" and a.lobe_decoder is not None:
@@ -597,8 +859,12 @@ def plan(cfg) -> list[dict]:
                     items.append({"method": m, "label": f"{m}({k}) {a.name}", "asset": a})
         else:
             items.append({"method": m, "label": m})
+        if len(items) == before:
+            why = SKIP_REASONS[m] + (" (--no-fit and no --asset)" if cfg.get("no_fit") and not cfg["assets"] else "")
+            items.append({"method": m, "label": MODE_NAMES[m], "skip": why})
     for i, it in enumerate(items):
         it["file"] = f"{i:02d}_{it['method']}"
+        it["mode"] = MODE_NAMES[it["method"]]
     return items
 
 
@@ -606,9 +872,13 @@ def run(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
     try:
         cfg = validate(args)
+        fits = ensure_assets(cfg, args)
     except CmpError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print("interrupted while fitting: nothing of it is left in the cache", file=sys.stderr)
+        return 130
     import bpy
     bpy_env = addon_module("blender_addon.bpy_env")
     bpy_env.ensure_oslquery()
@@ -629,7 +899,11 @@ def run(argv: list[str]) -> int:
     report = {"source": cfg["source"]["label"], "resolution": list(res), "samples": args.samples,
               "light": {"theta_deg": args.light_theta, "phi_deg": args.light_phi, "strength": light.data.energy},
               "env": {"strength": args.env, "directions": args.env_directions} if args.env > 0 else None,
-              "renders": [{"method": i["method"], "label": i["label"], "status": "missing"} for i in items]}
+              "modes": [MODE_NAMES[m] for m in cfg["methods"]],
+              "fits": fits, "cache": str(cfg["cache_folder"]) if fits else None,
+              "renders": [{"method": i["method"], "mode": i["mode"], "label": i["label"],
+                           **({"status": "skipped", "reason": i["skip"]} if i.get("skip") else {"status": "missing"})}
+                          for i in items]}
     write_report(out, report)
 
     # a Blender sun shines along its local -Z: the direction towards it is local +Z.
@@ -658,7 +932,10 @@ def run(argv: list[str]) -> int:
     material_mod = None
     try:
         for entry, it in zip(report["renders"], items):
-            print(f"rendering {it['label']}", file=sys.stderr)
+            if it.get("skip"):
+                print(f"skipping {it['mode']}: {it['skip']}", file=sys.stderr)
+                continue
+            print(f"rendering {it['label']} ({it['mode']})", file=sys.stderr)
             exr = out / f"{it['file']}.exr"
             if it["method"] == "reference":
                 write_rgb_exr(exr, reference)
@@ -673,8 +950,11 @@ def run(argv: list[str]) -> int:
                     # the diffuse BSDF needs Cycles to light it
                     light.light_linking.receiver_collection = None
                 elif it["method"] in ("closure", "closure_nodes"):
-                    # Cycles lights it (the sun, the world); the builder drops our key-light linking
-                    mat = material_mod.build_material(it["asset"], obj, mode="closure", uv_scale=1.0)
+                    # Cycles lights it (the sun, the world); the builder drops our key-light linking.
+                    # closure_nodes: the same material switched to Representation PCA (its node group)
+                    representation = "pca" if it["method"] == "closure_nodes" else "neural"
+                    mat = material_mod.build_material(it["asset"], obj, mode="closure", representation=representation,
+                                                      uv_scale=1.0)
                 else:
                     # the cloth's UVs already carry the tiling, so the material uses them as they are
                     mat = material_mod.build_material(it["asset"], obj, lights=[light], mode="key_lights",
@@ -716,6 +996,7 @@ def run(argv: list[str]) -> int:
     report["contact_sheet"] = contact_sheet(out, report["renders"])
     report["pareto"] = pareto_plot(out, report["renders"])
     write_report(out, report)
+    print("\n".join(report_table(report)))
     print(f"Report: {out / 'report.md'}")
     return 0
 

@@ -113,7 +113,9 @@ def build_group(asset, interpolation: str, created: list, image_dir=None):
     for sock, stype in (("Vector", "NodeSocketVector"), ("Tangent", "NodeSocketVector"),
                         ("Bitangent", "NodeSocketVector"), ("Rotation", "NodeSocketFloat")):
         ng.interface.new_socket(sock, in_out="INPUT", socket_type=stype)
-    _fill_group(ng, tables, mean_imgs, coeff_imgs, atlas, interpolation)
+    from ..trainer.decoder import fade_limits  # noqa: PLC0415
+
+    _fill_group(ng, tables, mean_imgs, coeff_imgs, atlas, interpolation, fade_limits(asset.sampling)[1])
     return ng
 
 
@@ -125,7 +127,8 @@ def _vfma(nb, a, b, c):
     return node.outputs[0]
 
 
-def _fill_group(ng, tables: ClosureTables, mean_imgs, coeff_imgs, atlas, interpolation: str) -> None:
+def _fill_group(ng, tables: ClosureTables, mean_imgs, coeff_imgs, atlas, interpolation: str,
+                view_fade: float = 0.0) -> None:
     nb = _Nodes(ng)
     gin = nb.new("NodeGroupInput")
     gout = nb.new("NodeGroupOutput")
@@ -188,10 +191,16 @@ def _fill_group(ng, tables: ClosureTables, mean_imgs, coeff_imgs, atlas, interpo
             lanes[qq] = list(nb.separate(quads[qq][0]))
         return lanes[qq][lane]
 
+    fade = None
+    if view_fade > 0.0:   # as the closure shader: smoothly to 0 at the view horizon beyond the sampled views
+        x = nb.math("MINIMUM", nb.math("DIVIDE", wz, view_fade), 1.0)
+        fade = nb.math("MULTIPLY", nb.math("MULTIPLY", x, x), nb.math("SUBTRACT", 3.0, nb.math("MULTIPLY", x, 2.0)))
+
     def color(name):
         qq, lane = divmod(off[name], 4)
         assert lane == 0, name
-        return nb.vmath("MAXIMUM", quads[qq][0], (0.0, 0.0, 0.0))
+        c = nb.vmath("MAXIMUM", quads[qq][0], (0.0, 0.0, 0.0))
+        return c if fade is None else nb.vmath("SCALE", c, scale=fade)
 
     def tilted(prefix):
         d = nb.vmath("ADD", nb.vmath("SCALE", tr, scale=scalar(f"{prefix}_slope_x")),

@@ -1,17 +1,33 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
 """The artist's material library: a folder of .blend files, one Neural BTF material each.
 
-The folder (set in the add-on preferences) is registered as an Asset Browser
-library named ``LIBRARY_NAME``. ``save_material`` writes ``<name>.blend`` with
-the material marked as an asset, its images packed, OSL script text blocks
-internal and a preview image; ``append_material`` brings it into the current
-file (the Asset Browser's drag and drop does the same).
+The folder (set in the add-on preferences) is registered as an Asset Browser library named
+``LIBRARY_NAME`` with the Append import method, so a drop gives an editable local copy.
+``save_material`` writes ``<name>.blend`` holding a self-contained copy of the material:
+
+* its images packed, OSL script text blocks internal, no drivers and no scene objects;
+* the asset folder(s) it was built from, zipped into the material (``EMBED_PROPS``), so Update Lights and
+  the adaptation below need no ``.nbtf`` folder (:func:`embedded_asset`);
+* tags and a catalog (``blender_assets.cats.txt`` in the library folder) from the lighting mode and the
+  artist's tags; a rendered shader-ball preview (:func:`render_preview`);
+* the mark ``PENDING_PROP``: the first time the appended copy sits on an object (Apply from Library, or an
+  Asset Browser drop seen by the depsgraph handler, :func:`adapt_pending`), ``operators.adapt_material``
+  fits it to that object (tile size) and scene (exact key-light modes rebuild for this scene's lights).
+
+A file of the same name is never replaced silently: ``if_exists`` is ``"ASK"`` (refuse), ``"RENAME"``
+(``NAME 2``) or ``"REPLACE"``.
 """
 
 from __future__ import annotations
 
+import hashlib
+import io
 import os
 import pathlib
+import re
+import tempfile
+import uuid
+import zipfile
 
 import bpy
 import numpy as np
@@ -21,6 +37,13 @@ from ..trainer.errors import NBTFError
 LIBRARY_NAME = "Neural BTF"
 PREVIEW_SIZE = 128
 ASSET_TAG = "Neural BTF"
+PREVIEW_SAMPLES = 8
+CATALOG_FILE = "blender_assets.cats.txt"
+EMBED_PROPS = {False: "nbtf_embedded_asset", True: "nbtf_embedded_fallback"}
+PENDING_PROP = "nbtf_library_pending"      # set on the library copy; cleared once adapted to an object
+MAX_EMBEDDED_BYTES = 4 << 30               # what an embedded asset may unpack to
+IF_EXISTS = ("ASK", "RENAME", "REPLACE")
+MODE_TAGS = {"closure": "Closures", "key_lights": "Exact Key Lights", "key_closure": "Key Light Closure"}
 
 
 class LibraryError(NBTFError):
@@ -39,10 +62,12 @@ def ensure_asset_library(folder: str, name: str = LIBRARY_NAME):
         raise LibraryError("no material library folder set (Preferences > Add-ons > Neural BTF)")
     os.makedirs(folder, exist_ok=True)
     libraries = bpy.context.preferences.filepaths.asset_libraries
-    for lib in libraries:
-        if lib.path and _same_dir(bpy.path.abspath(lib.path), folder):
-            return lib
-    return libraries.new(name=name, directory=folder)
+    found = next((lib for lib in libraries if lib.path and _same_dir(bpy.path.abspath(lib.path), folder)), None)
+    if found is None:
+        found = libraries.new(name=name, directory=folder)
+    # a drop gives a local, editable copy (Blender 5's default, Pack, would give a read-only one)
+    found.import_method = "APPEND"
+    return found
 
 
 # -- preview ------------------------------------------------------------------------------------
@@ -115,43 +140,362 @@ def image_pixels(image) -> np.ndarray | None:
     return buf.reshape(h, w, image.channels)[::-1]
 
 
-def set_preview(material, rgb: np.ndarray | None = None) -> None:
-    """Give the material a custom preview from ``rgb`` (or from its own images: a 'mean' map first)."""
-    if rgb is None:
+def set_preview(material, pixels: np.ndarray | None = None) -> None:
+    """Give the material a custom preview: ``pixels`` (size, size, 4) RGBA (rows from the bottom), else a
+    contrast-stretched tile of its own images (the fallback when no preview can be rendered)."""
+    if pixels is None:
+        rgb = None
         images = _material_images(material)
         images.sort(key=lambda im: 0 if "mean" in im.name.lower() else 1)
         for image in images:
             rgb = image_pixels(image)
             if rgb is not None:
                 break
-    pixels = preview_pixels(rgb if rgb is not None else np.full((1, 1, 3), 0.5, np.float32))
+        pixels = preview_pixels(rgb if rgb is not None else np.full((1, 1, 3), 0.5, np.float32))
+    size = pixels.shape[0]
     preview = material.preview_ensure()
-    preview.image_size = (PREVIEW_SIZE, PREVIEW_SIZE)
-    preview.image_pixels_float.foreach_set(pixels.ravel())
+    preview.image_size = (size, size)
+    preview.image_pixels_float.foreach_set(np.ascontiguousarray(pixels, dtype=np.float32).ravel())
+
+
+def _uv_sphere(name: str):
+    import bmesh  # noqa: PLC0415
+
+    mesh = bpy.data.meshes.new(name)
+    bm = bmesh.new()
+    try:
+        bm.loops.layers.uv.new("UVMap")   # calc_uvs fills an existing layer only
+        bmesh.ops.create_uvsphere(bm, u_segments=48, v_segments=24, radius=1.0, calc_uvs=True)
+        for face in bm.faces:
+            face.smooth = True
+        bm.to_mesh(mesh)
+    finally:
+        bm.free()
+    return mesh
+
+
+def render_preview(material, size: int = PREVIEW_SIZE, samples: int = PREVIEW_SAMPLES) -> np.ndarray:
+    """A small Cycles render of a shader ball wearing ``material``: (size, size, 4) RGBA, rows from the bottom.
+
+    The ball's radius is 1.2 tiles (a few repeats of the texture show across it), lit by a sun and a dark
+    world, in a scene of its own that is removed again; the material's mapping is restored."""
+    from . import bpy_env  # noqa: PLC0415
+    from . import material as material_mod  # noqa: PLC0415
+
+    settings = getattr(material, "nbtf", None)
+    tile = float(settings.tile_size) if settings is not None else 0.0
+    tile = tile or float(material.get(material_mod.AUTO_TILE_PROP, 0.0))
+    radius = 1.2 * tile if tile > 0 else 1.0
+    saved_scales = material_mod.mapping_scales(material)
+    saved_length = material.get(material_mod.UV_LENGTH_PROP)
+    made: list = []
+    scene = bpy.data.scenes.new("NBTF Preview")
+    tmp = tempfile.mkdtemp(prefix="nbtf_preview_")
+    out = os.path.join(tmp, "preview.png")
+    try:
+        scene.render.engine = "CYCLES"
+        scene.cycles.device = "CPU"
+        scene.cycles.shading_system = bpy_env.osl_available()
+        scene.cycles.samples = int(samples)
+        scene.cycles.use_adaptive_sampling = False
+        scene.cycles.use_denoising = False
+        scene.cycles.seed = 0
+        scene.render.resolution_x = scene.render.resolution_y = int(size)
+        scene.render.resolution_percentage = 100
+        scene.render.film_transparent = False
+        scene.render.image_settings.file_format = "PNG"
+        scene.render.image_settings.color_mode = "RGBA"
+        scene.render.filepath = out
+        world = bpy.data.worlds.new("NBTF Preview World")
+        made.append(world)
+        world.color = (0.05, 0.05, 0.05)
+        if world.node_tree is not None:
+            bg = world.node_tree.nodes.get("Background")
+            if bg is not None:
+                bg.inputs["Color"].default_value = (0.05, 0.05, 0.05, 1.0)
+        scene.world = world
+        mesh = _uv_sphere("NBTF Preview Ball")
+        made.append(mesh)
+        mesh.materials.append(material)
+        ball = bpy.data.objects.new("NBTF Preview Ball", mesh)
+        made.append(ball)
+        ball.scale = (radius, radius, radius)
+        scene.collection.objects.link(ball)
+        sun_data = bpy.data.lights.new("NBTF Preview Sun", "SUN")
+        made.append(sun_data)
+        sun_data.energy = 3.0
+        sun = bpy.data.objects.new("NBTF Preview Sun", sun_data)
+        made.append(sun)
+        sun.rotation_euler = (0.8, 0.0, -0.6)
+        scene.collection.objects.link(sun)
+        cam_data = bpy.data.cameras.new("NBTF Preview Camera")
+        made.append(cam_data)
+        cam_data.type = "ORTHO"
+        cam_data.ortho_scale = 2.2 * radius
+        cam = bpy.data.objects.new("NBTF Preview Camera", cam_data)
+        made.append(cam)
+        cam.location = (0.0, -4.0 * radius, 0.0)
+        cam.rotation_euler = (1.5707963, 0.0, 0.0)
+        cam_data.clip_start, cam_data.clip_end = 0.01 * radius, 10.0 * radius
+        scene.collection.objects.link(cam)
+        scene.camera = cam
+        scene.view_layers[0].update()   # the ball's matrix_world, for its UV density
+        material_mod.apply_tile_size(material, tile or None, ball)
+        bpy.ops.render.render(write_still=True, scene=scene.name)
+        image = bpy.data.images.load(out)
+        try:
+            w, h = image.size
+            px = np.empty(w * h * image.channels, np.float32)
+            image.pixels.foreach_get(px)
+            px = px.reshape(h, w, image.channels)
+        finally:
+            bpy.data.images.remove(image)
+        if px.shape[2] == 3:
+            px = np.concatenate([px, np.ones_like(px[..., :1])], axis=2)
+        px[..., 3] = 1.0
+        return px
+    finally:
+        if saved_scales:
+            material_mod.set_mapping_scale(material, *saved_scales[0])
+        if saved_length is not None:
+            material[material_mod.UV_LENGTH_PROP] = saved_length
+        bpy.data.scenes.remove(scene)
+        for block in reversed(made):
+            _remove_block(block)
+        for leftover in (out, tmp):
+            try:
+                os.remove(leftover) if leftover == out else os.rmdir(leftover)
+            except OSError:
+                pass
+
+
+def _remove_block(block) -> None:
+    for coll in (bpy.data.objects, bpy.data.meshes, bpy.data.lights, bpy.data.cameras, bpy.data.worlds):
+        try:
+            if block.name in coll and coll[block.name] == block:
+                coll.remove(block)
+                return
+        except ReferenceError:
+            return
+
+
+# -- tags and catalogs --------------------------------------------------------------------------
+def parse_tags(text: str) -> list[str]:
+    """Comma-separated tags, stripped, without empties or repeats."""
+    out = []
+    for tag in (text or "").split(","):
+        tag = " ".join(tag.split())
+        if tag and tag not in out:
+            out.append(tag)
+    return out
+
+
+def material_tags(material, user_tags=()) -> list[str]:
+    """The asset's tags: ``ASSET_TAG``, the lighting mode (e.g. "Closures"), then the artist's."""
+    tags = [ASSET_TAG]
+    mode = MODE_TAGS.get(str(material.get("nbtf_mode", "")))
+    if mode:
+        tags.append(mode)
+    return tags + [t for t in user_tags if t not in tags]
+
+
+def catalog_path(material, user_tags=(), catalog: str = "") -> str:
+    """The catalog of the asset: ``catalog`` if given, else ``Neural BTF/<first tag of the artist's>``, else
+    ``Neural BTF/<lighting mode>``. Components are cleaned (no ':', no empty parts)."""
+    if not catalog:
+        tags = list(user_tags) or [t for t in material_tags(material) if t != ASSET_TAG]
+        catalog = f"{LIBRARY_NAME}/{tags[0]}" if tags else LIBRARY_NAME
+    parts = [" ".join(part.replace(":", "-").replace("\\", "-").split()) for part in catalog.split("/")]
+    parts = [part for part in parts if part]
+    if not parts:
+        raise LibraryError(f"catalog {catalog!r} has no name")
+    return "/".join(parts)
+
+
+_UUID = re.compile(r"^[0-9a-fA-F]{8}-[0-9a-fA-F]{4}-[0-9a-fA-F]{4}-[0-9a-fA-F]{4}-[0-9a-fA-F]{12}$")
+
+
+def read_catalogs(folder) -> tuple[list[str], dict[str, str]]:
+    """(the file's lines, {catalog path: UUID}) of ``folder``'s catalog file; raises LibraryError on a bad one."""
+    path = pathlib.Path(folder) / CATALOG_FILE
+    if not path.exists():
+        return ["# This is an Asset Catalog Definition file for Blender.", "#",
+                "# Empty lines and lines starting with `#` will be ignored.",
+                "# The first non-ignored line should be the version indicator.",
+                '# Other lines are of the format "UUID:catalog/path/for/assets:simple catalog name"',
+                "", "VERSION 1", ""], {}
+    try:
+        lines = path.read_text(encoding="utf-8").splitlines()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise LibraryError(f"{path}: cannot read the catalog file: {exc}") from None
+    catalogs, version = {}, False
+    for i, line in enumerate(lines, 1):
+        text = line.strip()
+        if not text or text.startswith("#"):
+            continue
+        if not version:
+            if not text.startswith("VERSION "):
+                raise LibraryError(f"{path}: line {i}: expected 'VERSION 1' before the catalogs, got {text[:60]!r}")
+            version = True
+            continue
+        fields = text.split(":", 2)
+        if len(fields) < 2 or not _UUID.match(fields[0]) or not fields[1]:
+            raise LibraryError(f"{path}: line {i} is not 'UUID:catalog/path:simple name': {text[:60]!r}")
+        catalogs.setdefault(fields[1], fields[0])
+    if not version:
+        raise LibraryError(f"{path}: no 'VERSION 1' line: not a Blender asset catalog file")
+    return lines, catalogs
+
+
+def _catalog_update(folder, cat_path: str) -> tuple[str, list[str] | None]:
+    """(UUID of ``cat_path``, the catalog file's new lines or None if it already holds it)."""
+    lines, catalogs = read_catalogs(folder)
+    if cat_path in catalogs:
+        return catalogs[cat_path], None
+    cat_id = str(uuid.uuid4())
+    parts = cat_path.split("/")
+    new = list(lines)
+    for depth in range(1, len(parts) + 1):   # the parents too, so the Asset Browser shows the tree
+        sub = "/".join(parts[:depth])
+        if sub not in catalogs:
+            sub_id = cat_id if depth == len(parts) else str(uuid.uuid4())
+            new.append(f"{sub_id}:{sub}:{sub.replace('/', '-')}")
+            catalogs[sub] = sub_id
+    return cat_id, new
+
+
+# -- the embedded asset -------------------------------------------------------------------------
+def _asset_dir(path: str) -> pathlib.Path:
+    p = pathlib.Path(bpy.path.abspath(path))
+    return p.parent if p.is_file() else p
+
+
+def embed_assets(target, settings) -> list[str]:
+    """Zip the settings' asset folder (and PCA fallback folder) into ``target``'s ``EMBED_PROPS``; return what
+    was embedded. A folder that is gone is fine if ``target`` already carries its copy (a library material)."""
+    from ..trainer.asset import asset_files  # noqa: PLC0415
+
+    done = []
+    for fallback, key in EMBED_PROPS.items():
+        path = settings.fallback_asset_path if fallback else settings.asset_path
+        if not path:
+            target.pop(key, None)
+            continue
+        folder = _asset_dir(path)
+        if not folder.is_dir():
+            if key in target:
+                continue
+            raise LibraryError(f"{folder}: asset folder not found, and the material carries no copy of it: "
+                               "load the asset again (Load Asset) before saving")
+        buf = io.BytesIO()
+        try:
+            with zipfile.ZipFile(buf, "w", zipfile.ZIP_STORED) as z:
+                for f in asset_files(folder):
+                    z.write(f, arcname=f.name)
+        except OSError as exc:
+            raise LibraryError(f"{folder}: cannot read the asset folder: {exc}") from None
+        target.pop(key, None)   # Blender 5.0 keeps an existing bytes property's old length on assignment
+        target[key] = buf.getvalue()
+        done.append(str(folder))
+    return done
+
+
+_embedded_cache: dict[str, object] = {}
+
+
+def embedded_asset(material, fallback: bool = False):
+    """The asset (or PCA fallback) ``material`` carries (Save to Library embeds it), or None if it carries none.
+
+    Raises LibraryError naming the material if the copy is not a readable asset."""
+    from ..trainer.asset import read_asset  # noqa: PLC0415
+
+    data = material.get(EMBED_PROPS[fallback]) if material is not None else None
+    if data is None:
+        return None
+    if not isinstance(data, bytes):
+        raise LibraryError(f"material {material.name!r}: {EMBED_PROPS[fallback]} is not an embedded asset")
+    digest = hashlib.sha256(data).hexdigest()
+    if digest in _embedded_cache:
+        return _embedded_cache[digest]
+    settings = getattr(material, "nbtf", None)
+    path = (settings.fallback_asset_path if fallback else settings.asset_path) if settings is not None else ""
+    stem = bpy.path.clean_name(_asset_dir(path).name) if path else "embedded.nbtf"
+    where = f"material {material.name!r} (its embedded {'fallback ' if fallback else ''}asset)"
+    with tempfile.TemporaryDirectory(prefix="nbtf_embedded_") as tmp:
+        root = pathlib.Path(tmp) / (stem or "embedded.nbtf")
+        root.mkdir()
+        try:
+            with zipfile.ZipFile(io.BytesIO(data)) as z:
+                total = 0
+                for info in z.infolist():
+                    name = info.filename
+                    if not name or "/" in name or "\\" in name or name in (".", "..") or info.is_dir():
+                        raise LibraryError(f"{where}: entry {name!r} is not a plain file name")
+                    total += info.file_size
+                    if total > MAX_EMBEDDED_BYTES:
+                        raise LibraryError(f"{where}: unpacks to more than {MAX_EMBEDDED_BYTES >> 30} GiB")
+                    (root / name).write_bytes(z.read(info))
+        except (zipfile.BadZipFile, OSError, EOFError) as exc:
+            raise LibraryError(f"{where}: not a readable zip of an asset folder: {exc}") from None
+        try:
+            asset = read_asset(root)
+        except NBTFError as exc:
+            raise LibraryError(f"{where}: {exc}") from None
+    if len(_embedded_cache) >= 4:
+        _embedded_cache.pop(next(iter(_embedded_cache)))
+    _embedded_cache[digest] = asset
+    return asset
 
 
 # -- save and append ----------------------------------------------------------------------------
-def library_file(folder: str, material) -> pathlib.Path:
-    return pathlib.Path(folder) / f"{bpy.path.clean_name(material.name)}.blend"
+def library_file(folder: str, material_or_name) -> pathlib.Path:
+    name = material_or_name if isinstance(material_or_name, str) else material_or_name.name
+    return pathlib.Path(folder) / f"{bpy.path.clean_name(name)}.blend"
 
 
-def save_material(material, folder: str, preview_rgb: np.ndarray | None = None, overwrite: bool = True,
-                  description: str = "") -> pathlib.Path:
-    """Write ``folder/<material>.blend`` holding ``material`` as an asset; return its path.
+def free_name(folder: str, name: str) -> str:
+    """``name``, else ``name 2``, ``name 3`` ... : the first whose library file does not exist yet."""
+    if not library_file(folder, name).exists():
+        return name
+    n = 2
+    while library_file(folder, f"{name} {n}").exists():
+        n += 1
+    return f"{name} {n}"
+
+
+def save_material(material, folder: str, *, name: str = "", tags=(), catalog: str = "", if_exists: str = "ASK",
+                  preview: bool = True, description: str = "") -> pathlib.Path:
+    """Write ``folder/<name>.blend`` holding a self-contained copy of ``material`` as an asset; return its path.
 
     What is written is a copy of the material without its light drivers: the light sockets keep
     the values they had (so it renders the same under the same lights) and the file holds no
     objects of this scene (drivers and light pointers would drag the lights, and through light
-    linking the object, along). Update Lights binds the lights of the file it is used in.
-    Images are packed, script nodes that point at external .osl files are made internal, and
-    the asset gets a preview. The current file keeps the packed images; its material is unchanged.
+    linking the object, along). It carries the asset folder(s) it was built from (zipped), so it
+    needs no ``.nbtf`` folder. Images are packed, script nodes that point at external .osl files
+    are made internal, the asset gets tags, a catalog and a rendered preview (``preview=False``: a
+    tile of its maps). ``if_exists``: "ASK" refuses a name already in the library (LibraryError),
+    "RENAME" saves as ``NAME 2`` ..., "REPLACE" replaces it. Nothing is written on any error.
+    The current file keeps the packed images; its material is unchanged.
     """
     if material is None:
         raise LibraryError("no material to save")
+    if if_exists not in IF_EXISTS:
+        raise LibraryError(f"if_exists must be one of {', '.join(IF_EXISTS)}, got {if_exists!r}")
     ensure_asset_library(folder)
-    path = library_file(folder, material)
-    if path.exists() and not overwrite:
-        raise LibraryError(f"{path}: already in the library")
+    name = (name or material.name).strip()
+    if not name:
+        raise LibraryError("the asset needs a name")
+    path = library_file(folder, name)
+    if path.exists():
+        if if_exists == "ASK":
+            raise LibraryError(f"{path}: already in the library: replace it (Replace), or save under a new name "
+                               "(Save as New)")
+        if if_exists == "RENAME":
+            name = free_name(folder, name)
+            path = library_file(folder, name)
+    user_tags = [t for t in tags if t]
+    cat_path = catalog_path(material, user_tags, catalog)
+    cat_id, cat_lines = _catalog_update(folder, cat_path)   # a bad catalog file fails before anything is written
     for image in _material_images(material):
         if image.packed_file is None and image.source in {"FILE", "GENERATED", "TILED"}:
             try:
@@ -159,24 +503,45 @@ def save_material(material, folder: str, preview_rgb: np.ndarray | None = None, 
             except RuntimeError as exc:
                 raise LibraryError(f"image {image.name!r} cannot be packed: {exc}") from None
     bpy.context.view_layer.update()  # driver values are current in the sockets' defaults
-    name = material.name
+    own_name = material.name
     copy = material.copy()
+    tmp = path.with_suffix(".blend.tmp")
+    cat_file = pathlib.Path(folder) / CATALOG_FILE
+    cat_tmp = cat_file.with_suffix(".txt.tmp")
     try:
-        material.name = name + " (saving)"
+        material.name = own_name + " (saving)"
         copy.name = name
         _detach_scene_references(copy)
+        settings = getattr(material, "nbtf", None)
+        if settings is not None:
+            embed_assets(copy, settings)
         copy.asset_mark()
         copy.asset_data.description = description or f"Neural BTF material {name}"
-        copy.asset_data.tags.new(ASSET_TAG, skip_if_exists=True)
-        set_preview(copy, preview_rgb)
-        tmp = path.with_suffix(".blend.tmp")
+        for tag in material_tags(copy, user_tags):
+            copy.asset_data.tags.new(tag, skip_if_exists=True)
+        copy.asset_data.catalog_id = cat_id
+        pixels = None
+        if preview:
+            try:
+                pixels = render_preview(copy)
+            except (RuntimeError, OSError) as exc:   # e.g. no Cycles: a tile of the maps instead
+                print(f"Neural BTF: the preview of {name!r} could not be rendered ({exc}); using its maps")
+        set_preview(copy, pixels)
+        copy[PENDING_PROP] = 1    # after the preview: its ball must not count as the object to adapt to
         bpy.data.libraries.write(str(tmp), {copy}, path_remap="RELATIVE_ALL", fake_user=True, compress=True)
+        if cat_lines is not None:
+            cat_tmp.write_text("\n".join(cat_lines) + "\n", encoding="utf-8")
         os.replace(tmp, path)
+        if cat_lines is not None:
+            os.replace(cat_tmp, cat_file)
     except (RuntimeError, OSError) as exc:
         raise LibraryError(f"{path}: cannot write: {exc}") from None
     finally:
+        for leftover in (tmp, cat_tmp):
+            if leftover.exists():
+                leftover.unlink()
         bpy.data.materials.remove(copy)
-        material.name = name
+        material.name = own_name
     return path
 
 
@@ -246,3 +611,54 @@ def append_material(path: str, name: str | None = None):
         material.asset_clear()
     material.use_fake_user = False
     return material
+
+
+# -- adapting an appended copy ------------------------------------------------------------------
+_adapting = False   # adapting edits data, which triggers another depsgraph update: do not re-enter
+
+
+def _is_library_file(path: str) -> bool:
+    """Whether ``path`` (a .blend) lies in a registered asset library folder: the library's own file."""
+    if not path:
+        return False
+    folder = os.path.dirname(os.path.abspath(path))
+    return any(lib.path and _same_dir(bpy.path.abspath(lib.path), folder)
+               for lib in bpy.context.preferences.filepaths.asset_libraries)
+
+
+def pending_materials() -> list:
+    """Local library copies not yet fitted to an object (Apply from Library and Asset Browser drops).
+
+    Not the asset itself while its library file is open (it stays an asset, unchanged)."""
+    own = _is_library_file(bpy.data.filepath)
+    return [m for m in bpy.data.materials if m.library is None and PENDING_PROP in m
+            and not (own and m.asset_data is not None)]
+
+
+def adapt_pending(scene=None) -> list[str]:
+    """Fit every pending library copy that sits on a mesh of ``scene`` to that object and scene
+    (``operators.adapt_material``); return the status lines. The depsgraph handler calls this: an Asset
+    Browser drop (Append) assigns the material, and the next update adapts it."""
+    global _adapting
+    if _adapting:
+        return []
+    pending = pending_materials()
+    if not pending:
+        return []
+    scene = scene or bpy.context.scene
+    from . import operators  # noqa: PLC0415
+
+    lines = []
+    _adapting = True
+    try:
+        for mat in pending:
+            obj = next((o for o in scene.objects if o.type == "MESH"
+                        and any(slot.material == mat for slot in o.material_slots)), None)
+            if obj is None:
+                continue
+            text, _level = operators.adapt_material(bpy.context, obj, mat, scene)
+            print(f"Neural BTF: {text}")
+            lines.append(text)
+    finally:
+        _adapting = False
+    return lines

@@ -31,11 +31,14 @@ fallback_asset=None, area_samples=2, world_directions=0, slot=None)``
   axes times size_x / size_y, and its -Z axis.
 * ``world_directions=K`` (key_lights only) adds the world as (at most) K
   suns in fixed world directions with irradiance ``radiance x solid angle``
-  (:func:`world_suns`): a constant world colour uses the cosine-weighted
-  set around +Z of ``osl.generator.world_directions_constant``; an
-  equirectangular Environment Texture is importance-sampled by luminance
-  (``osl.generator.world_directions_image``). These are computed at build
-  time: rebuild after changing the world.
+  (:func:`world_suns`), over the whole sphere: a constant world colour uses
+  the Fibonacci sphere of ``osl.generator.world_directions_constant`` (K
+  rounded up to even); an equirectangular Environment Texture is
+  importance-sampled by luminance (``osl.generator.world_directions_image``);
+  any other world is rendered once by Cycles to a small equirectangular
+  image (``world_capture``) and sampled the same way. These are computed at
+  build time; ``mat["nbtf_world_fingerprint"]`` lets the panel flag a world
+  changed since (Update Lights).
 
 * Validates everything first (asset, object, lights, Simplify, OSL, the OSL
   source compiles) and raises :class:`MaterialError` without touching the
@@ -64,11 +67,14 @@ fallback_asset=None, area_samples=2, world_directions=0, slot=None)``
   light again. In key_closure mode the key light stays linked (Cycles
   supplies its sampling and shadows). A light without a receiver collection
   gets ``NBTF receivers <light>``; one that already has the user's collection
-  gets the object added to it as EXCLUDE (only our own collections are
-  cleaned up again on a later rebuild).
+  gets the object added to it as EXCLUDE, its earlier state recorded in
+  ``obj["nbtf_light_links"]``. A rebuild, a closure build, ``nbtf.remove_material``
+  and a slot swapped by hand (``handlers.py``) undo exactly what was added.
 
-Modeled point, spot and sun lights are treated as radius 0 (soft sizes and
-sun angle are ignored by the shader). The world cannot be light-linked:
+A point or spot light's radius (soft falloff on or off) and a sun's angle
+reach the shader by drivers: the irradiance of Cycles' uniform cone of
+directions, clipped by the horizon; the BTF is looked up at the light's
+centre direction (the PCA group ignores radius and angle). The world cannot be light-linked:
 with ``world_directions`` keep ``ambient_strength`` at 0, or the ambient
 closure sees the world a second time.
 """
@@ -115,6 +121,27 @@ def image_names(asset) -> list[str]:
     k = int(np.shape(_maps(asset))[2])
     return [f"{PREFIX} {asset.name} latents{g}" for g in range((k + 3) // 4)] + \
            [f"{PREFIX} {asset.name} stats_mean", f"{PREFIX} {asset.name} stats_std"]
+
+
+def albedo_image_name(asset, pca: bool = False) -> str:
+    return f"{PREFIX} {asset.name} {'pca_' if pca else ''}albedo"
+
+
+def ambient_albedo(asset, ambient_strength: float):
+    """The texel albedo map (H, W, 3) the ambient term uses: stored in the asset (``fit``), else computed
+    here (``trainer.albedo``, seconds for 32 x 32 texels) when the ambient is on; None when it is off and
+    the asset has none (the ambient then adds nothing: rebuild with ambient_strength > 0)."""
+    stored = getattr(asset, "albedo", None)
+    if stored is not None:
+        return np.asarray(stored, np.float32)
+    if not float(ambient_strength) > 0.0:
+        return None
+    cached = asset.__dict__.get("_albedo")
+    if cached is None:
+        from ..trainer.albedo import directional_albedo  # noqa: PLC0415
+
+        cached = asset.__dict__["_albedo"] = directional_albedo(asset)
+    return cached
 
 
 def text_name(asset) -> str:
@@ -215,19 +242,12 @@ def _resolve_lights(scene, lights, mode: str, world_directions: int = 0) -> list
     return lights
 
 
-def _uv_scale(asset, obj, uv_scale) -> tuple[float, float]:
-    if uv_scale is not None:
-        if np.ndim(uv_scale) == 0:
-            uv_scale = (float(uv_scale), float(uv_scale))
-        sx, sy = (float(v) for v in uv_scale)
-        if not (math.isfinite(sx) and math.isfinite(sy) and sx > 0 and sy > 0):
-            raise MaterialError(f"uv_scale must be positive and finite, got {uv_scale}")
-        return sx, sy
-    texel = getattr(asset, "texel_size_mm", None)
-    if not texel:
-        return 1.0, 1.0
+def uv_length(obj) -> float:
+    """Scene units per UV unit of ``obj``'s active UV map: sqrt(world area / UV area); 0 if it has none."""
     mesh = obj.data
     uv = mesh.uv_layers.active
+    if uv is None:
+        return 0.0
     world_area = 0.0
     uv_area = 0.0
     mw = obj.matrix_world
@@ -240,9 +260,112 @@ def _uv_scale(asset, obj, uv_scale) -> tuple[float, float]:
             a, b = uvs[j] - uvs[0], uvs[j + 1] - uvs[0]
             uv_area += abs(a.x * b.y - a.y * b.x) / 2
     if uv_area <= 0 or world_area <= 0:
+        return 0.0
+    return math.sqrt(world_area / uv_area)
+
+
+def physical_tile_size(asset, scene=None) -> float:
+    """The width of one texture tile (W texels x texel size) in scene units; 0 if the texel size is unknown."""
+    texel = getattr(asset, "texel_size_mm", None)
+    if not texel:
+        return 0.0
+    scene = scene or bpy.context.scene
+    unit = float(scene.unit_settings.scale_length) if scene is not None else 1.0
+    return asset.width * texel * 1e-3 / (unit if unit > 0 else 1.0)
+
+
+def _uv_scale(asset, obj, uv_scale) -> tuple[float, float]:
+    if uv_scale is not None:
+        if np.ndim(uv_scale) == 0:
+            uv_scale = (float(uv_scale), float(uv_scale))
+        sx, sy = (float(v) for v in uv_scale)
+        if not (math.isfinite(sx) and math.isfinite(sy) and sx > 0 and sy > 0):
+            raise MaterialError(f"uv_scale must be positive and finite, got {uv_scale}")
+        return sx, sy
+    tile = physical_tile_size(asset)
+    length = uv_length(obj) if tile else 0.0
+    if not length:
         return 1.0, 1.0
-    metres_per_uv = math.sqrt(world_area / uv_area)
-    return (metres_per_uv / (asset.width * texel * 1e-3), metres_per_uv / (asset.height * texel * 1e-3))
+    return length / tile, length / (tile * asset.height / asset.width)
+
+
+# -- real-world size: the Mapping scale, live ---------------------------------------------------
+MAPPING_NODE = "NBTF Mapping"
+UV_SCALE_INPUT = "UV Scale"          # the PCA node group's input (its own Mapping node reads it)
+UV_LENGTH_PROP = "nbtf_uv_length"    # scene units per UV unit of the object the material was fitted to
+TILE_ASPECT_PROP = "nbtf_tile_aspect"  # tile height / width (texels)
+AUTO_TILE_PROP = "nbtf_auto_tile"    # the tile size a build chose by itself (physical, else one per UV unit)
+_recording = False                   # record_mapping sets tile_size: its update must not re-derive the scale
+
+
+def mapping_scales(mat) -> list[tuple[float, float]]:
+    """The (x, y) scales of every texture-coordinate Mapping of ``mat`` (the tree's and the PCA group node's)."""
+    out = []
+    if mat is None or mat.node_tree is None:
+        return out
+    for node in mat.node_tree.nodes:
+        if node.type == "MAPPING" and node.name.startswith(MAPPING_NODE):
+            out.append(tuple(float(v) for v in node.inputs["Scale"].default_value[:2]))
+        elif node.type == "GROUP" and UV_SCALE_INPUT in node.inputs:
+            out.append(tuple(float(v) for v in node.inputs[UV_SCALE_INPUT].default_value[:2]))
+    return out
+
+
+def set_mapping_scale(mat, sx: float, sy: float) -> int:
+    """Set every texture-coordinate Mapping of ``mat`` to (sx, sy); return how many were set (no rebuild)."""
+    n = 0
+    if mat is None or mat.node_tree is None:
+        return n
+    for node in mat.node_tree.nodes:
+        if node.type == "MAPPING" and node.name.startswith(MAPPING_NODE):
+            node.inputs["Scale"].default_value = (sx, sy, 1.0)
+            n += 1
+        elif node.type == "GROUP" and UV_SCALE_INPUT in node.inputs:
+            node.inputs[UV_SCALE_INPUT].default_value = (sx, sy, 1.0)
+            n += 1
+    return n
+
+
+def apply_tile_size(mat, tile: float | None = None, obj=None) -> bool:
+    """Scale ``mat``'s mappings so one tile is ``tile`` scene units wide (default: ``mat.nbtf.tile_size``; 0: the
+    size the build chose) on ``obj`` (default: the object it was fitted to, ``mat["nbtf_uv_length"]``).
+
+    Live: only Mapping sockets change. False (nothing changed) for a material this add-on did not build."""
+    if mat is None or UV_LENGTH_PROP not in mat.keys():
+        return False
+    if obj is not None:
+        length = uv_length(obj)
+        if length:
+            mat[UV_LENGTH_PROP] = length
+    length = float(mat[UV_LENGTH_PROP])
+    if tile is None:
+        settings = getattr(mat, "nbtf", None)
+        tile = float(settings.tile_size) if settings is not None else 0.0
+    if not tile or tile <= 0:
+        tile = float(mat.get(AUTO_TILE_PROP, 0.0))
+    if not (length > 0 and tile > 0 and math.isfinite(length / tile)):
+        return False
+    aspect = float(mat.get(TILE_ASPECT_PROP, 1.0)) or 1.0
+    return set_mapping_scale(mat, length / tile, length / (tile * aspect)) > 0
+
+
+def record_mapping(mat, asset, obj, scale) -> None:
+    """Remember what a live tile size needs (uv length of ``obj``, tile aspect) and show the built tile size."""
+    global _recording
+    length = uv_length(obj)
+    mat[UV_LENGTH_PROP] = length
+    mat[TILE_ASPECT_PROP] = asset.height / asset.width
+    if not length:
+        return
+    tile = length / float(scale[0])
+    mat[AUTO_TILE_PROP] = physical_tile_size(asset) or length
+    settings = getattr(mat, "nbtf", None)
+    if settings is not None:
+        _recording = True
+        try:
+            settings.tile_size = tile
+        finally:
+            _recording = False
 
 
 def _validate_object(obj, uv_map: str | None) -> str:
@@ -383,18 +506,38 @@ def _drive_light(node, index: int, light_obj) -> None:
             _add_driver(sock, "default_value", -1, [("v", data, "LIGHT", "spot_size")], None)
         elif role == "spot_blend":
             _add_driver(sock, "default_value", -1, [("v", data, "LIGHT", "spot_blend")], None)
+        elif role == "radius":
+            _add_driver(sock, "default_value", -1, [("v", data, "LIGHT", "shadow_soft_size")], None)
+        elif role == "angle":
+            _add_driver(sock, "default_value", -1, [("v", data, "LIGHT", "angle")], None)
+        elif role == "soft_falloff":
+            _add_driver(sock, "default_value", -1, [("v", data, "LIGHT", "use_soft_falloff")], None)
+
+
+LINK_RECORD = "nbtf_light_links"   # obj[...]: {light name: the object's link state before we excluded it}
 
 
 def _unlink_receiver(light_obj, obj) -> None:
+    """Undo this add-on's exclusion of ``obj`` from ``light_obj`` (our collection, or the user's one we joined)."""
     coll = light_obj.light_linking.receiver_collection
-    if coll is None or not coll.name.startswith(RECEIVER_PREFIX):
-        return
-    if obj.name in coll.objects:
-        coll.objects.unlink(obj)
-    if not len(coll.objects) and not len(coll.children):
-        light_obj.light_linking.receiver_collection = None
-        if coll.users == 0:
-            bpy.data.collections.remove(coll)
+    record = obj.get(LINK_RECORD)
+    before = record.get(light_obj.name) if record is not None else None
+    if coll is not None and coll.name.startswith(RECEIVER_PREFIX):
+        if obj.name in coll.objects:
+            coll.objects.unlink(obj)
+        if not len(coll.objects) and not len(coll.children):
+            light_obj.light_linking.receiver_collection = None
+            if coll.users == 0:
+                bpy.data.collections.remove(coll)
+    elif coll is not None and before is not None and obj.name in coll.objects:
+        if before == "ABSENT":      # the user's collection: leave it as we found it
+            coll.objects.unlink(obj)
+        else:
+            coll.collection_objects[list(coll.objects).index(obj)].light_linking.link_state = before
+    if before is not None:
+        del record[light_obj.name]
+        if not len(record):
+            del obj[LINK_RECORD]
 
 
 def _exclude_receiver(light_obj, obj, created: list) -> None:
@@ -405,6 +548,15 @@ def _exclude_receiver(light_obj, obj, created: list) -> None:
         if coll not in created and coll.users == 0:
             created.append(coll)
         light_obj.light_linking.receiver_collection = coll
+    record = obj.get(LINK_RECORD)
+    if record is None:
+        obj[LINK_RECORD] = {}
+        record = obj[LINK_RECORD]
+    if light_obj.name not in record:   # the state to restore, taken once (a rebuild must not record our own)
+        if obj.name in coll.objects:
+            record[light_obj.name] = coll.collection_objects[list(coll.objects).index(obj)].light_linking.link_state
+        else:
+            record[light_obj.name] = "ABSENT"
     if obj.name not in coll.objects:
         coll.objects.link(obj)
     i = list(coll.objects).index(obj)
@@ -421,48 +573,87 @@ def _update_light_linking(scene, obj, modeled: list, mode: str, created: list) -
             _exclude_receiver(lo, obj, created)
 
 
+def needs_light_exclusion(obj) -> bool:
+    """Whether a slot of ``obj`` holds an Exact Key Lights material (the one mode that excludes the object)."""
+    return any(slot.material is not None and slot.material.get("nbtf_mode") == "key_lights"
+               for slot in obj.material_slots)
+
+
+def release_light_linking(obj) -> int:
+    """Remove every light-linking exclusion this add-on made for ``obj``; return how many lights it touched.
+
+    Called when the BTF material is removed or replaced (``nbtf.remove_material``, and the handler in
+    ``handlers.py`` when a slot's material is swapped by hand), so the object gets its lights back."""
+    touched = 0
+    for lo in bpy.data.objects:
+        if lo.type != "LIGHT":
+            continue
+        coll = lo.light_linking.receiver_collection
+        record = obj.get(LINK_RECORD)
+        ours = coll is not None and coll.name.startswith(RECEIVER_PREFIX) and obj.name in coll.objects
+        if ours or (record is not None and lo.name in record):
+            _unlink_receiver(lo, obj)
+            touched += 1
+    if LINK_RECORD in obj:
+        del obj[LINK_RECORD]
+    return touched
+
+
 def world_suns(scene, count: int) -> list[tuple[np.ndarray, np.ndarray]]:
-    """The world as at most ``count`` suns: [(world direction towards the light, colour x irradiance (3,))].
+    """The world as at most ``count`` suns over the whole sphere: [(world direction towards the light,
+    colour x irradiance (3,))].
 
-    Supported: a world whose output is a Background node with an unlinked Strength and either
-
-    * an unlinked Color (constant radiance ``L = colour x strength``): the fixed directions and
-      solid-angle weights ``w_j`` of ``osl.generator.world_directions_constant`` (cosine-weighted
-      around +Z) give suns of irradiance ``L w_j``;
-    * an Environment Texture (equirectangular, its Vector unlinked) feeding Color: the image's
-      luminance is importance-sampled at build time (``osl.generator.world_directions_image``) and
-      each chosen pixel becomes a sun of irradiance ``radiance x strength x w_j``.
-
-    Anything else raises :class:`MaterialError`.
+    * A Background node with Color and Strength unconnected (constant radiance ``L = colour x strength``):
+      the Fibonacci sphere of ``osl.generator.world_directions_constant`` (suns of irradiance ``L w_j``).
+    * A Background whose Color is an equirectangular Environment Texture (its Vector unconnected) and
+      whose Strength is unconnected: the image's luminance is importance-sampled
+      (``osl.generator.world_directions_image``), each chosen pixel a sun of ``radiance x strength x w_j``.
+    * Any other world node tree (Sky Texture, Mapping, mixes, ...): Cycles renders it once to a small
+      equirectangular image (``world_capture.capture_world``), which is importance-sampled the same way.
     """
     world = scene.world
-    if world is None or world.node_tree is None:
-        raise MaterialError("world_directions needs a world with a Background node (the scene has no world)")
+    if world is None:
+        raise MaterialError("world_directions needs a world (the scene has no world): add one, or set World "
+                            "Directions to 0")
     nt = world.node_tree
-    outs = [nd for nd in nt.nodes if nd.bl_idname == "ShaderNodeOutputWorld" and nd.inputs["Surface"].is_linked]
-    out = next((nd for nd in outs if nd.is_active_output), outs[0] if outs else None)
-    if out is None:
-        raise MaterialError("world_directions: the world's output is not connected")
-    bg = out.inputs["Surface"].links[0].from_node
-    if bg.bl_idname != "ShaderNodeBackground":
-        raise MaterialError(f"world_directions supports a Background node feeding the world output, "
-                            f"not {bg.bl_idname}")
-    if bg.inputs["Strength"].is_linked:
-        raise MaterialError("world_directions needs the Background Strength unconnected")
-    strength = float(bg.inputs["Strength"].default_value)
-    if not bg.inputs["Color"].is_linked:
-        radiance = np.array(tuple(bg.inputs["Color"].default_value)[:3], np.float64) * strength
+    bg = None
+    if nt is not None:
+        outs = [nd for nd in nt.nodes if nd.bl_idname == "ShaderNodeOutputWorld" and nd.inputs["Surface"].is_linked]
+        out = next((nd for nd in outs if nd.is_active_output), outs[0] if outs else None)
+        if out is None:
+            raise MaterialError("world_directions: the world's output is not connected (the world is black); set "
+                                "World Directions to 0")
+        bg = out.inputs["Surface"].links[0].from_node
+        if bg.bl_idname != "ShaderNodeBackground" or bg.inputs["Strength"].is_linked:
+            bg = None
+    if bg is not None and not bg.inputs["Color"].is_linked:
+        radiance = np.array(tuple(bg.inputs["Color"].default_value)[:3], np.float64) * \
+            float(bg.inputs["Strength"].default_value)
         dirs, weights = generator.world_directions_constant(count)
         return [(d, radiance * w) for d, w in zip(dirs, weights)]
-    env = bg.inputs["Color"].links[0].from_node
-    if env.bl_idname != "ShaderNodeTexEnvironment" or env.projection != "EQUIRECTANGULAR" \
-            or env.inputs["Vector"].is_linked or env.image is None:
-        raise MaterialError("world_directions supports a constant world colour or an equirectangular "
-                            "Environment Texture (with an image, Vector unconnected) feeding the Background "
-                            f"Color, not {env.bl_idname}")
-    rgb = _image_linear_rgb(env.image)
+    env = bg.inputs["Color"].links[0].from_node if bg is not None else None
+    if env is not None and env.bl_idname == "ShaderNodeTexEnvironment" and env.projection == "EQUIRECTANGULAR" \
+            and not env.inputs["Vector"].is_linked and env.image is not None and not env.mute:
+        rgb = _image_linear_rgb(env.image)   # exact: the image itself, not a render of it
+        strength = float(bg.inputs["Strength"].default_value)
+    else:
+        from . import world_capture  # noqa: PLC0415
+
+        rgb, strength = world_capture.capture_world(world), 1.0
     dirs, weights, radiance = generator.world_directions_image(rgb, count)
     return [(d, r * strength * w) for d, w, r in zip(dirs, weights, radiance)]
+
+
+def world_fingerprint(world) -> str:
+    from .world_capture import world_fingerprint as fingerprint  # noqa: PLC0415
+
+    return fingerprint(world)
+
+
+def world_changed(mat, scene) -> bool:
+    """Whether the world differs from the one ``mat``'s world directions were computed from."""
+    return bool(mat.get("nbtf_world_directions")) and \
+        mat.get("nbtf_world_fingerprint", "") != world_fingerprint(scene.world)
 
 
 def _image_linear_rgb(img) -> np.ndarray:
@@ -522,7 +713,8 @@ def _closure_shader_source(asset) -> str:
     try:
         return closure_shader.generate_closure_shader(
             asset.lobe_decoder, closure_shader.ClosureShaderOptions(shader_name=f"nbtf_{asset.name}_closures",
-                                                                    asset_name=asset.name))
+                                                                    asset_name=asset.name,
+                                                                    view_fade=fade_limits(asset.sampling)[1]))
     except ValueError as exc:
         raise MaterialError(f"cannot generate the closure shader: {exc}") from exc
 
@@ -616,6 +808,10 @@ def build_material(asset, obj, lights=None, mode: str | None = None, representat
     check_simplify(scene)
     if not (math.isfinite(float(ambient_strength)) and math.isfinite(float(rotation))):
         raise MaterialError("ambient_strength and rotation must be finite")
+    if mode == "key_closure" and float(ambient_strength) != 0.0:
+        raise MaterialError("key_closure mode has no ambient term: Cycles lights its key closure with the world and "
+                            "bounce light itself (an ambient would count the world twice); ambient_strength is for "
+                            "mode='key_lights'")
     if not (isinstance(area_samples, int) and 1 <= area_samples <= generator.MAX_AREA_SAMPLES):
         raise MaterialError(f"area_samples must be an integer 1..{generator.MAX_AREA_SAMPLES}")
     if not (isinstance(world_directions, int) and 0 <= world_directions <= MAX_WORLD_DIRECTIONS):
@@ -639,10 +835,12 @@ def build_material(asset, obj, lights=None, mode: str | None = None, representat
     if representation == "pca":
         created: list = []
         try:
-            return pca_nodes.build_pca_material(asset, obj, lights, mode=mode, scene=scene, uv_scale=scale,
-                                                uv_map=uv_name, rotation=rotation, ambient_strength=ambient_strength,
-                                                basis=pca[1], created=created, area_samples=area_samples,
-                                                world=suns, slot=slot)
+            mat = pca_nodes.build_pca_material(asset, obj, lights, mode=mode, scene=scene, uv_scale=scale,
+                                               uv_map=uv_name, rotation=rotation, ambient_strength=ambient_strength,
+                                               basis=pca[1], created=created, area_samples=area_samples,
+                                               world=suns, slot=slot)
+            record_mapping(mat, asset, obj, scale)
+            return mat
         except Exception:
             _remove_created(created)
             raise
@@ -662,9 +860,11 @@ def build_material(asset, obj, lights=None, mode: str | None = None, representat
 
     created = []
     try:
-        return _build_neural(asset, obj, lights, mode, scene, source, scale, uv_name, shadows, ambient_strength,
-                             rotation, interpolation, created, image_dir, pca=pca, suns=suns,
-                             area_samples=area_samples, slot=slot)
+        mat = _build_neural(asset, obj, lights, mode, scene, source, scale, uv_name, shadows, ambient_strength,
+                            rotation, interpolation, created, image_dir, pca=pca, suns=suns,
+                            area_samples=area_samples, slot=slot)
+        record_mapping(mat, asset, obj, scale)
+        return mat
     except Exception:
         _remove_created(created)
         raise
@@ -701,6 +901,7 @@ def _build_closure_material(asset, obj, representation, fallback_asset, scene, r
         mat["nbtf_lights"] = []
         mat["nbtf_world_directions"] = 0
         mat["nbtf_representation"] = "both"
+        record_mapping(mat, asset, obj, scale)
         mat[SWITCH_PROP] = 0.0     # the key first: set_representation switches only a two-back-end material
         _switch_ui(mat)
         set_representation(mat, 1.0 if representation == "pca" else 0.0)
@@ -759,6 +960,7 @@ def _base_nodes(nt, uv_name: str, scale, rotation):
     uv.uv_map = uv_name
     uv.location = (-900, 0)
     mapping = nt.nodes.new("ShaderNodeMapping")
+    mapping.name = MAPPING_NODE
     mapping.vector_type = "POINT"
     mapping.inputs["Scale"].default_value = (scale[0], scale[1], 1.0)
     mapping.inputs["Rotation"].default_value = (0.0, 0.0, float(rotation))
@@ -916,9 +1118,18 @@ def _build_neural(asset, obj, lights, mode, scene, source, scale, uv_name, shado
     nt.links.new(tangent.outputs["Tangent"], script.inputs["Tangent"])
     nt.links.new(_bitangent_node(nt, uv_name).outputs["Normal"], script.inputs["Bitangent"])
     script.inputs["Rotation"].default_value = float(rotation)
-    script.inputs["AmbientStrength"].default_value = float(ambient_strength)
+    if "AmbientStrength" in script.inputs:    # key_lights: the ambient diffuse of the texel's albedo
+        script.inputs["AmbientStrength"].default_value = float(ambient_strength)
+        albedo = ambient_albedo(asset, ambient_strength)
+        if albedo is not None:
+            img = _ensure_image(albedo_image_name(asset), _rgba(albedo), created, image_dir)
+            node = _texture_node(nt, mapping, img, interpolation, y - 560, "NBTF Albedo")
+            nt.links.new(node.outputs["Color"], script.inputs["Albedo"])
     if "Shadows" in script.inputs:
         script.inputs["Shadows"].default_value = bool(shadows)
+    if "BumpMapCorrection" in script.inputs:   # Cycles' bump terminator softening: the material's own setting
+        _add_driver(script.inputs["BumpMapCorrection"], "default_value", -1,
+                    [("v", mat, "MATERIAL", "cycles.use_bump_map_correction")], None)
     for i, lo in enumerate(lights):
         _drive_light(script, i, lo)
     for j, (direction, color) in enumerate(suns):
@@ -933,8 +1144,11 @@ def _build_neural(asset, obj, lights, mode, scene, source, scale, uv_name, shado
 
         pca_asset, (grid, n) = pca
         group = pca_nodes.build_pca_group(pca_asset, lights, mode, scale, uv_name, rotation, grid, n, created,
-                                          area_samples=area_samples, n_world=len(suns))
-        gnode = pca_nodes.add_group_node(nt, group, lights, rotation, ambient_strength, location=(300, -500))
+                                          area_samples=area_samples, n_world=len(suns),
+                                          albedo=ambient_albedo(pca_asset, ambient_strength)
+                                          if mode == "key_lights" else None)
+        gnode = pca_nodes.add_group_node(nt, group, lights, rotation, ambient_strength, location=(300, -500),
+                                         uv_scale=scale)
         for j, (direction, color) in enumerate(suns):
             _set_world_sun(gnode, len(lights) + j, direction, color)
         switch = nt.nodes.new("ShaderNodeValue")
@@ -961,6 +1175,7 @@ def _build_neural(asset, obj, lights, mode, scene, source, scale, uv_name, shado
     mat["nbtf_mode"] = mode
     mat["nbtf_lights"] = [lo.name for lo in lights]
     mat["nbtf_world_directions"] = len(suns)
+    mat["nbtf_world_fingerprint"] = world_fingerprint(scene.world) if suns else ""
 
     _assign_slot(obj, mat, slot)
     _update_light_linking(scene, obj, lights, mode, created)

@@ -2,7 +2,7 @@
 """The Neural BTF operators (thin: the work is in trainer/, runner.py, material.py, library.py).
 
 idnames are part of the contract: nbtf.import_btf, nbtf.train, nbtf.cancel_training,
-nbtf.load_asset, nbtf.build_material, nbtf.update_lights, nbtf.save_to_library,
+nbtf.load_asset, nbtf.build_material, nbtf.update_lights, nbtf.remove_material, nbtf.save_to_library,
 nbtf.apply_from_library. Every failure is reported with ``self.report({'ERROR'}, ...)``
 and returns {'CANCELLED'} before anything in the scene changed.
 """
@@ -16,13 +16,19 @@ import bpy
 from bpy_extras.io_utils import ImportHelper
 
 from ..trainer.errors import NBTFError
-from . import library, preferences, presets, properties, runner, timers
+from . import build_notes, library, paths, preferences, presets, properties, runner, timers
 
 SUPPORTED_GLOB = "*.btf;*.zip;*.binary;btf.json"
 USER_ERRORS = (NBTFError, OSError, ValueError, RuntimeError)  # MaterialError is a RuntimeError
 
 
 # -- helpers (no operator state) ----------------------------------------------------------------
+def abspath(path: str, what: str = "path") -> str:
+    """``path`` made absolute against the saved .blend (``paths.resolve``: a ``//`` path in an unsaved file is
+    refused with a clear message, where ``bpy.path.abspath`` would make it relative to the working directory)."""
+    return paths.resolve(path, bpy.data.filepath, what)
+
+
 def settings_material(context):
     """The material the Neural BTF panel edits: the Properties editor's, else the active object's."""
     material = getattr(context, "material", None)
@@ -60,16 +66,14 @@ SYNTHETIC_ITEMS = [
     ("lambert", "Synthetic Lambert", "A 32 x 32 Lambertian texture (the simplest check)"),
 ]
 SYNTHETIC_SIZE, SYNTHETIC_SAMPLING = 32, "ubo2014:every=3"
+SYNTHETIC_TEXEL_MM = 2.0   # trainer.synth.SAMPLE_TEXEL_MM: one 32-texel tile is 6.4 cm, the weave shows on a 2 m cube
 
 
 def synthetic_folder(context) -> str:
-    """Where synthetic sources are written: the extension's user folder, else the library, else temp."""
-    try:
-        return bpy.utils.extension_path_user(preferences.ADDON_PACKAGE, path="synthetic", create=True)
-    except ValueError:  # not installed as an extension (scripts, tests)
-        pass
-    folder = preferences.library_folder(context) or bpy.app.tempdir or os.path.expanduser("~")
-    return os.path.join(folder, "synthetic")
+    """Where synthetic sources are written: ``synthetic`` in the visible work folder (``preferences.work_folder``:
+    the preference, else next to the saved .blend, else in the home folder), so the artist can find them and
+    the assets trained next to them."""
+    return os.path.join(preferences.work_folder(context), "synthetic")
 
 
 def synthetic_source(material: str, folder: str) -> str:
@@ -78,13 +82,24 @@ def synthetic_source(material: str, folder: str) -> str:
     from ..trainer.sampling import parse_spec  # noqa: PLC0415
     from ..trainer.synth import make_synthetic  # noqa: PLC0415
     path = os.path.join(folder, f"synthetic_{material}_{SYNTHETIC_SIZE}.btf")
+    if os.path.isfile(path) and _texel_size_of(path) != SYNTHETIC_TEXEL_MM:
+        os.remove(path)   # written by an earlier version (0.1 mm texels): write it again
     if not os.path.isfile(path):
         os.makedirs(folder, exist_ok=True)
-        ds = make_synthetic(material, SYNTHETIC_SIZE, parse_spec(SYNTHETIC_SAMPLING), seed=0)
+        ds = make_synthetic(material, SYNTHETIC_SIZE, parse_spec(SYNTHETIC_SAMPLING), seed=0,
+                            texel_size_mm=SYNTHETIC_TEXEL_MM)
         tmp = path + ".tmp"
         write_btf(ds, tmp, "dfmf")
         os.replace(tmp, path)
     return path
+
+
+def _texel_size_of(path: str):
+    from ..trainer.formats import open_btf  # noqa: PLC0415
+    try:
+        return open_btf(path).texel_size_mm
+    except (NBTFError, OSError, ValueError):
+        return None
 
 
 def read_asset(path: str):
@@ -92,9 +107,19 @@ def read_asset(path: str):
     return _read(asset_folder(path))
 
 
+def settings_asset(settings, fallback: bool = False):
+    """The settings' asset (or PCA fallback asset): its folder, else the copy a library material carries
+    (``library.embedded_asset``: Save to Library embeds it, so the material needs no ``.nbtf`` folder)."""
+    path = settings.fallback_asset_path if fallback else settings.asset_path
+    if os.path.isdir(asset_folder(path)) or settings.id_data is None:
+        return read_asset(path)
+    asset = library.embedded_asset(settings.id_data, fallback=fallback)
+    return asset if asset is not None else read_asset(path)   # the folder's own error
+
+
 def asset_folder(path: str) -> str:
     """The asset folder for a path the user picked (the folder itself or a file inside it, e.g. manifest.json)."""
-    p = pathlib.Path(bpy.path.abspath(path))
+    p = pathlib.Path(abspath(path, "asset"))
     if p.is_file():
         p = p.parent
     return str(p)
@@ -107,8 +132,12 @@ def describe_asset_into(settings, path: str):
     settings.asset_summary = f"{asset.method}, k = {k}, {asset.width} x {asset.height} texels"
     if asset.method == "neural":
         settings.asset_summary += ", closures" if asset.lobe_decoder is not None else ", no closures"
+    from ..trainer.asset import summary_line  # noqa: PLC0415
+    settings.asset_numbers = summary_line(asset)   # "1.2 MiB stored, 38 x smaller, held-out 31.2 dB"
     if asset.texel_size_mm:
         settings.texel_size_mm = asset.texel_size_mm
+    from .material import physical_tile_size  # noqa: PLC0415
+    settings.tile_size = physical_tile_size(asset)   # 0 (unknown): Build picks one repeat per UV unit
     settings.representation = "NEURAL" if asset.method == "neural" else "PCA"
     return asset
 
@@ -136,23 +165,31 @@ def modeled_lights(scene, settings, lighting_mode: str | None = None) -> list:
     return lights[:settings.max_lights]
 
 
-def training_output(settings, context) -> str:
-    """Where Train writes the asset: next to the source, else in the library folder, else in the temp folder.
+def training_output(settings, context, method: str | None = None) -> str:
+    """Where Train writes the asset: next to the source, else in the work folder (``preferences.work_folder``).
 
     The name carries the method and the preset (``fabric_neural_balanced.nbtf``), so training the PCA
     fallback never overwrites the neural asset of the same source."""
-    src = pathlib.Path(bpy.path.abspath(settings.source_path))
+    src = pathlib.Path(abspath(settings.source_path, "BTF source"))
     if src.name == "btf.json":
         src = src.parent
-    method = properties.REPRESENTATION_ARGUMENT[settings.representation]
+    method = method or properties.REPRESENTATION_ARGUMENT[settings.representation]
     name = f"{bpy.path.clean_name(src.stem)}_{method}_{settings.preset.lower()}.nbtf"
-    for folder in (src.parent, preferences.library_folder(context), bpy.app.tempdir or ""):
-        if folder and os.path.isdir(folder) and os.access(folder, os.W_OK):
-            return str(pathlib.Path(folder) / name)
-    return str(pathlib.Path(os.path.expanduser("~")) / name)
+    if os.path.isdir(src.parent) and os.access(src.parent, os.W_OK):
+        return str(src.parent / name)
+    folder = preferences.work_folder(context)
+    if not paths.writable_dir(folder):
+        raise paths.PathError(f"{src.parent} and the work folder {folder} are not writable: choose a Work Folder "
+                              "in the add-on preferences")
+    return str(pathlib.Path(folder) / name)
 
 
-def _uv_scale(material_mod, asset, obj, scale: float):
+def _uv_scale(material_mod, asset, obj, scale: float, tile: float = 0.0):
+    """The Mapping scale of a build: ``tile`` scene units per repeat on ``obj`` if set, else the asset's physical
+    size times ``scale`` (None: the builder's default)."""
+    length = material_mod.uv_length(obj) if tile > 0 else 0.0
+    if length:
+        return (length / tile, length / (tile * asset.height / asset.width))
     if abs(scale - 1.0) < 1e-9:
         return None
     base = material_mod._uv_scale(asset, obj, None)
@@ -181,10 +218,10 @@ def resolve_assets(settings, primary=None):
     material.build_material ("is a pca asset").
     """
     if primary is None and settings.asset_path:
-        primary = read_asset(settings.asset_path)
+        primary = settings_asset(settings)
     fallback = None
     if settings.fallback_asset_path:
-        fallback = read_asset(settings.fallback_asset_path)
+        fallback = settings_asset(settings, fallback=True)
         if fallback.method != "pca":
             raise ValueError(f"the fallback asset {fallback.name!r} is a {fallback.method} asset; the fallback "
                              "must be a PCA asset")
@@ -214,7 +251,7 @@ def build_for(context, obj, settings, slot: int | None = None):
     """
     from . import material as material_mod  # noqa: PLC0415
     mode = properties.MODE_ARGUMENT[settings.lighting_mode]
-    primary = read_asset(settings.asset_path) if settings.asset_path else None
+    primary = settings_asset(settings) if settings.asset_path else None
     if mode == material_mod.CLOSURE_MODE and primary is not None and primary.method == "neural":
         # one material, OSL closures and the closure node group; Representation PCA shows the node group
         asset, fallback, lights, world = primary, None, None, 0
@@ -229,9 +266,17 @@ def build_for(context, obj, settings, slot: int | None = None):
                                       scene=context.scene, fallback_asset=fallback,
                                       area_samples=settings.area_samples, world_directions=world,
                                       other_slots="exclude" if settings.exclude_whole_object else "refuse",
-                                      uv_scale=_uv_scale(material_mod, asset, obj, settings.mapping_scale))
+                                      uv_scale=_uv_scale(material_mod, asset, obj, settings.mapping_scale,
+                                                         settings.tile_size))
+    if settings.id_data != mat and mat.nbtf.tile_size > 0:   # the settings show the tile size that was built
+        settings.tile_size = mat.nbtf.tile_size
     properties.apply_representation(mat, settings.representation)
     return mat
+
+
+def scene_state(scene) -> build_notes.SceneState:
+    from .material import osl_runs_on  # noqa: PLC0415
+    return build_notes.SceneState(scene.render.engine, bool(scene.cycles.shading_system), osl_runs_on(scene))
 
 
 def describe_build(material) -> str:
@@ -291,7 +336,10 @@ class NBTF_OT_import_btf(bpy.types.Operator, ImportHelper):
             if self.synthetic != "NONE":
                 path = synthetic_source(self.synthetic, synthetic_folder(context))
             else:
-                path = bpy.path.abspath(self.filepath)
+                path = abspath(self.filepath, "BTF file")
+                if os.path.isdir(path) and not os.path.isfile(os.path.join(path, "btf.json")):
+                    raise paths.PathError(f"{path} is a folder without btf.json: choose a BTF file (.btf, .zip, "
+                                          ".binary) or an image folder's btf.json")
             meta = describe_source(path)
         except USER_ERRORS as exc:
             return _fail(self, str(exc))
@@ -328,7 +376,11 @@ class NBTF_OT_train(bpy.types.Operator):
     def execute(self, context):
         material = settings_material(context)
         s = material.nbtf
-        src = bpy.path.abspath(s.source_path)
+        try:
+            src = abspath(s.source_path, "BTF source")
+            out = training_output(s, context)
+        except paths.PathError as exc:
+            return _fail(self, str(exc), s)
         if not os.path.exists(src):
             return _fail(self, f"{src}: BTF source not found", s)
         crop = s.crop()
@@ -336,18 +388,30 @@ class NBTF_OT_train(bpy.types.Operator):
             return _fail(self, f"Crop {crop[0]},{crop[1]} + {crop[2]} x {crop[3]} lies outside the "
                                f"{s.source_width} x {s.source_height} source", s)
         python, _why = preferences.trainer_python(context)
-        out = training_output(s, context)
         options = {"method": properties.REPRESENTATION_ARGUMENT[s.representation], "crop": crop,
                    "seed": s.seed, "overwrite": True}
+        label = presets.PRESETS[s.preset]["label"]
         try:
             cmd = runner.fit_command(python, src, out, presets.PRESETS[s.preset], options)
+            fallback = None
+            if options["method"] == "neural" and s.train_fallback:   # one click: the neural asset, then its fallback
+                pca_out = training_output(s, context, method="pca")
+                fallback = (runner.fit_command(python, src, pca_out, presets.PRESETS[s.preset],
+                                               {**options, "method": "pca"}), pca_out)
         except USER_ERRORS as exc:
             return _fail(self, f"Cannot start the trainer: {exc}", s)
-        return _start_trainer(self, context, material, cmd, out, f"Training ({presets.PRESETS[s.preset]['label']})")
+        result = _start_trainer(self, context, material, cmd, out, f"Training ({label})")
+        if fallback is not None and result == {"FINISHED"}:
+            def then(mat, cmd=fallback[0], pca_out=fallback[1]):
+                start_trainer(bpy.context, mat, cmd, pca_out, f"Training the PCA fallback ({label})", "fallback")
+            timers.then(material, then)
+        return result
 
 
-def _start_trainer(op, context, material, cmd, out, what: str) -> set[str]:
-    """Start ``cmd`` (a trainer command writing ``out``) as the material's background job."""
+def start_trainer(context, material, cmd, out, what: str, role: str = "main"):
+    """Start ``cmd`` (a trainer command writing ``out``) as the material's background job; return the runner.
+
+    ``role`` "fallback": the finished asset becomes the material's PCA fallback (timers.apply_state)."""
     s = material.nbtf
     prefs = preferences.preferences(context)
     hang = prefs.hang_timeout_s if prefs is not None else runner.DEFAULT_HANG_TIMEOUT_S
@@ -355,16 +419,25 @@ def _start_trainer(op, context, material, cmd, out, what: str) -> set[str]:
     root = str(preferences.EXTENSION_ROOT)
     env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     env.setdefault("PYTHONUNBUFFERED", "1")
-    try:
-        trainer = runner.TrainerRunner(cmd, cwd=root, env=env, hang_timeout_s=hang, expected_asset=out).start()
-    except USER_ERRORS as exc:
-        return _fail(op, f"Cannot start the trainer: {exc}", s)
+    trainer = runner.TrainerRunner(cmd, cwd=root, env=env, hang_timeout_s=hang, expected_asset=out).start()
+    trainer.role = role
     timers.track(material, trainer)
     s.training_state = "RUNNING"
     s.training_progress = 0.0
     s.training_eta_s = -1.0
     s.training_loss = -1.0
+    s.training_psnr_db = -1.0
     s.set_status(f"{what} -> {out}")
+    return trainer
+
+
+def _start_trainer(op, context, material, cmd, out, what: str) -> set[str]:
+    """Start ``cmd`` for an operator: its failure reported, nothing changed."""
+    s = material.nbtf
+    try:
+        trainer = start_trainer(context, material, cmd, out, what)
+    except USER_ERRORS as exc:
+        return _fail(op, f"Cannot start the trainer: {exc}", s)
     op.report({"INFO"}, f"Neural BTF: {what.lower()} started (pid {trainer.pid})")
     return {"FINISHED"}
 
@@ -396,13 +469,13 @@ class NBTF_OT_fit_lobes(bpy.types.Operator):
     def execute(self, context):
         material = settings_material(context)
         s = material.nbtf
-        src = bpy.path.abspath(s.source_path)
-        if not os.path.exists(src):
-            return _fail(self, f"{src}: BTF source not found", s)
         try:
+            src = abspath(s.source_path, "BTF source")
             asset = read_asset(s.asset_path)
         except USER_ERRORS as exc:
             return _fail(self, str(exc), s)
+        if not os.path.exists(src):
+            return _fail(self, f"{src}: BTF source not found", s)
         if asset.method != "neural":
             return _fail(self, f"asset {asset.name!r} is a {asset.method} asset: closures need a neural asset", s)
         python, _why = preferences.trainer_python(context)
@@ -532,22 +605,23 @@ class NBTF_OT_build_material(bpy.types.Operator):
     def execute(self, context):
         obj = context.object
         source = settings_material(context)
+        before = scene_state(context.scene)
         try:
             built = build_for(context, obj, source.nbtf, slot=None if self.slot < 0 else self.slot)
         except USER_ERRORS as exc:
             return _fail(self, f"Cannot build the material: {exc}", source.nbtf)
         if built != source:
             properties.copy_settings(source.nbtf, built.nbtf)
-        if built.get("nbtf_mode") == "closure":
-            from . import panels  # noqa: PLC0415
-
-            built.nbtf.set_status(f"Built {built.name} (closures, lit like any material; "
-                                  f"{panels.backend_line(context.scene)})")
+        mode, rep = built.get("nbtf_mode"), str(built.get("nbtf_representation", "neural"))
+        note, level = build_notes.build_note(mode, rep, before, scene_state(context.scene),
+                                             shows_pca=built.nbtf.representation == "PCA")
+        if mode == "closure":
+            what = "closures, lit like any material"
         else:
             n = len(modeled_lights(context.scene, built.nbtf))
-            built.nbtf.set_status(f"Built {built.name} ({describe_build(built)}, {n} modeled light"
-                                  f"{'s' if n != 1 else ''})")
-        self.report({"INFO"}, built.nbtf.status)
+            what = f"{describe_build(built)}, {n} modeled light{'s' if n != 1 else ''}"
+        built.nbtf.set_status(f"Built {built.name} ({what}); {note}", level)
+        self.report({"WARNING"} if level == "WARNING" else {"INFO"}, built.nbtf.status)
         return {"FINISHED"}
 
 
@@ -574,11 +648,73 @@ class NBTF_OT_update_lights(bpy.types.Operator):
         return {"FINISHED"}
 
 
+class NBTF_OT_remove_material(bpy.types.Operator):
+    """Remove the BTF material from the active slot (or replace it by a Principled BSDF) and give the object
+    back the lights that Exact Key Lights excluded it from"""
+    bl_idname = "nbtf.remove_material"
+    bl_label = "Remove BTF Material"
+    bl_options = {"REGISTER", "UNDO"}
+
+    replace: bpy.props.BoolProperty(name="Replace by Principled BSDF", default=True,
+                                    description="Put a new Principled BSDF material in the slot (off: empty it)")
+
+    @classmethod
+    def poll(cls, context):
+        obj = _mesh_object(context)
+        if obj is None or obj.active_material is None or "nbtf_mode" not in obj.active_material:
+            cls.poll_message_set("The active slot holds no built BTF material")
+            return False
+        return True
+
+    def execute(self, context):
+        from .material import needs_light_exclusion, release_light_linking  # noqa: PLC0415
+        obj = context.object
+        old = obj.active_material
+        new = None
+        if self.replace:
+            new = bpy.data.materials.new(f"{old.name} Principled")
+            if new.node_tree is None:   # Blender < 5: no node tree until use_nodes
+                new.use_nodes = True
+        obj.material_slots[obj.active_material_index].material = new
+        restored = 0 if needs_light_exclusion(obj) else release_light_linking(obj)
+        text = f"Removed {old.name} from {obj.name}"
+        if restored:
+            text += f"; light linking restored for {restored} light{'s' if restored != 1 else ''}"
+        self.report({"INFO"}, f"Neural BTF: {text}")
+        if new is not None:
+            new.nbtf.set_status(text)
+        return {"FINISHED"}
+
+
+IF_EXISTS_ITEMS = [
+    ("ASK", "Ask", "Refuse to save over a material of the same name in the library"),
+    ("RENAME", "Save as New", "Save under a free name (NAME 2, NAME 3, ...)"),
+    ("REPLACE", "Replace", "Replace the library's material of the same name"),
+]
+
+
 class NBTF_OT_save_to_library(bpy.types.Operator):
-    """Save this material (images packed, shader internal, with a preview) to the material library"""
+    """Save this material to the material library: self-contained (maps packed, the asset embedded, shader
+    internal), with tags, a catalog and a rendered preview"""
     bl_idname = "nbtf.save_to_library"
     bl_label = "Save to Library"
     bl_options = {"REGISTER"}
+
+    asset_name: bpy.props.StringProperty(name="Name", options={"SKIP_SAVE"},
+                                         description="Name of the library material (empty: the material's)")
+    tags: bpy.props.StringProperty(
+        name="Tags", options={"SKIP_SAVE"},
+        description="Comma-separated tags (e.g. 'Fabric, Blue'); the first names the catalog. The lighting mode "
+                    "is always a tag")
+    catalog: bpy.props.StringProperty(
+        name="Catalog", options={"SKIP_SAVE"},
+        description="Asset Browser catalog path (empty: Neural BTF/<first tag>, else Neural BTF/<lighting mode>)")
+    if_exists: bpy.props.EnumProperty(name="If It Exists", items=IF_EXISTS_ITEMS, default="ASK",
+                                      options={"SKIP_SAVE"},
+                                      description="What to do when the library holds a material of that name")
+    render_preview: bpy.props.BoolProperty(
+        name="Render Preview", default=True, options={"SKIP_SAVE"},
+        description="Render a small Cycles shader ball as the asset's preview (a few seconds)")
 
     @classmethod
     def poll(cls, context):
@@ -590,17 +726,31 @@ class NBTF_OT_save_to_library(bpy.types.Operator):
             return False
         return True
 
+    def _target(self, context):
+        material = settings_material(context)
+        return library.library_file(preferences.library_folder(context), self.asset_name or material.name)
+
+    def invoke(self, context, event):
+        if self._target(context).exists():   # ask: replace, or save as new
+            self.if_exists = "RENAME"
+            return context.window_manager.invoke_props_dialog(self, title="Save to Library")
+        return self.execute(context)
+
+    def draw(self, context):
+        layout = self.layout
+        target = self._target(context)
+        if target.exists():
+            layout.label(text=f"{target.name} is already in the library", icon="ERROR")
+            layout.prop(self, "if_exists", expand=True)
+        layout.prop(self, "tags")
+        layout.prop(self, "catalog")
+
     def execute(self, context):
         material = settings_material(context)
-        preview = None
-        if material.nbtf.asset_path:
-            try:
-                import numpy as np  # noqa: PLC0415
-                preview = np.exp(read_asset(material.nbtf.asset_path).whitening.mean)
-            except Exception:  # noqa: BLE001 (the preview falls back to the material's own images)
-                preview = None
         try:
-            path = library.save_material(material, preferences.library_folder(context), preview_rgb=preview)
+            path = library.save_material(material, preferences.library_folder(context), name=self.asset_name,
+                                         tags=library.parse_tags(self.tags), catalog=self.catalog,
+                                         if_exists=self.if_exists, preview=self.render_preview)
         except USER_ERRORS as exc:
             return _fail(self, f"Cannot save to the library: {exc}", material.nbtf)
         material.nbtf.set_status(f"Saved to library: {path}")
@@ -616,8 +766,73 @@ def _library_items(_self, context):
     return _library_items.cache
 
 
+def _rebuild_in_place(context, obj, material, slot: int):
+    """Rebuild ``material`` (a library copy) on ``obj``'s ``slot`` from the asset it carries, under its own name.
+
+    The builder writes the material named after the asset (``NBTF <asset>``); a copy renamed on append
+    (``NBTF velvet.001``) takes that name for the build while the other material of that name steps aside."""
+    target = f"NBTF {material.get('nbtf_asset', '')}"
+    own = material.name
+    other = bpy.data.materials.get(target) if own != target else None
+    if other is not None:
+        other.name = target + " (aside)"
+    material.name = target
+    try:
+        built = build_for(context, obj, material.nbtf, slot=slot)
+    finally:
+        material.name = own
+        if other is not None:
+            other.name = target
+    return built
+
+
+def adapt_material(context, obj, material, scene=None) -> tuple[str, str]:
+    """Fit a library copy on ``obj`` to that object and scene; return (status line, level).
+
+    The tile size is kept and the mapping rescaled to ``obj``'s UV density. Closure mode needs nothing
+    else (Cycles lights it); the exact key-light modes rebuild from the asset the material carries, so
+    their drivers and light linking bind this scene's lights (with no light in the scene, the saved
+    values stay until Update Lights). Never raises: a failure is the returned warning."""
+    from . import bpy_env  # noqa: PLC0415
+    from . import material as material_mod  # noqa: PLC0415
+    scene = scene or context.scene
+    material.pop(library.PENDING_PROP, None)
+    if material.asset_data is not None:   # a local copy: not an asset of this file
+        material.asset_clear()
+    material.use_fake_user = False
+    s = material.nbtf
+    mode = material.get("nbtf_mode")
+    slot = next((i for i, sl in enumerate(obj.material_slots) if sl.material == material), None)
+    level = "INFO"
+    try:
+        kind = "KEY_CLOSURE" if mode == "key_closure" else "KEY_LIGHTS"
+        if mode in (None, material_mod.CLOSURE_MODE) or not modeled_lights(scene, s, kind):
+            material_mod.apply_tile_size(material, None, obj)
+            if mode == material_mod.CLOSURE_MODE:
+                if bpy_env.osl_available() and material_mod.osl_runs_on(scene):
+                    scene.cycles.shading_system = True   # as Build: the closure script where OSL runs
+                text = f"Applied {material.name} to {obj.name}: lit by this scene's lights"
+            else:
+                text = (f"Applied {material.name} to {obj.name}: no light to model in this scene, the saved light "
+                        "values stay until Update Lights")
+                level = "WARNING" if mode else "INFO"
+        else:
+            built = _rebuild_in_place(context, obj, material, slot)
+            names = ", ".join(o.name for o in modeled_lights(scene, built.nbtf))
+            text = f"Applied {built.name} to {obj.name}: lights bound ({names})"
+    except USER_ERRORS as exc:
+        text, level = f"Applied {material.name} to {obj.name}, but it could not adapt: {exc}", "WARNING"
+    tile = material.nbtf.tile_size
+    if tile > 0:
+        shown = tile * scene.unit_settings.scale_length
+        text += f"; tile {bpy.utils.units.to_string(scene.unit_settings.system, 'LENGTH', shown, precision=3)}"
+    material.nbtf.set_status(text, level)
+    return text, level
+
+
 class NBTF_OT_apply_from_library(bpy.types.Operator):
-    """Append a material from the material library into this file and assign it to the active object"""
+    """Append a material from the material library into this file, assign it to the active object and fit it to
+    the object (tile size) and the scene (its lights)"""
     bl_idname = "nbtf.apply_from_library"
     bl_label = "Apply from Library"
     bl_options = {"REGISTER", "UNDO"}
@@ -655,11 +870,14 @@ class NBTF_OT_apply_from_library(bpy.types.Operator):
             obj.active_material = material
         else:
             obj.data.materials.append(material)
-        material.nbtf.set_status(f"Applied {material.name} from {os.path.basename(path)}: lights keep their saved "
-                                 "values until Update Lights binds this scene's lights")
-        self.report({"INFO"}, f"Neural BTF: applied {material.name}")
+        text, level = adapt_material(context, obj, material)
+        shown = obj.active_material
+        if shown is not None and shown != material:
+            shown.nbtf.set_status(text, level)
+        self.report({"WARNING" if level == "WARNING" else "INFO"}, f"Neural BTF: {text}")
         return {"FINISHED"}
 
 
 CLASSES = (NBTF_OT_import_btf, NBTF_OT_train, NBTF_OT_fit_lobes, NBTF_OT_cancel_training, NBTF_OT_load_asset,
-           NBTF_OT_build_material, NBTF_OT_update_lights, NBTF_OT_save_to_library, NBTF_OT_apply_from_library)
+           NBTF_OT_build_material, NBTF_OT_update_lights, NBTF_OT_remove_material, NBTF_OT_save_to_library,
+           NBTF_OT_apply_from_library)

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import bpy
 
-from . import operators, preferences, presets, properties, timers
+from . import operators, preferences, presets, properties, setup_operators, timers
 
 STATUS_ICONS = {"INFO": "INFO", "WARNING": "ERROR", "ERROR": "CANCEL"}
 
@@ -44,6 +44,8 @@ def draw_settings(layout, context) -> None:
         box.label(text=bpy.path.basename(s.asset_path.rstrip("/\\")), icon="PACKAGE")
         if s.asset_summary:
             box.label(text=s.asset_summary)
+        if s.asset_numbers:
+            box.label(text=s.asset_numbers)
     row = box.row(align=True)
     row.enabled = not training
     fallback_op(row, text="Load PCA Fallback" if not s.fallback_asset_path else "Replace PCA Fallback")
@@ -59,9 +61,7 @@ def draw_settings(layout, context) -> None:
     sub = box.column()
     sub.enabled = not training
     sub.prop(s, "preset")
-    p = presets.PRESETS[s.preset]
-    sub.label(text=f"{p['latent']} latents, {p['layers']} x {p['width']}, <= {p['max_minutes']:g} min, "
-                   f"~{p['osl_us_per_eval']:g} us/eval")
+    sub.label(text=presets.short_line(s.preset))
     sub.label(text=f"Fits a {'PCA' if s.representation == 'PCA' else 'neural'} asset (Representation, "
                    "under Material)")
     row = sub.row(align=True)
@@ -75,15 +75,21 @@ def draw_settings(layout, context) -> None:
         grid.prop(s, "crop_width")
         grid.prop(s, "crop_height")
     sub.prop(s, "seed")
+    if s.representation == "NEURAL":
+        sub.prop(s, "train_fallback")
     row = box.row(align=True)
     row.operator(operators.NBTF_OT_train.bl_idname, icon="PLAY")
     row.operator(operators.NBTF_OT_cancel_training.bl_idname, text="Cancel", icon="CANCEL")
+    box.operator("nbtf.analyze_scene", icon="VIEW_CAMERA")   # scene_operators.py: the shot's requirements
+    if s.focus_summary:
+        box.label(text=s.focus_summary, icon="INFO")
+    setup_operators.draw_trainer_status(box, context)  # the trainer Python lacks torch: one line, Set Up Trainer
     if s.asset_summary.endswith("no closures"):   # an asset from before closure mode, or fit --no-lobes
         box.operator(operators.NBTF_OT_fit_lobes.bl_idname, icon="SHADING_RENDERED")
     if s.training_state == "RUNNING" or training:
         text = f"{s.training_progress * 100:.0f} %  {properties.format_eta(s.training_eta_s)}"
-        if s.training_loss >= 0:
-            text += f"  loss {s.training_loss:.4g}"
+        if s.training_psnr_db >= 0:   # the unit of the held-out error shown after training
+            text += f"  PSNR {s.training_psnr_db:.1f} dB"
         box.progress(factor=s.training_progress, type="BAR", text=text)
         if s.training_message:
             box.label(text=s.training_message)
@@ -123,18 +129,19 @@ def draw_settings(layout, context) -> None:
         box.label(text="World directions: Exact Key Lights mode only")
     elif s.lighting_mode == "KEY_LIGHTS" and context.scene.world is None:
         box.label(text="World directions: the scene has no world")
-    box.prop(s, "mapping_scale")
-    if s.texel_size_mm > 0 and s.source_width:
-        w_mm = s.source_width * s.texel_size_mm * s.mapping_scale
-        h_mm = s.source_height * s.texel_size_mm * s.mapping_scale
-        box.label(text=f"Tile {w_mm:.1f} x {h_mm:.1f} mm (texel {s.texel_size_mm:g} mm)")
+    elif s.lighting_mode == "KEY_LIGHTS" and world_changed(material, context.scene):
+        box.label(text="The world changed since the build: Update Lights", icon="ERROR")
+    box.prop(s, "tile_size")   # live: the mapping follows at once (properties._tile_size_changed)
+    if s.tile_size <= 0:
+        box.label(text="Tile size: from the asset at Build" if s.texel_size_mm > 0
+                  else "Texel size unknown: one tile per UV unit (or set Tile Size)")
     elif s.texel_size_mm > 0:
-        box.label(text=f"Texel size {s.texel_size_mm:g} mm")
-    else:
-        box.label(text="Texel size unknown: one tile per UV unit")
+        box.label(text=f"Measured texel {s.texel_size_mm:g} mm")
     row = box.row(align=True)
     row.operator(operators.NBTF_OT_build_material.bl_idname, icon="NODE_MATERIAL")
     row.operator(operators.NBTF_OT_update_lights.bl_idname, icon="LIGHT")
+    if "nbtf_mode" in material:
+        box.operator(operators.NBTF_OT_remove_material.bl_idname, icon="TRASH")
 
     # library
     box = col.box()
@@ -161,6 +168,12 @@ def other_slot_materials(obj, material) -> list[str]:
     if obj is None or getattr(obj, "data", None) is None or not hasattr(obj.data, "materials"):
         return []
     return sorted({m.name for m in obj.data.materials if m is not None and m != material})
+
+
+def world_changed(material, scene) -> bool:
+    from .material import world_changed as changed  # noqa: PLC0415
+
+    return changed(material, scene)
 
 
 def backend_line(scene) -> str:

@@ -47,8 +47,9 @@ Representation:
 Lighting modes (like the OSL shader; see ``osl.generator``): ``key_lights``
 (sun, point, spot and area lights (through the same sample points as the
 shader), the world directions, no shadows) -> emission ``sum f_cos E`` plus the
-ambient diffuse closure; ``key_closure`` -> ``(pi f(wi_key, wo)) * diffuse`` plus
-an ambient emission. A spot is a point light times the shader's cone factor
+ambient diffuse closure of the texel's albedo map (``material.ambient_albedo``);
+``key_closure`` -> ``min(pi f(wi_key, wo), 1) * diffuse`` plus the emitted rest of
+the key light beyond that cap (unshadowed: SVM has no ``trace``). A spot is a point light times the shader's cone factor
 (``nbtf_spot_attenuation``, Cycles' smoothstep blend; numpy twin
 :func:`spot_attenuation`) in math nodes.
 
@@ -333,13 +334,17 @@ def _build_group(asset, lights, mode, uv_scale, uv_map, rotation, images, atlas_
     shapes = [lo.data.shape.lower() if kind == "area" else None for lo, kind in zip(lights, kinds)]
     for i, kind in enumerate(kinds):
         for role, sock_name in generator.light_sockets(i, kind).items():
-            stype = {"color": "NodeSocketColor", "spot_size": "NodeSocketFloat",
-                     "spot_blend": "NodeSocketFloat"}.get(role, "NodeSocketVector")
+            stype = {"color": "NodeSocketColor", "spot_size": "NodeSocketFloat", "spot_blend": "NodeSocketFloat",
+                     "radius": "NodeSocketFloat", "soft_falloff": "NodeSocketFloat",
+                     "angle": "NodeSocketFloat"}.get(role, "NodeSocketVector")
             ng.interface.new_socket(sock_name, in_out="INPUT", socket_type=stype)
     k = asset.pca_coeffs.shape[2]
     n_entries = sum(1 if kind != "area" else (1 if mode == "key_closure" else area_samples ** 2) for kind in kinds)
     view_bilinear = view_bilinear_fits(k, n_entries)
     ng["nbtf_view_bilinear"] = view_bilinear
+    # the Mapping scale comes from the group node, per material: a live tile size, one group for several objects
+    scale_sock = ng.interface.new_socket(mat_mod.UV_SCALE_INPUT, in_out="INPUT", socket_type="NodeSocketVector")
+    scale_sock.default_value = (float(uv_scale[0]), float(uv_scale[1]), 1.0)
     nb = _Nodes(ng)
     gin = nb.new("NodeGroupInput")
     gout = nb.new("NodeGroupOutput")
@@ -350,7 +355,7 @@ def _build_group(asset, lights, mode, uv_scale, uv_map, rotation, images, atlas_
     uv = nb.new("ShaderNodeUVMap", uv_map=uv_map).outputs["UV"]
     mapping = nb.new("ShaderNodeMapping", vector_type="POINT")
     nb.feed(mapping.inputs["Vector"], uv)
-    mapping.inputs["Scale"].default_value = (uv_scale[0], uv_scale[1], 1.0)
+    nb.feed(mapping.inputs["Scale"], gin.outputs[mat_mod.UV_SCALE_INPUT])
     nb.feed(mapping.inputs["Rotation"], nb.combine(0.0, 0.0, gin.outputs["Rotation"]))
     tex_uv = mapping.outputs["Vector"]
     coeffs = []
@@ -503,40 +508,45 @@ def _build_group(asset, lights, mode, uv_scale, uv_map, rotation, images, atlas_
                 entries.append((l_dir, nb.vmath("SCALE", color, scale=factor)))
         for wi_world, e in entries:
             f_cos, wi_z = light_value(wi_world)
-            if mode == "key_closure":
-                key_albedo = nb.vmath("SCALE", f_cos, scale=nb.math(
+            if mode == "key_closure":   # capped as the OSL shader: the rest of the key light is emitted
+                full = nb.vmath("SCALE", f_cos, scale=nb.math(
                     "DIVIDE", math.pi, nb.math("MAXIMUM", wi_z, generator.CLOSURE_COS_FLOOR)))
+                key_albedo = nb.vmath("MINIMUM", full, (generator.CLOSURE_ALBEDO_CAP,) * 3)
+                radiance = nb.vmath("MULTIPLY", nb.vmath("SCALE", nb.vmath("SUBTRACT", full, key_albedo),
+                                                         scale=nb.math("DIVIDE", wi_z, math.pi)), e)
             else:
                 contrib = nb.vmath("MULTIPLY", f_cos, e)
                 radiance = contrib if radiance is None else nb.vmath("ADD", radiance, contrib)
 
-    # ambient albedo from the texel's mean reflectance (as the OSL shader)
-    factor = math.pi * (2.0 if asset.cosine_included else 1.0)
-    amb = []
-    for c in nb.separate(stats["mean"]):
-        cl = nb.math("MINIMUM", nb.math("MAXIMUM", c, LOG_MIN), LOG_MAX)
-        val = nb.math("MAXIMUM", nb.math("SUBTRACT", nb.math("EXPONENT", cl), LOG_EPS), 0.0)
-        amb.append(nb.math("MINIMUM", nb.math("MAXIMUM", nb.math("MULTIPLY", val, factor), 0.0), 1.0))
-    ambient = nb.vmath("SCALE", nb.combine(*amb), scale=nb.math("MAXIMUM", gin.outputs["AmbientStrength"], 0.0))
+    # key_lights: the ambient diffuse of the texel's arithmetic albedo map (as the OSL shader)
+    ambient = None
+    if images.get("albedo") is not None and mode != "key_closure":
+        node = nb.new("ShaderNodeTexImage", image=images["albedo"], interpolation="Closest", extension="REPEAT")
+        nb.feed(node.inputs["Vector"], tex_uv)
+        albedo = nb.vmath("MINIMUM", nb.vmath("MAXIMUM", node.outputs["Color"], (0.0, 0.0, 0.0)), (1.0, 1.0, 1.0))
+        ambient = nb.vmath("SCALE", albedo, scale=nb.math("MAXIMUM", gin.outputs["AmbientStrength"], 0.0))
 
     def finite(vec):
         return nb.vmath("MINIMUM", nb.vmath("MAXIMUM", vec, (0.0, 0.0, 0.0)),
                         (generator.MAX_RADIANCE,) * 3)
 
     add = nb.new("ShaderNodeAddShader")
-    if mode == "key_closure":
+    if mode == "key_closure":   # no ambient: Cycles lights the capped key closure with the world itself
         main = nb.new("ShaderNodeBsdfDiffuse")
         nb.feed(main.inputs["Color"], finite(key_albedo))
         nb.feed(main.inputs["Normal"], nrm)
         amb_node = nb.new("ShaderNodeEmission")
-        nb.feed(amb_node.inputs["Color"], ambient)
+        nb.feed(amb_node.inputs["Color"], finite(radiance))
         amb_node.inputs["Strength"].default_value = 1.0
     else:
         main = nb.new("ShaderNodeEmission")
         nb.feed(main.inputs["Color"], finite(radiance))
         main.inputs["Strength"].default_value = 1.0
         amb_node = nb.new("ShaderNodeBsdfDiffuse")
-        nb.feed(amb_node.inputs["Color"], ambient)
+        if ambient is not None:
+            nb.feed(amb_node.inputs["Color"], ambient)
+        else:
+            amb_node.inputs["Color"].default_value = (0.0, 0.0, 0.0, 1.0)
         nb.feed(amb_node.inputs["Normal"], nrm)
     ng.links.new(main.outputs[0], add.inputs[0])
     ng.links.new(amb_node.outputs[0], add.inputs[1])
@@ -551,8 +561,10 @@ def group_name(asset) -> str:
 
 
 def build_pca_group(asset, lights, mode, uv_scale, uv_map, rotation, grid, n, created: list, area_samples=2,
-                    n_world=0):
-    """The PCA images (packed) and node group of ``asset`` (reused and overwritten when they exist)."""
+                    n_world=0, albedo=None):
+    """The PCA images (packed) and node group of ``asset`` (reused and overwritten when they exist).
+
+    ``albedo``: the texel albedo map of the ambient term (``material.ambient_albedo``), or None (no ambient)."""
     import bpy  # noqa: PLC0415
 
     from . import material as mat_mod  # noqa: PLC0415
@@ -565,6 +577,9 @@ def build_pca_group(asset, lights, mode, uv_scale, uv_map, rotation, grid, n, cr
               # "pca_" names: a neural asset of the same name (representation "both") keeps its own statistics
               "mean": mat_mod._ensure_image(f"{base} pca_stats_mean", mat_mod._rgba(asset.whitening.mean), created),
               "std": mat_mod._ensure_image(f"{base} pca_stats_std", mat_mod._rgba(asset.whitening.std), created)}
+    if albedo is not None:
+        images["albedo"] = mat_mod._ensure_image(mat_mod.albedo_image_name(asset, pca=True), mat_mod._rgba(albedo),
+                                                 created)
     atlas = atlas_pixels(grid, n)
     # the atlas is already in Blender row order: flip so _ensure_image's flip restores it
     atlas_img = mat_mod._ensure_image(f"{base} pca_atlas", np.flipud(atlas), created)
@@ -575,8 +590,9 @@ def build_pca_group(asset, lights, mode, uv_scale, uv_map, rotation, grid, n, cr
                         area_samples=area_samples, n_world=n_world)
 
 
-def add_group_node(nt, group, lights, rotation: float, ambient_strength: float, location=(400, 0)):
-    """A group node of ``group`` in the material tree ``nt``, its light inputs driven by the lights."""
+def add_group_node(nt, group, lights, rotation: float, ambient_strength: float, location=(400, 0), uv_scale=None):
+    """A group node of ``group`` in the material tree ``nt``, its light inputs driven by the lights, its texture
+    coordinates scaled by ``uv_scale`` (its ``UV Scale`` input: set live by the material's tile size)."""
     from . import material as mat_mod  # noqa: PLC0415
 
     node = nt.nodes.new("ShaderNodeGroup")
@@ -586,6 +602,8 @@ def add_group_node(nt, group, lights, rotation: float, ambient_strength: float, 
     node.location = location
     node.inputs["Rotation"].default_value = float(rotation)
     node.inputs["AmbientStrength"].default_value = float(ambient_strength)
+    if uv_scale is not None:
+        node.inputs[mat_mod.UV_SCALE_INPUT].default_value = (float(uv_scale[0]), float(uv_scale[1]), 1.0)
     for i, lo in enumerate(lights):
         mat_mod._drive_light(node, i, lo)
     return node
@@ -608,12 +626,13 @@ def build_pca_material(asset, obj, lights, mode="key_lights", scene=None, uv_sca
     basis_arr, n = basis if basis is not None else basis_grid(asset, grid)
     created = [] if created is None else created
     group = build_pca_group(asset, lights, mode, uv_scale, uv_map, rotation, basis_arr, n, created,
-                            area_samples=area_samples, n_world=len(world))
+                            area_samples=area_samples, n_world=len(world),
+                            albedo=mat_mod.ambient_albedo(asset, ambient_strength) if mode == "key_lights" else None)
 
     mat, nt = mat_mod.fresh_material(asset, created)
     out = nt.nodes.new("ShaderNodeOutputMaterial")
     out.location = (700, 0)
-    node = add_group_node(nt, group, lights, rotation, ambient_strength)
+    node = add_group_node(nt, group, lights, rotation, ambient_strength, uv_scale=uv_scale)
     for j, (direction, color) in enumerate(world):
         mat_mod._set_world_sun(node, len(lights) + j, direction, color)
     nt.links.new(node.outputs["BSDF"], out.inputs["Surface"])
@@ -624,6 +643,7 @@ def build_pca_material(asset, obj, lights, mode="key_lights", scene=None, uv_sca
     mat["nbtf_lights"] = [lo.name for lo in lights]
     mat["nbtf_pca_grid"] = int(n)
     mat["nbtf_world_directions"] = len(world)
+    mat["nbtf_world_fingerprint"] = mat_mod.world_fingerprint((scene or bpy.context.scene).world) if world else ""
     mat_mod._assign_slot(obj, mat, slot)
     mat_mod._update_light_linking(scene or bpy.context.scene, obj, lights, mode, created)
     return mat

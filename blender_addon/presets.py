@@ -1,54 +1,66 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
-"""Training presets Fast / Balanced / Accurate and the measured numbers behind them (bpy-free).
+"""Training presets Fast / Balanced / Accurate, their step budgets and the figures measured with them (bpy-free).
 
-The numbers come from the sweep benchmark (``benchmarks/sweep.py --minutes 1.0``,
-docs/sweep.md): synthetic fabric 32 x 32 texels at 51 x 51 UBO2014 directions,
-20 % of the configurations held out, one minute of training each, 2 CPU cores.
-``psnr_db`` is the held-out PSNR; ``osl_us_per_eval`` the render cost per camera
-sample of the real asset's OSL material on a plane with one sun (one decoder
-evaluation per sample), measured in the same run as a Principled BSDF (1.26 us);
-render figures vary about +-30 % between runs. All three lie on the sweep's Pareto
-front of render cost against held-out error; Balanced is the default: within
-1.1 dB of Accurate at about a quarter of its render cost, 2.1 dB above Fast.
-Closure mode (the default lighting) renders each preset's lobe decoder
-(``lobe_layers`` x ``lobe_width``, ``lobe_ramps`` diffuse ramps + GGX), chosen by
-``benchmarks/bench_closure.py`` (held-out RMSE on the synthetic fabric, 24 x 24
-texels, ubo2014:every=3, 20 % held out; 1.5 min of lobe training on a 2.5 min
-Neural(8) 3 x 64) and ``benchmarks/bench_closure_render.py --samples 4 36
---repeats 2`` (``closure_x_principled``: render cost per camera sample against
-a Principled BSDF under OSL, one sun, same run):
+Budgets are in steps (``max_steps`` for the neural fit, ``lobe_steps`` for closure mode's lobe decoder),
+so an asset trained with a preset is the same on any machine with the same thread count; ``max_minutes``
+is only a safety cap (fit gives the lobe fit ``lobe_share`` = 0.3 of it, and warns when a cap cuts a step
+budget short). The steps are sized from per-step times measured on this project's 2-core machine while it
+was nearly idle (load ~1: decoder 2 x 32 or 3 x 64 ~0.055 s per step, 4 x 106 ~0.26 s; lobe decoder 2 x 32
+~0.03 s, 2 x 64 with 3 ramps ~0.08 s): each stage at about 70-80 % of its share of the minutes (Fast's
+lobe fit, 2 x 16, measured 0.03-0.06 s per step, nearer its 36 s). On a busy
+machine a step takes 2-4 x longer: ``train_s`` is the measured wall time, with the load it ran under.
+``HOLDOUT`` of the configurations is held out (fit's default), so every trained asset states its error.
 
-* Fast 2 x 16, 1 ramp: 1.51 x the paper decoder's held-out RMSE, 1.06 x PCA(8); 2.2 x Principled;
-* Balanced 2 x 32, 1 ramp (fit's default): 1.39 x, 0.98 x PCA(8); 3.4 x Principled;
-* Accurate 2 x 64, 3 ramps: 0.96 x, 0.70 x PCA(8); 7.7 x Principled.
+Every figure below was measured with the preset's own budget by one command; a figure that was not
+measured is None, and the tooltip says so instead of quoting one:
 
-Update the dict, not the UI: ``tooltip()`` and the panel read it.
+    .venv/bin/python benchmarks/bench_presets.py --presets FAST BALANCED --cap-minutes 60
+
+* ``psnr_db``, ``closure_psnr_db``, ``train_s``: the preset's own training command
+  (``runner.fit_command``, as Train runs it) on the default fabric (the panel's embedded Synthetic
+  Fabric: 32 x 32 texels, ubo2014:every=3, seed 0): the held-out PSNR of the exact key-light decoder and
+  of closure mode from the asset's manifest (``summary``), and the fit's wall-clock seconds;
+* ``closure_x_principled``, ``key_x_principled``: ``benchmarks/bench_closure_render.py --lights 1
+  --samples 4 36 --repeats 2 --lobe-hidden W W --ramps R --key-hidden ...`` with the preset's decoders,
+  render cost per camera sample against a Principled BSDF in the same run (OSL, one sun, 2 threads);
+  these vary about +-30 % between runs.
+
+Measured on 2 CPU cores shared with other work, with ``--cap-minutes 60`` so that the load could not cut
+the budgets short (the figures are the step budgets'). Update the dict, not the UI: ``tooltip()`` and the
+panel read it.
 """
 
 from __future__ import annotations
 
+HOLDOUT = 0.05   # trainer.cli_fit.DEFAULT_HOLDOUT (a test keeps them equal)
+
 PRESETS: dict[str, dict] = {
     "FAST": {
         "label": "Fast",
-        "latent": 8, "layers": 2, "width": 32, "max_minutes": 2.0,
-        "lobe_layers": 2, "lobe_width": 16, "lobe_ramps": 1, "closure_x_principled": 2.2,
-        "osl_us_per_eval": 0.41, "psnr_db": 24.43, "train_minutes": 1.0,   # sweep: N(8) 2x32
+        "latent": 8, "layers": 2, "width": 32, "max_minutes": 2.0, "max_steps": 1200, "lobe_steps": 600,
+        "holdout": HOLDOUT, "lobe_layers": 2, "lobe_width": 16, "lobe_ramps": 1,
+        # bench_presets.py, 2 cores: 1,200 + 600 steps done; 195 s wall under a load average of 4-8
+        "psnr_db": 28.45, "closure_psnr_db": 27.44, "train_s": 195,
+        "closure_x_principled": 2.31, "key_x_principled": 2.86,
     },
     "BALANCED": {
         "label": "Balanced",
-        "latent": 8, "layers": 3, "width": 64, "max_minutes": 10.0,
-        "lobe_layers": 2, "lobe_width": 32, "lobe_ramps": 1, "closure_x_principled": 3.4,
-        "osl_us_per_eval": 4.75, "psnr_db": 26.54, "train_minutes": 1.0,   # sweep: N(8) 3x64
+        "latent": 8, "layers": 3, "width": 64, "max_minutes": 10.0, "max_steps": 6000, "lobe_steps": 4000,
+        "holdout": HOLDOUT, "lobe_layers": 2, "lobe_width": 32, "lobe_ramps": 1,
+        "psnr_db": None, "closure_psnr_db": None, "train_s": None,
+        "closure_x_principled": None, "key_x_principled": None,
     },
     "ACCURATE": {
         "label": "Accurate",
-        "latent": 8, "layers": 4, "width": 106, "max_minutes": 30.0,
-        "lobe_layers": 2, "lobe_width": 64, "lobe_ramps": 3, "closure_x_principled": 7.7,
-        "osl_us_per_eval": 17.56, "psnr_db": 27.66, "train_minutes": 1.0,  # sweep: N(8) 4x106, the paper's size
+        "latent": 8, "layers": 4, "width": 106, "max_minutes": 30.0, "max_steps": 3600, "lobe_steps": 5000,
+        "holdout": HOLDOUT, "lobe_layers": 2, "lobe_width": 64, "lobe_ramps": 3,
+        "psnr_db": None, "closure_psnr_db": None, "train_s": None,
+        "closure_x_principled": None, "key_x_principled": None,
     },
 }
 DEFAULT_PRESET = "BALANCED"
 STEREO_INPUTS = 4  # light and view directions, stereographically projected: 2 + 2 decoder inputs
+MEASURED_ON = "the default fabric, 5 % held out, 2 CPU cores"
 
 
 def decoder_weights(p: dict) -> int:
@@ -57,24 +69,43 @@ def decoder_weights(p: dict) -> int:
     return (n_in * w + w) + (n - 1) * (w * w + w) + (w * 3 + 3)
 
 
+def budget_text(p: dict) -> str:
+    return (f"{p['max_steps']:,} + {p['lobe_steps']:,} lobe steps (at most {p['max_minutes']:g} min)"
+            if p.get("max_steps") else f"at most {p['max_minutes']:g} min")
+
+
 def tooltip(key: str) -> str:
-    """One line for the preset enum's description: architecture, budget and the measured numbers."""
+    """One line for the preset enum's description: architecture, budget and the figures measured with it."""
     p = PRESETS[key]
     parts = [f"{p['latent']} latents, decoder {p['layers']} x {p['width']} ({decoder_weights(p):,} weights)",
-             f"at most {p['max_minutes']:g} min training"]
+             budget_text(p)]
     if p.get("lobe_layers"):
-        parts.append(f"closures: lobe decoder {p['lobe_layers']} x {p['lobe_width']}, {p['lobe_ramps']} ramp"
-                     f"{'s' if p['lobe_ramps'] != 1 else ''} + GGX, ~{p['closure_x_principled']:g} x a Principled "
-                     "BSDF's render cost")
-    parts.append(f"render ~{p['osl_us_per_eval']:g} us per decoder evaluation (OSL, 2 threads)"
-                 if p.get("osl_us_per_eval") is not None else "render cost not measured yet")
+        lobe = (f"closures: lobe decoder {p['lobe_layers']} x {p['lobe_width']}, {p['lobe_ramps']} ramp"
+                f"{'s' if p['lobe_ramps'] != 1 else ''} + GGX")
+        if p.get("closure_x_principled") is not None:
+            lobe += f", ~{p['closure_x_principled']:.1f} x a Principled BSDF's render cost"
+        parts.append(lobe)
+    if p.get("key_x_principled") is not None:
+        parts.append(f"exact key lights ~{p['key_x_principled']:.1f} x Principled (one light)")
+    if p.get("closure_x_principled") is None and p.get("key_x_principled") is None:
+        parts.append("render cost not measured")
     if p.get("psnr_db") is not None:
-        parts.append(f"{p['psnr_db']:.1f} dB held-out PSNR on the default fabric")
-    if p.get("train_minutes") is not None:
-        parts.append(f"after {p['train_minutes']:.1f} min of training")
-    if p.get("psnr_db") is None:
-        parts.append("accuracy not measured yet by the sweep")
+        text = f"held-out PSNR {p['psnr_db']:.1f} dB"
+        if p.get("closure_psnr_db") is not None:
+            text += f" ({p['closure_psnr_db']:.1f} dB in closure mode)"
+        parts.append(f"{text} on {MEASURED_ON}")
+    else:
+        parts.append("held-out PSNR with this budget not measured (benchmarks/bench_presets.py)")
     return "; ".join(parts)
+
+
+def short_line(key: str) -> str:
+    """The panel's line under the preset: architecture, budget and the measured held-out PSNR."""
+    p = PRESETS[key]
+    text = f"{p['latent']} latents, {p['layers']} x {p['width']}, {budget_text(p)}"
+    if p.get("psnr_db") is not None:
+        text += f", ~{p['psnr_db']:.1f} dB"
+    return text
 
 
 def enum_items() -> list[tuple[str, str, str]]:

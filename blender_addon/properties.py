@@ -46,6 +46,13 @@ def _representation_changed(self, _context) -> None:
     apply_representation(self.id_data, self.representation)
 
 
+def _tile_size_changed(self, _context) -> None:
+    """The live real-world size: the material's Mapping scales follow at once, without a rebuild."""
+    from . import material as material_mod  # noqa: PLC0415
+    if not material_mod._recording:
+        material_mod.apply_tile_size(self.id_data, self.tile_size)
+
+
 def apply_representation(material, representation: str) -> bool:
     """Set the material's Neural/PCA switch to ``representation``; False if it holds one representation only."""
     from . import material as material_mod  # noqa: PLC0415
@@ -65,17 +72,20 @@ def has_switch(material) -> bool:
 class NBTF_MaterialSettings(bpy.types.PropertyGroup):
     # source and asset
     source_path: bpy.props.StringProperty(
-        name="BTF Source", subtype="FILE_PATH",
+        name="BTF Source", subtype="FILE_PATH", options={"PATH_SUPPORTS_BLEND_RELATIVE"},
         description="Measured BTF: UBO2014 .btf, UBO2003/ATRIUM .zip, MERL .binary or an image folder's btf.json")
     source_summary: bpy.props.StringProperty(name="Source", description="Size, sampling and memory of the source")
     source_width: bpy.props.IntProperty(name="Width", description="Texels per row of the source", min=0)
     source_height: bpy.props.IntProperty(name="Height", description="Texel rows of the source", min=0)
     asset_path: bpy.props.StringProperty(
-        name="Neural BTF Asset", subtype="DIR_PATH",
+        name="Neural BTF Asset", subtype="DIR_PATH", options={"PATH_SUPPORTS_BLEND_RELATIVE"},
         description="Trained asset folder NAME.nbtf (written by Train, or loaded)")
     asset_summary: bpy.props.StringProperty(name="Asset", description="Method, latents and size of the asset")
+    asset_numbers: bpy.props.StringProperty(
+        name="Asset Numbers", description="Stored size, compression against the source as float32 and the "
+                                          "held-out error (PSNR) from the asset's manifest")
     fallback_asset_path: bpy.props.StringProperty(
-        name="PCA Fallback Asset", subtype="DIR_PATH",
+        name="PCA Fallback Asset", subtype="DIR_PATH", options={"PATH_SUPPORTS_BLEND_RELATIVE"},
         description="A PCA asset NAME.nbtf of the same texels, built beside the neural asset as the GPU / EEVEE "
                     "fallback: the material then holds both and Representation switches between them live")
     fallback_asset_summary: bpy.props.StringProperty(name="Fallback",
@@ -102,6 +112,10 @@ class NBTF_MaterialSettings(bpy.types.PropertyGroup):
                                        subtype="PIXEL")
     seed: bpy.props.IntProperty(name="Seed", description="Random seed of the training (same seed, same result)",
                                 default=0, min=0)
+    train_fallback: bpy.props.BoolProperty(
+        name="With PCA Fallback", default=True,
+        description="Train the neural asset, then its PCA fallback of the same preset (seconds more): the material "
+                    "then holds both, and Representation switches between them live")
 
     # material
     lighting_mode: bpy.props.EnumProperty(name="Lighting", items=LIGHTING_MODES, default="CLOSURE",
@@ -127,7 +141,20 @@ class NBTF_MaterialSettings(bpy.types.PropertyGroup):
                     "changing the world); 0 = off. Key Lights mode only")
     mapping_scale: bpy.props.FloatProperty(
         name="Scale", default=1.0, min=1e-4, soft_max=100.0,
-        description="Multiplier on the texture's physical size (texels x texel size); 1 = as measured")
+        description="Multiplier on the texture's physical size (texels x texel size) at the next build while Tile "
+                    "Size is 0; 1 = as measured")
+    tile_size: bpy.props.FloatProperty(
+        name="Tile Size", default=0.0, min=0.0, soft_max=10.0, precision=4, unit="LENGTH", subtype="DISTANCE",
+        update=_tile_size_changed,
+        description="Real-world width of one repeat of the texture, in scene units: changes the material's mapping "
+                    "at once (no rebuild). Set by Load Asset (texels x texel size) and Build; 0 = from the asset")
+
+    # scene analysis (nbtf.analyze_scene, scene_operators.py)
+    focus_path: bpy.props.StringProperty(
+        name="Requirements", subtype="FILE_PATH", options={"PATH_SUPPORTS_BLEND_RELATIVE"},
+        description="The requirements file NAME.focus.json Analyze Scene wrote for this material (docs/focus.md)")
+    focus_summary: bpy.props.StringProperty(
+        name="Scene Requirements", description="What the analyzed shot needs: texels used, view angles, level")
 
     # status
     status: bpy.props.StringProperty(name="Status", description="What happened last")
@@ -138,6 +165,9 @@ class NBTF_MaterialSettings(bpy.types.PropertyGroup):
                                             default=-1.0, unit="TIME_ABSOLUTE")
     training_loss: bpy.props.FloatProperty(name="Loss", description="Last training loss (-1: none yet)",
                                            default=-1.0, precision=5)
+    training_psnr_db: bpy.props.FloatProperty(
+        name="PSNR", description="PSNR (dB, linear RGB) at the last check, on the validation split (-1: none yet)",
+        default=-1.0, precision=1)
     training_message: bpy.props.StringProperty(name="Training Message")
     training_log: bpy.props.StringProperty(name="Trainer Output",
                                            description="The trainer's last lines of output (newline separated)")
@@ -151,11 +181,12 @@ class NBTF_MaterialSettings(bpy.types.PropertyGroup):
 
 
 COPIED_FIELDS = ("source_path", "source_summary", "source_width", "source_height", "asset_path", "asset_summary",
-                 "fallback_asset_path", "fallback_asset_summary", "texel_size_mm", "preset", "representation",
-                 "use_crop", "crop_x", "crop_y", "crop_width", "crop_height", "seed", "lighting_mode",
+                 "asset_numbers", "fallback_asset_path", "fallback_asset_summary", "texel_size_mm", "preset",
+                 "representation",
+                 "use_crop", "crop_x", "crop_y", "crop_width", "crop_height", "seed", "train_fallback", "lighting_mode",
                  "light_collection", "key_light", "max_lights", "area_samples", "world_directions",
                  "exclude_whole_object",
-                 "mapping_scale", "status", "status_level")
+                 "mapping_scale", "tile_size", "status", "status_level", "focus_path", "focus_summary")
 
 
 def copy_settings(src, dst) -> None:

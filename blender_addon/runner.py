@@ -8,8 +8,11 @@ a shell), reads stdout and stderr in background threads into a queue, and
 
 Progress protocol (``--progress-jsonl``): the trainer writes one JSON object
 per stderr line, ``{"event": "progress", "fraction": 0.42, "step": 420,
-"total": 1000, "loss": 0.0123, "eta_s": 31.5, "message": "training neural"}``,
-and at the end ``{"event": "done", "asset": "/path/x.nbtf"}``. Other lines
+"total": 1000, "loss": 0.0123, "psnr_db": 27.1, "psnr_split": "validation",
+"eta_s": 31.5, "message": "training neural"}`` (``psnr_db``: dB in linear RGB
+at the last check, the unit of the held-out error the asset records; null
+before the stage's first check), and at the end ``{"event": "done", "asset":
+"/path/x.nbtf"}``. Other lines
 are human text. A user error exits with status 2 after a last line
 ``error: <message>``; any other non-zero exit is a crash.
 
@@ -20,7 +23,6 @@ it if it has not exited after ``kill_timeout_s``. Neither call blocks.
 
 from __future__ import annotations
 
-import json
 import os
 import pathlib
 import queue
@@ -32,6 +34,7 @@ from collections import deque
 from dataclasses import dataclass, field
 
 from ..trainer.errors import NBTFError
+from ..trainer.progress import parse_event
 
 EXIT_USER_ERROR = 2  # the trainer CLI's exit status for a reported user error
 
@@ -53,8 +56,9 @@ def fit_command(python: str, src: str | os.PathLike, out: str | os.PathLike, pre
                 options: dict | None = None) -> list[str]:
     """Argument list of ``python -m trainer fit SRC OUT ...`` for a preset and per-material options.
 
-    ``preset`` holds ``latent``, ``layers``, ``width``, ``max_minutes`` and the closure-mode lobe decoder's
-    ``lobe_layers``, ``lobe_width`` (see presets.py);
+    ``preset`` holds ``latent``, ``layers``, ``width``, ``max_minutes`` (a safety cap with a step budget),
+    the step budgets ``max_steps`` and ``lobe_steps``, ``holdout`` (the validation split) and the
+    closure-mode lobe decoder's ``lobe_layers``, ``lobe_width`` (see presets.py);
     ``options`` may override any of them and add ``method`` ("neural" | "pca"),
     ``crop`` (x, y, w, h), ``seed``, ``overwrite`` and ``progress`` (default True: ``--progress-jsonl``).
     """
@@ -72,6 +76,17 @@ def fit_command(python: str, src: str | os.PathLike, out: str | os.PathLike, pre
         if "lobe_layers" in opts:   # closure mode's lobe decoder (fit adds one by default)
             cmd += ["--lobe-layers", str(int(opts["lobe_layers"])), "--lobe-width", str(int(opts["lobe_width"])),
                     "--lobe-ramps", str(int(opts.get("lobe_ramps", 1)))]
+        for key in ("max_steps", "lobe_steps"):   # step budgets: the same asset on any machine
+            if opts.get(key) is not None:
+                steps = int(opts[key])
+                if steps < 1:
+                    raise TrainerStartError(f"{key} must be a positive number of steps, got {steps}")
+                cmd += ["--" + key.replace("_", "-"), str(steps)]
+    if opts.get("holdout") is not None:   # the validation split behind the held-out error the panel shows
+        holdout = float(opts["holdout"])
+        if not 0.0 <= holdout < 1.0:
+            raise TrainerStartError(f"holdout must be a fraction in [0, 1), got {holdout:g}")
+        cmd += ["--holdout", f"{holdout:g}"]
     if opts.get("max_minutes"):
         cmd += ["--max-minutes", f"{float(opts['max_minutes']):g}"]
     crop = opts.get("crop")
@@ -90,13 +105,19 @@ def fit_command(python: str, src: str | os.PathLike, out: str | os.PathLike, pre
 
 
 def lobes_command(python: str, asset: str | os.PathLike, src: str | os.PathLike, max_minutes: float = 3.0,
-                  lobe_layers: int = 2, lobe_width: int = 32, lobe_ramps: int = 1, progress: bool = True) -> list[str]:
-    """Argument list of ``python -m trainer lobes ASSET SRC``: closure mode's lobe decoder for a neural asset."""
+                  lobe_layers: int = 2, lobe_width: int = 32, lobe_ramps: int = 1, progress: bool = True,
+                  max_steps: int | None = None) -> list[str]:
+    """Argument list of ``python -m trainer lobes ASSET SRC``: closure mode's lobe decoder for a neural asset
+    (``max_steps``: a step budget, ``max_minutes`` then a safety cap)."""
     if not python:
         raise TrainerStartError("no trainer interpreter set (Preferences > Add-ons > Neural BTF)")
     cmd = [str(python), "-m", "trainer", "lobes", os.fspath(asset), os.fspath(src), "--max-minutes",
            f"{float(max_minutes):g}", "--lobe-layers", str(int(lobe_layers)), "--lobe-width", str(int(lobe_width)),
            "--lobe-ramps", str(int(lobe_ramps))]
+    if max_steps is not None:
+        if int(max_steps) < 1:
+            raise TrainerStartError(f"max_steps must be a positive number of steps, got {max_steps}")
+        cmd += ["--max-steps", str(int(max_steps))]
     if progress:
         cmd.append("--progress-jsonl")
     return cmd
@@ -120,16 +141,7 @@ def resolve_interpreter(python: str) -> str:
 
 
 # -- the protocol -------------------------------------------------------------------------------
-def parse_line(line: str) -> dict | None:
-    """The JSON event of a protocol line, or None for human text."""
-    s = line.strip()
-    if not (s.startswith("{") and s.endswith("}")):
-        return None
-    try:
-        doc = json.loads(s)
-    except ValueError:
-        return None
-    return doc if isinstance(doc, dict) and "event" in doc else None
+parse_line = parse_event   # the JSON event of a protocol line, or None for human text (trainer/progress.py)
 
 
 def _finite(v) -> float | None:
@@ -146,6 +158,7 @@ class RunnerState:
     fraction: float = 0.0
     eta_s: float | None = None
     loss: float | None = None
+    psnr_db: float | None = None   # dB at the trainer's last check (validation split); None before the first
     step: int | None = None
     total: int | None = None
     message: str = ""
@@ -306,6 +319,8 @@ class TrainerRunner:
                 self._trainer_eta = None if eta is None else (eta, now)
                 loss = _finite(event.get("loss"))
                 st.loss = loss if loss is not None else st.loss
+                if "psnr_db" in event:   # null at a stage's start: that stage has no figure yet
+                    st.psnr_db = _finite(event.get("psnr_db"))
                 for key in ("step", "total"):
                     v = event.get(key)
                     if isinstance(v, int):

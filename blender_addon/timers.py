@@ -20,8 +20,14 @@ LOG_LINES = 6  # trainer output lines kept for the panel
 
 _runners: dict[int, runner_mod.TrainerRunner] = {}  # material.session_uid -> its trainer
 _owners: dict[int, tuple[str, str]] = {}  # session_uid -> (material name, blend file path) to re-find it after undo
+_then: dict[int, object] = {}   # session_uid -> what to start once its training is done (the PCA fallback)
 _STATE_ENUM = {runner_mod.RUNNING: "RUNNING", runner_mod.DONE: "DONE", runner_mod.FAILED: "FAILED",
                runner_mod.CANCELLED: "CANCELLED", runner_mod.HUNG: "HUNG"}
+
+
+def then(material, start) -> None:
+    """Once ``material``'s running training is done, call ``start(material)`` (not after a failure or cancel)."""
+    _then[material.session_uid] = start
 
 
 def track(material, trainer: runner_mod.TrainerRunner) -> None:
@@ -57,21 +63,36 @@ def _find_material(uid: int):
         material = bpy.data.materials.get(name)
         if material is not None and material.session_uid not in _runners:
             _runners[material.session_uid] = _runners.pop(uid)
+            if uid in _then:
+                _then[material.session_uid] = _then.pop(uid)
             _owners[material.session_uid] = _owners.pop(uid)
             return material
     return None
 
 
-def apply_state(settings, st: runner_mod.RunnerState) -> None:
-    """Copy a runner state into the material's settings (also used by tests without a timer)."""
+def apply_state(settings, st: runner_mod.RunnerState, role: str = "main") -> None:
+    """Copy a runner state into the material's settings (also used by tests without a timer).
+
+    ``role`` "fallback": a finished asset becomes the PCA fallback, not the main asset."""
     settings.training_state = _STATE_ENUM.get(st.state, "FAILED")
     settings.training_progress = min(1.0, max(0.0, st.fraction))
     settings.training_eta_s = -1.0 if st.eta_s is None else max(0.0, float(st.eta_s))
     settings.training_loss = -1.0 if st.loss is None else float(st.loss)
+    # the panel shows this, not the loss: dB, the unit of the held-out error after training
+    settings.training_psnr_db = -1.0 if st.psnr_db is None else max(0.0, float(st.psnr_db))
     settings.training_message = st.message
     settings.training_log = "\n".join(st.tail[-LOG_LINES:])
     if st.state == runner_mod.RUNNING:
         settings.set_status(f"Training: {st.message or 'starting'}", "INFO")
+    elif st.state == runner_mod.DONE and role == "fallback":
+        from . import operators  # noqa: PLC0415 (operators imports this module)
+        try:
+            operators.describe_fallback_into(settings, st.asset or "")
+            settings.set_status(f"Trained the neural asset and its PCA fallback "
+                                f"{os.path.basename(os.path.normpath(settings.fallback_asset_path))}; Build Material "
+                                "to hold both", "INFO")
+        except Exception as exc:  # noqa: BLE001 (a bad asset is reported, never raised out of a timer)
+            settings.set_status(f"Trained, but the PCA fallback cannot be read: {exc}", "ERROR")
     elif st.state == runner_mod.DONE:
         settings.asset_path = st.asset or settings.asset_path
         settings.set_status(f"Trained {os.path.basename(os.path.normpath(settings.asset_path))}; "
@@ -80,7 +101,10 @@ def apply_state(settings, st: runner_mod.RunnerState) -> None:
     elif st.state == runner_mod.CANCELLED:
         settings.set_status("Training cancelled", "WARNING")
     else:
-        settings.set_status(f"Training failed: {st.error or 'unknown error'}", "ERROR")
+        error = st.error or "unknown error"
+        if "needs torch" in error or "No module named" in error:   # the interpreter lacks the trainer's packages
+            error += " -> click Set Up Trainer (Training box), or pick an interpreter with torch in the preferences"
+        settings.set_status(f"Training failed: {error}", "ERROR")
 
 
 def _load_summary(settings) -> None:
@@ -99,12 +123,19 @@ def tick() -> float | None:
             trainer.cancel()
             _runners.pop(uid, None)
             _owners.pop(uid, None)
+            _then.pop(uid, None)
             continue
         st = trainer.poll()
-        apply_state(material.nbtf, st)
+        apply_state(material.nbtf, st, getattr(trainer, "role", "main"))
         if st.finished:
             _runners.pop(material.session_uid, None)
             _owners.pop(material.session_uid, None)
+            start = _then.pop(material.session_uid, None)
+            if start is not None and st.state == runner_mod.DONE:
+                try:
+                    start(material)
+                except Exception as exc:  # noqa: BLE001 (never raised out of a timer)
+                    material.nbtf.set_status(f"Trained; the PCA fallback could not start: {exc}", "ERROR")
             if st.state != runner_mod.DONE:
                 print(f"Neural BTF: training of {material.name!r} {st.state}: {st.error or st.message}")
     _redraw()
@@ -130,5 +161,6 @@ def stop_all() -> None:
         trainer.cancel()
     _runners.clear()
     _owners.clear()
+    _then.clear()
     if bpy.app.timers.is_registered(tick):
         bpy.app.timers.unregister(tick)

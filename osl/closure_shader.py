@@ -86,6 +86,9 @@ GGX_ETA = 1.5   # unused by Cycles' plain "ggx" reflection (no Fresnel), but the
 class ClosureShaderOptions:
     shader_name: str = "nbtf_closures"
     asset_name: str = ""
+    # cosine of the most grazing sampled view (trainer.decoder.fade_limits): the closures fade to 0 at the
+    # view horizon beyond it, where the lobe decoder has seen no data; 0 = no fade
+    view_fade: float = 0.0
 
 
 _HELPERS = COMMON_HELPERS + """
@@ -258,7 +261,10 @@ def generate_closure_shader(dec: LobeDecoderWeights, options: ClosureShaderOptio
         result += tint * microfacet("ggx", mw, tw, ax, ay, {_f(GGX_ETA)}, 0);
     }}""")
     body.append("    }")
-    body.append("    BSDF = result;")
+    if options.view_fade > 0.0:   # beyond the sampled views: smoothly to 0 at the horizon (trainer.lobes.evaluate)
+        body.append(f"    BSDF = nbtf_fade(woz, {_f(options.view_fade)}) * result;")
+    else:
+        body.append("    BSDF = result;")
     out.extend(body)
     out.append("}")
     return "\n".join(out) + "\n"

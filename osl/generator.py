@@ -28,7 +28,12 @@ Sockets (PascalCase; every parameter has a default and ``help`` metadata):
   ``Light{i}SpotDirection`` (world, the way the spot shines), ``Light{i}SpotSize``
   (full cone angle, radians), ``Light{i}SpotBlend``; all ``Light{i}Color`` =
   light colour x strength (sun: irradiance in W/m^2; point, spot: power in W,
-  irradiance ``P / (4 pi d^2)``, as Cycles does for radius 0). Area
+  irradiance ``P / (4 pi d^2)``, as Cycles does for radius 0); point and spot
+  also ``Light{i}Radius`` and ``Light{i}SoftFalloff`` (Cycles' facing disc,
+  ``P / (4 pi (d^2 + r^2))``, or sphere, ``P / (4 pi max(d^2, r^2))``, clipped
+  by the horizon; the BTF at the centre direction; a spot's cone averaged over
+  the light's cone of directions). ``BumpMapCorrection``: with ``Normal`` bumped
+  away from ``N``, Cycles' diffuse ``bump_shadowing_term`` per light. Area
   ``Light{i}Position`` (centre), ``Light{i}AxisU`` / ``Light{i}AxisV`` (the
   local X / Y axes with the object scale, times size_x / size_y),
   ``Light{i}AreaNormal`` (world, the way it shines), ``Light{i}Color`` =
@@ -40,11 +45,13 @@ Sockets (PascalCase; every parameter has a default and ``help`` metadata):
 * World directions (:func:`world_directions_constant`,
   :func:`world_directions_image`) are given to the generator as suns.
 * ``Shadows`` (checkbox) and ``ShadowOffset``: a ``trace()`` shadow test from
-  ``P + ShadowOffset * Ng`` (key-light mode only; CPU only).
-* ``AmbientStrength``: weight of the ambient term built from the texel's mean
-  reflectance ``a = clamp(pi * (exp(StatsMean) - LOG_EPS) * c, 0, 1)``
-  (``c = 2`` where the cosine is included, the hemispherical mean of cos being
-  1/2; 1 otherwise).
+  ``P + ShadowOffset * Ng`` (CPU only; in key_closure mode for the emitted part
+  of the key light beyond the albedo cap only).
+* ``AmbientStrength`` and ``Albedo`` (key_lights only): the ambient term
+  ``AmbientStrength * a * diffuse(n)`` with ``a = clamp(Albedo, 0, 1)``, the
+  texel's arithmetic directional albedo (``trainer.albedo``: the integral of
+  f_cos over the light hemisphere, averaged over views, stored at export; the
+  material binds the NBTF albedo map).
 * Output ``BSDF`` (closure).
 
 The view direction is ``wo = normalize(I)``: Cycles sets ``I`` to the
@@ -54,17 +61,21 @@ specification has it (measured: tests/test_cycles_parity.py).
 Modes:
 
 * ``key_lights``: ``BSDF = emission(sum_i f_cos(wi_i, wo) * E_i * V_i)
-  + AmbientStrength * a * diffuse(n)``, with ``f_cos = value`` where the asset's
+  + AmbientStrength * Albedo * diffuse(n)``, with ``f_cos = value`` where the asset's
   values include the light cosine and ``value * cos(theta_i)`` otherwise.
   The modeled lights must be light-linked away from the object (the material
   builder does this), so the ambient closure only sees the world, indirect
   light and unmodeled lights.
-* ``key_closure``: exactly one light, the key light.
-  ``BSDF = (pi * f(wi_key, wo)) * diffuse(n) + AmbientStrength * a * emission()``
-  with ``f = f_cos / max(cos(theta_i), 1e-4)``: exact for the key light
-  (Cycles multiplies by cos theta_i and E and supplies shadows); other lights
-  get a plausible response. The ambient is an emission (a uniform ambient
-  radiance of ``AmbientStrength``) so the key light is not counted twice.
+* ``key_closure``: exactly one light, the key light. With
+  ``b = pi * f(wi_key, wo)``, ``f = f_cos / max(cos(theta_i), 1e-4)``:
+  ``BSDF = min(b, 1) * diffuse(n) + emission((b - min(b, 1)) cos(theta_i) / pi * E_key * V)``.
+  Exact for the key light: Cycles multiplies the diffuse part by cos theta_i
+  and E and supplies its shadows; the part of a specular peak beyond albedo 1
+  (9-28 at ordinary specular angles, 1.7e3 at grazing ones) is emitted here,
+  shadowed by ``trace()`` where ``Shadows`` is on, so no diffuse closure of
+  albedo above 1 multiplies the world and bounce light. Other lights, the
+  world and bounces light the capped diffuse closure: a plausible response,
+  and no separate ambient term (an ambient emission counted the world twice).
 
 Numerics: directions are normalized with a guard (a zero vector stays zero,
 as ``trainer.decoder.normalize``); the decoder output is de-whitened, NaN
@@ -94,6 +105,7 @@ except ImportError:  # `osl` imported as a top-level package (repository root on
 LIGHT_KINDS = ("sun", "point", "spot", "area")
 AREA_SHAPES = ("square", "rectangle", "disk", "ellipse")
 MAX_AREA_SAMPLES = 4  # per side: at most 4 x 4 sample points per area light
+SPOT_RADIUS_SAMPLES = 8  # per side: the cone of a spot with a radius is averaged over 8 x 8 directions
 MODES = ("key_lights", "key_closure")
 # A point or spot light of power P (W) gives irradiance P * POINT_IRRADIANCE_FACTOR / d^2
 # at normal incidence in Cycles (radius 0; measured, 1 / (4 pi)).
@@ -103,6 +115,7 @@ POINT_IRRADIANCE_FACTOR = 1.0 / (4.0 * math.pi)
 # radiance P / (pi A)).
 AREA_IRRADIANCE_FACTOR = 1.0 / math.pi
 CLOSURE_COS_FLOOR = 1e-4
+CLOSURE_ALBEDO_CAP = 1.0   # key_closure: the diffuse closure's albedo; the rest of the key light goes to emission
 MAX_RADIANCE = 1e8
 
 
@@ -176,23 +189,25 @@ def area_points(position, axis_u, axis_v, shape: str, samples: int) -> np.ndarra
 
 
 def world_directions_constant(count: int) -> tuple[np.ndarray, np.ndarray]:
-    """K fixed world directions around +Z for a constant world: (directions (K, 3), solid-angle weights (K,)).
+    """Fixed world directions over the whole sphere for a constant world: (directions (n, 3), solid angles (n,)).
 
-    Cosine-weighted and stratified: a Fibonacci (golden-angle) spiral of equal-area points on the unit
-    disc, ``r_j = sqrt((j + 1/2) / K)``, lifted to the hemisphere (``z = sqrt(1 - r^2)``, Malley's method).
-    Each direction stands for solid angle ``w_j = pi / (K z_j)`` (one over K times the pdf ``z / pi``);
-    ``sum w_j ~ 2 pi``. Treated as a sun of irradiance ``L * w_j``, the K directions integrate a constant
-    radiance L exactly for a Lambertian surface facing +Z.
+    A Fibonacci (golden-angle) sphere of ``n = count`` rounded up to even points, ``z_j = 1 - (2 j + 1) / n``,
+    each standing for solid angle ``4 pi / n``. The midpoint rule in z integrates ``max(z, 0)`` exactly, so
+    as suns of irradiance ``L w_j`` they light a Lambertian facing +Z or -Z exactly (``sum_{z>0} w_j z_j =
+    pi``), and any other normal within 8.2 % (n = 16; RMS 2.8 %), 3.4 % (n = 32) or 1.6 % (n = 64), worst
+    case over 20,000 random normals: a sphere's side and underside see
+    the world too (a set over the upper hemisphere gave 0.54-0.62 of Cycles at a side-viewed equator).
     """
     k = int(count)
     if k < 1:
         raise ValueError("world direction count must be >= 1")
-    j = np.arange(k)
-    r = np.sqrt((j + 0.5) / k)
+    n = k + (k % 2)   # even: no point on the equator, the two halves mirror
+    j = np.arange(n)
+    z = 1.0 - (2.0 * j + 1.0) / n
+    r = np.sqrt(np.maximum(1.0 - z * z, 0.0))
     phi = j * math.pi * (3.0 - math.sqrt(5.0))
-    z = np.sqrt(np.maximum(1.0 - r * r, 0.0))
     dirs = np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
-    return dirs, math.pi / (k * z)
+    return dirs, np.full(n, 4.0 * math.pi / n)
 
 
 LUMINANCE = (0.2126, 0.7152, 0.0722)  # Rec. 709 / linear sRGB
@@ -326,16 +341,19 @@ def latent_reads(latent_dim: int, array: str) -> list[str]:
 def light_sockets(index: int, kind: str) -> dict[str, str]:
     """Role -> socket name of light ``index``.
 
-    Roles: direction, position, color, spot_direction, spot_size, spot_blend, axis_u, axis_v, area_normal.
+    Roles: direction, position, color, angle (sun), spot_direction, spot_size, spot_blend, radius, soft_falloff,
+    axis_u, axis_v, area_normal.
     """
     p = f"Light{index}"
     if kind == "sun":
-        return {"direction": f"{p}Direction", "color": f"{p}Color"}
+        return {"direction": f"{p}Direction", "color": f"{p}Color", "angle": f"{p}Angle"}
     if kind == "point":
-        return {"position": f"{p}Position", "color": f"{p}Color"}
+        return {"position": f"{p}Position", "color": f"{p}Color", "radius": f"{p}Radius",
+                "soft_falloff": f"{p}SoftFalloff"}
     if kind == "spot":
         return {"position": f"{p}Position", "color": f"{p}Color", "spot_direction": f"{p}SpotDirection",
-                "spot_size": f"{p}SpotSize", "spot_blend": f"{p}SpotBlend"}
+                "spot_size": f"{p}SpotSize", "spot_blend": f"{p}SpotBlend", "radius": f"{p}Radius",
+                "soft_falloff": f"{p}SoftFalloff"}
     if kind == "area":
         return {"position": f"{p}Position", "color": f"{p}Color", "axis_u": f"{p}AxisU", "axis_v": f"{p}AxisV",
                 "area_normal": f"{p}AreaNormal"}
@@ -451,6 +469,80 @@ float nbtf_spot_attenuation(vector to_surface, vector spot_direction, float spot
         return 1.0;
     return smoothstep(0.0, 1.0, (c - cos_half) / width);
 }
+
+/* The cone of a spot of radius r > 0 (sin^2 of the half-angle of its cone of directions from P: s2) as
+   Cycles applies it, per point of the light at that point's direction: its mean over the cone of directions
+   about l, weighted by the cosine to n, by quadrature at the fixed points (da, db) of the unit disc mapped to
+   the cap (equal solid angles). r = 0: the cone at the centre direction. */
+float nbtf_spot_cone(vector l, vector n, vector to_surface, float s2, vector spot_direction, float spot_size,
+                     float spot_blend, float da[%(spot_n)s], float db[%(spot_n)s])
+{
+    if (s2 <= 0.0)
+        return nbtf_spot_attenuation(to_surface, spot_direction, spot_size, spot_blend);
+    float one_minus_cos = 1.0 - sqrt(max(1.0 - min(s2, 1.0), 0.0));
+    vector bu = nbtf_normalize(cross(l, fabs(l[2]) < 0.9 ? vector(0.0, 0.0, 1.0) : vector(1.0, 0.0, 0.0)));
+    vector bv = cross(l, bu);
+    float wsum = 0.0;
+    float asum = 0.0;
+    for (int j = 0; j < %(spot_n)s; ++j) {
+        float rho2 = da[j] * da[j] + db[j] * db[j];
+        float ct = 1.0 - rho2 * one_minus_cos;
+        float st = sqrt(max(1.0 - ct * ct, 0.0));
+        float rho = sqrt(rho2);
+        vector w = ct * l + (rho > 0.0 ? (st / rho) * (da[j] * bu + db[j] * bv) : vector(0.0));
+        float wc = max(dot(w, n), 0.0);
+        asum += wc * nbtf_spot_attenuation(-w, spot_direction, spot_size, spot_blend);
+        wsum += wc;
+    }
+    return wsum > 0.0 ? asum / wsum : nbtf_spot_attenuation(to_surface, spot_direction, spot_size, spot_blend);
+}
+
+/* A point or spot light of radius r as Cycles has it (kernel/light/point.h): a uniform cone of directions of
+   half-angle s, sin^2 s = s2, about the direction to its centre (cos_t = dot(l, n)). Its projected solid
+   angle over pi s2 cos_t: 1 while the cone is wholly above the horizon, more once the horizon clips it
+   (the closed form for a clipped spherical cap); s2 >= 1 (P inside a sphere light): Cycles lights the
+   whole hemisphere, 1 / cos_t. The BTF is still looked up at the centre direction only. */
+float nbtf_cone_horizon(float cos_t, float s2)
+{
+    if (cos_t <= 0.0)
+        return 0.0;
+    float c = max(cos_t, 1.0e-3);
+    if (s2 >= 1.0)
+        return 1.0 / c;
+    if (s2 <= 0.0 || cos_t * cos_t > s2)
+        return 1.0;
+    float sin_t = sqrt(max(1.0 - cos_t * cos_t, 0.0));
+    float x = sqrt(1.0 / s2 - 1.0);
+    float y = clamp(-x * cos_t / max(sin_t, 1.0e-12), -1.0, 1.0);
+    float sty = sin_t * sqrt(max(1.0 - y * y, 0.0));
+    float part = (cos_t * acos(y) - x * sty) * s2 + atan2(sty, x);
+    return max(part, 0.0) / (M_PI * s2 * c);
+}
+
+/* Cycles' bump_shadowing_term (kernel/closure/bsdf.h) for a diffuse closure of normal nb on a surface whose
+   smoothed normal is ns (OSL's N, Cycles' sd->N): 1 without a bump (nb == ns); 0 where l and nb lie on
+   different sides of ns (light behind the surface leaks no more past the terminator); with the material's
+   Bump Map Correction, the GGX shadowing G1(cos theta_i) of roughness alpha^2 = tan^2(theta_d) / 8,
+   theta_d the bump's tilt, theta_i the light's angle to ns. */
+float nbtf_bump_shadowing(vector ns, vector nb, vector l, int correction)
+{
+    if (ns == nb)
+        return 1.0;
+    float cos_si = dot(ns, l);
+    float cos_sn = dot(ns, nb);
+    if (cos_si * cos_sn * dot(nb, l) < 0.0)
+        return 0.0;
+    if (!correction)
+        return 1.0;
+    float cos_i = fabs(cos_si);
+    float cos_d = fabs(cos_sn);
+    if (cos_d >= 1.0 || cos_i >= 1.0)
+        return 1.0;
+    if (cos_i < 1.0e-6)
+        return 0.0;
+    float alpha2 = clamp(0.125 * (1.0 / (cos_d * cos_d) - 1.0), 0.0, 1.0);
+    return 2.0 / (1.0 + sqrt(1.0 + alpha2 * max(1.0 / (cos_i * cos_i) - 1.0, 0.0)));
+}
 """
 
 
@@ -515,13 +607,18 @@ def generate_osl(decoder: DecoderWeights, lights: list[LightSpec], options: Gene
                          "Signed UV bitangent (Normal Map node, tangent space, colour 0.5 1 0.5); zero: right-handed"))
     params.append(_param("float Rotation = 0.0", "Material rotation about the normal (radians)",
                          'string unit = "radians"'))
-    if not closure:
-        params.append(_param("int Shadows = 0", "Shadow test with trace() for the modeled lights (CPU only)",
-                             'string widget = "checkBox"'))
-        params.append(_param(f"float ShadowOffset = {_f(options.shadow_offset)}",
-                             "Shadow ray origin offset along the geometric normal (scene units)"))
-    params.append(_param(f"float AmbientStrength = {_f(options.ambient_strength)}",
-                         "Weight of the ambient term from the texel's mean reflectance"))
+    params.append(_param("int BumpMapCorrection = 1", "The material's Bump Map Correction (Cycles' terminator "
+                         "softening when Normal is bumped)", 'string widget = "checkBox"'))
+    params.append(_param("int Shadows = 0", "Shadow test with trace() for the modeled lights (CPU only)"
+                         + ("; key closure: for the part of the key light beyond the albedo cap" if closure else ""),
+                         'string widget = "checkBox"'))
+    params.append(_param(f"float ShadowOffset = {_f(options.shadow_offset)}",
+                         "Shadow ray origin offset along the geometric normal (scene units)"))
+    if not closure:   # key_closure: Cycles lights the key closure with the world and bounces itself
+        params.append(_param(f"float AmbientStrength = {_f(options.ambient_strength)}",
+                             "Weight of the ambient term: Albedo x diffuse, lit by the world and indirect light"))
+        params.append(_param("color Albedo = color(0.0)",
+                             "The texel's arithmetic directional albedo (trainer.albedo; the NBTF albedo map)"))
     for i, light in enumerate(lights):
         socks = light_sockets(i, light.kind)
         who = sanitize_text(f"{light.kind} light {light.name}".strip(), 60)
@@ -530,12 +627,18 @@ def generate_osl(decoder: DecoderWeights, lights: list[LightSpec], options: Gene
                                  f"{who}: world direction towards the light"))
         if "position" in socks:
             params.append(_param(f"point {socks['position']} = point(0.0, 0.0, 1.0)", f"{who}: world position"))
+        if "angle" in socks:
+            params.append(_param(f"float {socks['angle']} = 0.0", f"{who}: angular diameter (radians)"))
         if "spot_direction" in socks:
             params.append(_param(f"vector {socks['spot_direction']} = vector(0.0, 0.0, -1.0)",
                                  f"{who}: world direction the spot shines in"))
             params.append(_param(f"float {socks['spot_size']} = {_f(math.radians(45))}",
                                  f"{who}: full cone angle (radians)", 'string unit = "radians"'))
             params.append(_param(f"float {socks['spot_blend']} = 0.15", f"{who}: cone edge softness"))
+        if "radius" in socks:
+            params.append(_param(f"float {socks['radius']} = 0.0", f"{who}: radius (shadow_soft_size, scene units)"))
+            params.append(_param(f"float {socks['soft_falloff']} = 1.0",
+                                 f"{who}: soft falloff (1: Cycles' facing disc, 0: a sphere)"))
         if "axis_u" in socks:
             params.append(_param(f"vector {socks['axis_u']} = vector(1.0, 0.0, 0.0)",
                                  f"{who}: local X axis (world, with scale) x size_x"))
@@ -559,7 +662,7 @@ def generate_osl(decoder: DecoderWeights, lights: list[LightSpec], options: Gene
                f"cosine included: {'yes' if options.cosine_included else 'no'} */")
     out.append("")
     out.append(_HELPERS % {"act": _activation_body(decoder.activation), "log_min": _f(LOG_MIN),
-                           "log_max": _f(LOG_MAX), "log_eps": _f(LOG_EPS)})
+                           "log_max": _f(LOG_MAX), "log_eps": _f(LOG_EPS), "spot_n": SPOT_RADIUS_SAMPLES ** 2})
     out.append(f"shader {shader}(")
     out.append(",\n".join(params))
     out.append(")")
@@ -622,6 +725,7 @@ def generate_osl(decoder: DecoderWeights, lights: list[LightSpec], options: Gene
             body.append("            float cos_e = max(-dot(l, area_n), 0.0);")
             body.append(f"            color e = d2 > 1e-20 ? {s['color']} * ({_f(AREA_IRRADIANCE_FACTOR / npts)} "
                         "* cos_e / d2) : color(0.0);")
+            body.append("            e *= nbtf_bump_shadowing(nbtf_normalize(N), n, l, BumpMapCorrection);")
             body.append("            float maxdist = sqrt(d2);")
             if not closure:
                 body.append("            if (Shadows && (e[0] != 0.0 || e[1] != 0.0 || e[2] != 0.0) "
@@ -639,23 +743,42 @@ def generate_osl(decoder: DecoderWeights, lights: list[LightSpec], options: Gene
         if light.kind == "sun":
             body.append(f"        vector l = nbtf_normalize({s['direction']});")
             body.append(f"        color e = {s['color']};")
+            # Cycles' sun of angle a: a uniform cone of half-angle a / 2 of irradiance E, clipped by the horizon
+            body.append(f"        float sun_s = sin(0.5 * clamp({s['angle']}, 0.0, M_PI));")
+            body.append("        e *= nbtf_cone_horizon(dot(l, n), sun_s * sun_s)"
+                        " * nbtf_bump_shadowing(nbtf_normalize(N), n, l, BumpMapCorrection);")
             body.append("        float maxdist = 1.0e30;")
         else:
             body.append(f"        vector to_light = {s['position']} - P;")
             body.append("        float d2 = dot(to_light, to_light);")
             body.append("        vector l = nbtf_normalize(to_light);")
-            body.append(f"        color e = d2 > 1e-20 ? {s['color']} * ({_f(POINT_IRRADIANCE_FACTOR)} / d2)"
+            # radius r (Cycles' point.h / spot.h): soft falloff, a disc facing P: P / (4 pi (d^2 + r^2)); off, a
+            # sphere: P / (4 pi max(d^2, r^2)); both a uniform cone of directions, clipped by the horizon
+            body.append(f"        float lr = max({s['radius']}, 0.0);")
+            body.append("        float r2 = lr * lr;")
+            body.append(f"        int soft = {s['soft_falloff']} > 0.5;")
+            body.append("        float dd = soft ? d2 + r2 : max(d2, r2);")
+            body.append(f"        color e = dd > 1e-20 ? {s['color']} * ({_f(POINT_IRRADIANCE_FACTOR)} / dd)"
                         " : color(0.0);")
+            body.append("        e *= nbtf_cone_horizon(dot(l, n), dd > 1e-20 ? r2 / dd : 0.0)"
+                        " * nbtf_bump_shadowing(nbtf_normalize(N), n, l, BumpMapCorrection);")
             body.append("        float maxdist = sqrt(d2);")
-            if light.kind == "spot":
-                body.append(f"        e *= nbtf_spot_attenuation(-to_light, {s['spot_direction']}, "
-                            f"{s['spot_size']}, {s['spot_blend']});")
-        if not closure:
-            body.append("        if (Shadows && (e[0] != 0.0 || e[1] != 0.0 || e[2] != 0.0) && dot(l, Ng) > 0.0) {")
-            body.append("            point origin = P + ShadowOffset * nbtf_normalize(Ng);")
-            body.append("            if (trace(origin, l, \"maxdist\", max(maxdist - ShadowOffset, 0.0)))")
-            body.append("                e = color(0.0);")
-            body.append("        }")
+            if light.kind == "spot":   # Cycles: no cone inside a sphere light
+                # Cycles attenuates each point of the light by the cone at its own direction: with a radius, the
+                # cosine-weighted mean of the cone over the light's cone of directions (SPOT_RADIUS_SAMPLES^2 points)
+                sd = np.asarray(area_offsets("disk", SPOT_RADIUS_SAMPLES)) * 2.0   # on the unit disc
+                body.append("    " + _array("spot_a", sd[:, 0]).replace("\n", "\n    "))
+                body.append("    " + _array("spot_b", sd[:, 1]).replace("\n", "\n    "))
+                body.append(f"        e *= (soft || d2 > r2) ? nbtf_spot_cone(l, n, -to_light, r2 / max(dd, 1e-20), "
+                            f"{s['spot_direction']}, {s['spot_size']}, {s['spot_blend']}, spot_a, spot_b) : 1.0;")
+        # key_closure: only the part of the key light beyond the albedo cap is shadowed here (Cycles does the rest)
+        # no shadow ray for a light below Ng (above a smooth N): Cycles lights that band of a smooth closed mesh
+        # too (tests/test_key_light_radius_bump.py, the terminator test); a ray into the mesh would darken it
+        body.append("        if (Shadows && (e[0] != 0.0 || e[1] != 0.0 || e[2] != 0.0) && dot(l, Ng) > 0.0) {")
+        body.append("            point origin = P + ShadowOffset * nbtf_normalize(Ng);")
+        body.append("            if (trace(origin, l, \"maxdist\", max(maxdist - ShadowOffset, 0.0)))")
+        body.append("                e = color(0.0);")
+        body.append("        }")
         body.append(f"        light_wi[{base}] = vector(dot(l, t), dot(l, bt), dot(l, n));")
         body.append(f"        light_e[{base}] = e;")
         body.append("    }")
@@ -686,21 +809,23 @@ def generate_osl(decoder: DecoderWeights, lights: list[LightSpec], options: Gene
     if fade_i > 0.0 or fade_o > 0.0:   # beyond the sampled range: smoothly to 0 at the horizon
         body.append(f"        f_cos *= nbtf_fade(wi[2], {_f(max(fade_i, 1e-12))}) * "
                     f"nbtf_fade(wo[2], {_f(max(fade_o, 1e-12))});")
-    if closure:
+    if closure:   # Cycles' diffuse takes the albedo up to the cap; the rest of the key light is emitted here
         body.append(f"        key_albedo = M_PI * f_cos / max(wi[2], {_f(CLOSURE_COS_FLOOR)});")
+        body.append(f"        color capped = min(key_albedo, color({_f(CLOSURE_ALBEDO_CAP)}));")
+        body.append("        radiance += (key_albedo - capped) * (wi[2] / M_PI) * light_e[li];")
+        body.append("        key_albedo = capped;")
     else:
         body.append("        radiance += f_cos * light_e[li];")
     body.append("    }")
-    mean_factor = 2.0 if options.cosine_included else 1.0
-    body.append(f"""
-    color ambient_albedo = color(0.0);
-    for (int c = 0; c < 3; ++c)
-        ambient_albedo[c] = clamp(M_PI * {_f(mean_factor)} * nbtf_inverse_log(StatsMean[c]), 0.0, 1.0);
-    float ambient = nbtf_finite(AmbientStrength, {_f(MAX_RADIANCE)});""")
     if closure:
         body.append(f"    BSDF = nbtf_finite_color(key_albedo, {_f(MAX_RADIANCE)}) * diffuse(n)"
-                    f" + (ambient * ambient_albedo) * emission();")
+                    f" + nbtf_finite_color(radiance, {_f(MAX_RADIANCE)}) * emission();")
     else:
+        body.append(f"""
+    color ambient_albedo = color(0.0);
+    for (int c = 0; c < 3; ++c)
+        ambient_albedo[c] = clamp(nbtf_finite(Albedo[c], 1.0), 0.0, 1.0);
+    float ambient = nbtf_finite(AmbientStrength, {_f(MAX_RADIANCE)});""")
         body.append(f"    BSDF = nbtf_finite_color(radiance, {_f(MAX_RADIANCE)}) * emission()"
                     f" + (ambient * ambient_albedo) * diffuse(n);")
     out.extend(body)

@@ -3,7 +3,9 @@ leaves the scene unchanged (same objects, materials, images, ... counts)."""
 
 from __future__ import annotations
 
+import json
 import os
+import pathlib
 import shutil
 import subprocess
 import sys
@@ -113,12 +115,13 @@ def test_import_btf_reads_metadata(scene, btf_source):
 
 def test_import_the_synthetic_default(scene, tmp_path):
     import time
-    addon_env.enable_preferences(library_path=str(tmp_path / "lib"))
+    addon_env.enable_preferences(work_folder=str(tmp_path / "work"))
     t0 = time.monotonic()
     assert bpy.ops.nbtf.import_btf(synthetic="fabric") == {"FINISHED"}
     first = time.monotonic() - t0
     s = scene.active_material.nbtf
-    assert s.source_path.endswith("synthetic_fabric_32.btf") and os.path.isfile(s.source_path)
+    assert s.source_path == str(tmp_path / "work" / "synthetic" / "synthetic_fabric_32.btf")   # the visible folder
+    assert os.path.isfile(s.source_path)
     assert s.source_width == 32 and "2,601 configurations" in s.source_summary
     t0 = time.monotonic()
     assert bpy.ops.nbtf.import_btf(synthetic="fabric") == {"FINISHED"}  # written once, then reused
@@ -193,6 +196,7 @@ def test_train_user_error_message_reaches_the_ui(scene, btf_source, tmp_path):
 
 def test_train_success_updates_progress_and_asset(scene, btf_source, neural_asset, tmp_path):
     mat = _imported(scene, btf_source)
+    mat.nbtf.train_fallback = False   # the neural run alone (the chain: the next test)
     mat.nbtf.use_crop = True
     mat.nbtf.crop_width = mat.nbtf.crop_height = 4
     log = tmp_path / "argv.txt"
@@ -202,7 +206,7 @@ def test_train_success_updates_progress_and_asset(scene, btf_source, neural_asse
         out = sys.argv[5]
         for i in range(4):
             print(json.dumps({{"event": "progress", "fraction": (i + 1) / 4, "loss": 0.1 / (i + 1), "eta_s": 3 - i,
-                              "message": "training neural"}}), file=sys.stderr, flush=True)
+                              "psnr_db": 20.0 + i, "message": "training neural"}}), file=sys.stderr, flush=True)
             time.sleep(0.1)
         shutil.copytree({str(neural_asset)!r}, out, dirs_exist_ok=True)
         print(json.dumps({{"event": "done", "asset": out}}), file=sys.stderr, flush=True)
@@ -211,6 +215,7 @@ def test_train_success_updates_progress_and_asset(scene, btf_source, neural_asse
     s = run_timers(mat)
     assert s.training_state == "DONE", s.status
     assert s.training_progress == 1.0 and s.training_loss == pytest.approx(0.025)
+    assert s.training_psnr_db == pytest.approx(23.0)   # what the panel shows instead of the loss
     assert s.asset_path.endswith("fabric_neural_balanced.nbtf") and os.path.isdir(s.asset_path)
     # the PCA fallback of the same source and preset goes to its own folder: it never overwrites this one
     s.representation = "PCA"
@@ -218,12 +223,17 @@ def test_train_success_updates_progress_and_asset(scene, btf_source, neural_asse
     assert operators.training_output(s, bpy.context).endswith("fabric_pca_balanced.nbtf")
     s.representation = "NEURAL"
     assert "neural, k = 4" in s.asset_summary
+    # stored size, compression and the held-out error of the default validation split, from the manifest
+    summ = json.loads((pathlib.Path(s.asset_path) / "manifest.json").read_text())["summary"]
+    assert s.asset_numbers.startswith(f"{summ['stored_bytes'] / 1024:.1f} KiB stored, ")
+    assert f"held-out {summ['holdout_psnr_db']:.1f} dB" in s.asset_numbers
     argv = log.read_text().split("\n")
     assert argv[:3] == ["-m", "trainer", "fit"] and argv[3] == str(btf_source)
     assert argv[argv.index("--crop") + 1] == "0,0,4,4" and "--progress-jsonl" in argv
     # the Balanced preset of the sweep: 8 latents, decoder 3 x 64
     assert argv[argv.index("--latent") + 1] == "8"
     assert argv[argv.index("--layers") + 1] == "3" and argv[argv.index("--width") + 1] == "64"
+    assert argv[argv.index("--holdout") + 1] == "0.05" and argv[argv.index("--max-steps") + 1] == "6000"
 
 
 def test_cancel_training(scene, btf_source, tmp_path):
@@ -362,6 +372,43 @@ def pca_asset(btf_source, tmp_path_factory):
     out = tmp_path_factory.mktemp("pca") / "fabric_pca.nbtf"
     trainer_cli("fit", str(btf_source), str(out), "--method", "pca", "--latent", "4")
     return out
+
+
+def test_one_train_gives_the_neural_asset_and_its_pca_fallback(scene, btf_source, neural_asset, pca_asset,
+                                                                tmp_path):
+    """With PCA Fallback (the default): Train fits the neural asset, then the PCA fallback of the same preset
+    and source into its own folder; the material then holds both (issue 15, item 5)."""
+    mat = _imported(scene, btf_source)
+    assert mat.nbtf.train_fallback
+    log = tmp_path / "runs.txt"
+    addon_env.enable_preferences(trainer_python=fake_interpreter(tmp_path, f"""
+        import json, shutil, sys
+        argv = sys.argv[1:]
+        open({str(log)!r}, "a").write(" ".join(argv) + "\\n")
+        out = argv[4]
+        method = argv[argv.index("--method") + 1]
+        shutil.copytree({str(neural_asset)!r} if method == "neural" else {str(pca_asset)!r}, out,
+                        dirs_exist_ok=True)
+        print(json.dumps({{"event": "done", "asset": out}}), file=sys.stderr, flush=True)
+    """))
+    assert bpy.ops.nbtf.train() == {"FINISHED"}
+    s = run_timers(mat)
+    runs = log.read_text().splitlines()
+    assert len(runs) == 2 and "--method neural" in runs[0] and "--method pca" in runs[1]
+    assert s.training_state == "DONE" and s.status_level == "INFO", s.status
+    assert s.asset_path.endswith("fabric_neural_balanced.nbtf") and "neural" in s.asset_summary
+    assert s.fallback_asset_path.endswith("fabric_pca_balanced.nbtf") and s.fallback_asset_summary.startswith("pca")
+    assert "and its PCA fallback" in s.status
+    # a failed neural run starts no fallback
+    log.unlink()
+    addon_env.enable_preferences(trainer_python=fake_interpreter(tmp_path, f"""
+        import sys
+        open({str(log)!r}, "a").write(" ".join(sys.argv[1:]) + "\\n")
+        sys.exit(3)
+    """))
+    assert bpy.ops.nbtf.train() == {"FINISHED"}
+    s = run_timers(mat)
+    assert s.training_state == "FAILED" and len(log.read_text().splitlines()) == 1
 
 
 def test_build_pca_fallback(scene, pca_asset):

@@ -18,7 +18,7 @@ pytestmark = pytest.mark.bpy
 ROOT = addon_env.ROOT
 
 IDNAMES = ("import_btf", "train", "cancel_training", "load_asset", "build_material", "update_lights",
-           "save_to_library", "apply_from_library")
+           "remove_material", "save_to_library", "apply_from_library")
 
 
 def handler_snapshot() -> dict:
@@ -68,7 +68,9 @@ def test_register_unregister_register_leaks_nothing():
 
     pkg.register()  # again, same process
     assert hasattr(bpy.types.Material, "nbtf") and all(cls.is_registered for cls in registration.CLASSES)
-    assert handler_snapshot() == handlers0
+    # exactly one handler, once: the light-linking sync (handlers.py)
+    assert handler_snapshot() == {**handlers0, "depsgraph_update_post": [
+        *handlers0["depsgraph_update_post"], addon_env.submodule("blender_addon.handlers").sync_light_linking]}
     pkg.unregister()
     assert types_snapshot() == types0 and handler_snapshot() == handlers0
     pkg.register()  # leave it registered for the other tests in this process
@@ -166,16 +168,17 @@ def test_panel_draws_every_state():
     s = mat.nbtf
     s.source_path, s.source_width, s.source_height, s.texel_size_mm = "/x/src.btf", 64, 32, 0.1
     s.use_crop, s.training_state, s.training_progress = True, "RUNNING", 0.4
-    s.training_eta_s, s.training_loss = 75, 0.01
+    s.training_eta_s, s.training_loss, s.training_psnr_db = 75, 0.01, 27.14
     s.status, s.status_level = "Training failed: boom", "ERROR"
     log = []
     panels.draw_settings(RecordingLayout(log), bpy.context)
     progress = [e for e in log if e[0] == "progress"]
     assert progress and progress[0][1] == pytest.approx(0.4)
-    assert "ETA 1:15" in progress[0][2] and "loss" in progress[0][2]
-    assert ("label", "Tile 6.4 x 3.2 mm (texel 0.1 mm)") in log
+    # dB, the unit of the held-out error shown after training; the trainer's internal loss is not shown
+    assert "ETA 1:15" in progress[0][2] and "PSNR 27.1 dB" in progress[0][2] and "loss" not in progress[0][2]
+    assert ("label", "Tile size: from the asset at Build") in log   # tile_size 0: set by Load Asset / Build
     assert ("label", "Training failed: boom") in log
-    for name in ("preset", "representation", "lighting_mode", "mapping_scale", "crop_width"):
+    for name in ("preset", "representation", "lighting_mode", "tile_size", "crop_width", "train_fallback"):
         assert any(e[0] == "prop" and e[1] == name for e in log), name
     # closure mode (the default) models no light: no key light to pick, and a line saying Cycles lights it
     assert s.lighting_mode == "CLOSURE" and not any(e[0] == "prop" and e[1] == "key_light" for e in log)
@@ -217,8 +220,18 @@ def test_preset_tooltips_show_the_numbers():
     assert set(items) == {"FAST", "BALANCED", "ACCURATE"}
     assert prop.default == presets.DEFAULT_PRESET
     for key, p in presets.PRESETS.items():
-        assert f"decoder {p['layers']} x {p['width']}" in items[key].description
-        assert f"~{p['osl_us_per_eval']:g} us" in items[key].description
+        desc = items[key].description
+        assert f"decoder {p['layers']} x {p['width']}" in desc
+        assert f"{p['max_steps']:,} + {p['lobe_steps']:,} lobe steps (at most {p['max_minutes']:g} min)" in desc
+        # a figure is quoted only where bench_presets.py measured it with this budget; else the tooltip says so
+        if p["psnr_db"] is not None:
+            assert f"held-out PSNR {p['psnr_db']:.1f} dB" in desc
+        else:
+            assert "held-out PSNR with this budget not measured" in desc
+        if p["closure_x_principled"] is not None:
+            assert f"~{p['closure_x_principled']:.1f} x a Principled BSDF's render cost" in desc
+        else:
+            assert "render cost not measured" in desc
 
 
 def test_interpreter_detection(tmp_path):
@@ -257,7 +270,8 @@ def test_extension_zip_builds_with_blenders_tool(tmp_path):
     assert len(zips) == 1, zips
     names = zipfile.ZipFile(zips[0]).namelist()
     for required in ("__init__.py", "blender_manifest.toml", "blender_addon/registration.py",
-                     "blender_addon/runner.py", "trainer/__init__.py", "trainer/formats/__init__.py"):
+                     "blender_addon/runner.py", "trainer/__init__.py", "trainer/formats/__init__.py",
+                     "blender_addon/trainer_setup.py", "trainer/requirements.txt"):
         assert required in names, required
     assert any(n.startswith("osl/") for n in names)
     for forbidden in ("tests/", ".venv/", ".git/", "benchmarks/", "__pycache__/", ".pytest_cache/"):
@@ -310,6 +324,8 @@ def test_preferences_draw_shows_the_detected_interpreter():
 
     Proxy.bl_rna = prefs.bl_rna
     type(prefs).draw(Proxy(), bpy.context)
-    assert [e[1] for e in log if e[0] == "prop"] == ["trainer_python", "hang_timeout_s", "library_path"]
+    props = [e[1] for e in log if e[0] == "prop"]
+    assert props[:2] == ["trainer_python", "setup_folder"]   # the interpreter, then its check and Set Up Trainer
+    assert props[-2:] == ["hang_timeout_s", "library_path"]
     detected = addon_env.submodule("blender_addon.preferences").detect_trainer_python()
     assert any(e[0] == "label" and detected[0] in e[1] for e in log)

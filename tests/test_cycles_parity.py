@@ -405,19 +405,3 @@ def test_images_saved_to_a_folder(material, tmp_path):
     with pytest.raises(material.MaterialError):
         material.build_material(asset, plane, image_dir=tmp_path / "missing", mode="key_lights")
 
-
-@pytest.mark.parametrize("representation", ["neural", "pca"])
-def test_ambient_term_from_mean_reflectance(material, tmp_path, representation):
-    pre = bs.load("trainer.preprocess")
-    if representation == "neural":
-        asset = bs.random_asset(8, latent_dim=4, hidden=(32, 32), seed=25)
-    else:
-        asset = bs.random_pca_asset(8, k=4, seed=25)
-    scene, plane, _ = bs.reset_scene(8)
-    bs.add_sun(scene, bs.direction(120.0, 0.0), strength=1.0)  # below the horizon: the key light adds nothing
-    # closure mode: the ambient is an emission, exactly AmbientStrength * albedo
-    material.build_material(asset, plane, mode="key_closure", representation=representation, ambient_strength=0.7)
-    img = _render(scene, tmp_path)
-    albedo = np.clip(math.pi * 2.0 * pre.inverse_log(asset.whitening.mean), 0.0, 1.0)
-    assert np.any(albedo < 1.0)
-    _assert_close(img, 0.7 * albedo)

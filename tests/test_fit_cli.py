@@ -96,7 +96,7 @@ def test_nan_in_source_needs_sanitize(rng, tmp_path):
 
 def test_single_texel_and_single_configuration_pca(rng):
     one = btf(rng, h=1, w=1)
-    a = fit_asset(one, "pca", FitOptions(latent=1, quiet=True))
+    a = fit_asset(one, "pca", FitOptions(latent=1, holdout=0.0, quiet=True))   # fitted on every configuration
     from trainer.evaluate import evaluate_asset
     assert evaluate_asset(a, one)["rmse"] < 1e-5            # the mean reconstructs one texel exactly
     with pytest.raises(UsageError, match="rank"):

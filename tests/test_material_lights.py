@@ -321,13 +321,14 @@ def test_world_directions_refusals(material):
     bs.add_sun(scene, WO_TOP)
     with pytest.raises(material.MaterialError, match="key_lights"):
         material.build_material(asset, plane, mode="key_closure", world_directions=4)
-    nt = scene.world.node_tree
-    sky = nt.nodes.new("ShaderNodeTexSky")
-    nt.links.new(sky.outputs[0], nt.nodes["Background"].inputs["Color"])
+    scene.world.node_tree.links.clear()     # a world whose output is not connected: black, refused
     n_mat = len(bpy.data.materials)
-    with pytest.raises(material.MaterialError, match="constant world"):
+    with pytest.raises(material.MaterialError, match="output is not connected"):
         material.build_material(asset, plane, world_directions=4, mode="key_lights")
-    assert len(bpy.data.materials) == n_mat
+    scene.world = None
+    with pytest.raises(material.MaterialError, match="the scene has no world"):
+        material.build_material(asset, plane, world_directions=4, mode="key_lights")
+    assert len(bpy.data.materials) == n_mat   # any other world is captured: tests/test_world_sphere.py
 
 
 # -- one switch: Neural OSL or PCA fallback -------------------------------------------------------

@@ -79,7 +79,10 @@ def test_code_only_for_the_lights_given():
     assert "Light2SpotSize" in three and "Light3" not in three
     assert "trace(" in three
     closure = generate_osl(dec, [LightSpec("point")], GeneratorOptions(mode="key_closure"))
-    assert "trace(" not in closure and "diffuse(n)" in closure and "Shadows" not in closure
+    # key closure: Cycles shadows the diffuse part; trace() only for the emitted part beyond the albedo cap
+    assert "trace(" in closure and "diffuse(n)" in closure and "min(key_albedo, color(1.0))" in closure
+    assert "AmbientStrength" not in closure and "Albedo" not in closure.split("output closure")[0].replace(
+        "key_albedo", "")
 
 
 def test_clamps_and_guards_present():
@@ -141,16 +144,22 @@ def test_area_offsets_are_stratified_inside_the_shape(shape, samples):
     np.testing.assert_allclose(pts[:, 2], 3.0 + 0.5 * off[:, 1])
 
 
-@pytest.mark.parametrize("count", [1, 4, 16, 64])
-def test_world_directions_constant_integrate_a_lambertian_exactly(count):
+@pytest.mark.parametrize("count", [1, 4, 15, 16, 32, 64])
+def test_world_directions_constant_cover_the_sphere(count):
     dirs, w = generator.world_directions_constant(count)
-    assert dirs.shape == (count, 3) and w.shape == (count,)
+    n = count + count % 2
+    assert dirs.shape == (n, 3) and w.shape == (n,)
     np.testing.assert_allclose(np.linalg.norm(dirs, axis=1), 1.0, rtol=1e-12)
-    assert np.all(dirs[:, 2] > 0) and np.all(w > 0)
-    assert np.sum(w * dirs[:, 2]) == pytest.approx(np.pi, rel=1e-12)  # int cos dw over the hemisphere
-    if count >= 16:
-        assert np.sum(w) == pytest.approx(2 * np.pi, rel=0.15)  # solid angle of the hemisphere
-        assert abs(np.mean(dirs[:, 0])) < 0.1 and abs(np.mean(dirs[:, 1])) < 0.1
+    assert np.sum(w) == pytest.approx(4 * np.pi, rel=1e-12) and np.all(w > 0)
+    for up in (1.0, -1.0):   # a Lambertian facing +Z or -Z: exact
+        assert np.sum(w * np.maximum(up * dirs[:, 2], 0)) == pytest.approx(np.pi, rel=1e-12)
+    assert np.sum(dirs[:, 2] > 0) == np.sum(dirs[:, 2] < 0) == n // 2
+    if count >= 16:   # any other normal, a sphere's side among them
+        rng = np.random.default_rng(0)
+        normals = rng.normal(size=(200, 3))
+        normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+        irradiance = (w[None] * np.maximum(normals @ dirs.T, 0)).sum(axis=1) / np.pi
+        assert np.all(np.abs(irradiance - 1) < {16: 0.085, 32: 0.035, 64: 0.017}[count]), irradiance.min()
     with pytest.raises(ValueError):
         generator.world_directions_constant(0)
 

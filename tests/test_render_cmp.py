@@ -1,9 +1,12 @@
-"""render_cmp.py end to end (bpy module), its bad-input errors, interruption, and the demo command."""
+"""render_cmp.py end to end (bpy module), its bad-input errors, interruption, the bare command (every mode,
+first-use fits cached), and the demo command."""
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import pathlib
+import shutil
 import signal
 import subprocess
 import sys
@@ -154,3 +157,159 @@ def test_demo_command_end_to_end(tmp_path):
     assert set(doc["assets"]) == {"pca8", "pca16", "neural8"}
     assert (out / "table.md").read_text().count("|") > 20
     assert (out / "render" / "contact_sheet.png").is_file()
+
+
+# -- the bare command: every mode, assets fitted on first use and cached ---------------------------------
+ALL_MODES = ["reference", "closure mode (OSL)", "closure node group", "exact key lights", "raw-BTF PCA", "Lambertian"]
+
+
+def render_cmp_module():
+    """render_cmp.py imported (its helpers compute the cache layout the tests pre-fill)."""
+    if "render_cmp_under_test" not in sys.modules:
+        spec = importlib.util.spec_from_file_location("render_cmp_under_test", ROOT / "render_cmp.py")
+        mod = importlib.util.module_from_spec(spec)
+        sys.modules[spec.name] = mod
+        spec.loader.exec_module(mod)
+    return sys.modules["render_cmp_under_test"]
+
+
+def prefill_default_cache(cache: pathlib.Path, argv: list[str]) -> list[pathlib.Path]:
+    """Tiny random assets where the bare run looks for its first-use fits of the embedded fabric."""
+    import bpy_scene as bs
+    from lobe_assets import with_lobes
+    rc = render_cmp_module()
+    args = rc.build_parser().parse_args(argv)
+    folder = cache / rc.source_identity(rc.load_source(None))["folder"]
+    size = rc.DEFAULT_SOURCE["size"]
+    made = {"neural": with_lobes(bs.random_asset(size, latent_dim=args.fit_latent, hidden=(16, 16), seed=5),
+                                 bs.load("trainer.lobes"), seed=5),
+            "pca": bs.random_pca_asset(size, k=args.fit_latent, seed=5)}
+    paths = []
+    for spec in rc.fit_specs(args, list(rc.METHODS)):
+        path = folder / spec["folder"] / f"{spec['label']}.nbtf"
+        path.parent.mkdir(parents=True)
+        bs.load("trainer.asset").write_asset(made[spec["kind"]], path)
+        paths.append(path)
+    return paths
+
+
+def test_bare_run_lists_every_mode(tmp_path):
+    """``python render_cmp.py`` alone (tiny render): the embedded fabric with every mode, from its cache folder in
+    the current directory (pre-filled here with tiny assets, so nothing is fitted)."""
+    tiny = ["--samples", "1", "--resolution", "48x36"]
+    cached = prefill_default_cache(tmp_path / "render_cmp_cache", tiny)
+    assert len(cached) == 2
+    r = subprocess.run([PY, str(ROOT / "render_cmp.py"), *tiny], cwd=tmp_path, capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    out = tmp_path / "render_out"
+    assert f"Report: {out / 'report.md'}" in r.stdout
+    assert "| exact key lights |" in r.stdout   # the table is printed
+    assert "[fit " not in r.stderr and r.stderr.count("using the cached") == 2
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["modes"] == ALL_MODES
+    assert [x["mode"] for x in rep["renders"]] == ALL_MODES
+    assert [x["method"] for x in rep["renders"]] == ["reference", "closure", "closure_nodes", "neural", "pca",
+                                                      "lambert"]
+    assert all(x["status"] == "done" for x in rep["renders"]), rep["renders"]
+    assert all(x["finite"] and x["rmse"] >= 0 for x in rep["renders"][1:])
+    assert [f["cached"] for f in rep["fits"]] == [True, True]
+    assert sorted(f["path"] for f in rep["fits"]) == sorted(map(str, cached))
+    assert "All renders done." in (out / "report.md").read_text()
+
+
+def test_first_use_fits_are_cached_and_a_changed_source_refits(small, tmp_path):
+    """No --asset: the first run fits (streaming the trainer's progress) into the cache, the second reuses it,
+    a changed source fits again; nothing half-written is left in the cache."""
+    src = tmp_path / "src"
+    shutil.copytree(small / "src", src)   # with its synthetic.json: the reference is the closed form
+    cache = tmp_path / "cache"
+
+    def cmp(*extra):
+        return run([PY, "render_cmp.py", "--", "--src", str(src), "--cache", str(cache), "--fit-steps", "2",
+                    "--fit-lobe-steps", "2", "--samples", "1", "--resolution", "40x30", "--out",
+                    str(tmp_path / "out"), *extra])
+
+    r = cmp()
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "[fit 1/2] fitting pca8" in r.stderr and "[fit 2/2] fitting neural8" in r.stderr
+    # the trainer's own lines and its progress events (trainer.demo.format_progress) stream through
+    assert "trainer fit" in r.stderr and "step 2/2, PSNR" in r.stderr, r.stderr[-3000:]
+    rep = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert rep["modes"] == ALL_MODES and all(x["status"] == "done" for x in rep["renders"]), rep["renders"]
+    assert [(f["label"], f["cached"]) for f in rep["fits"]] == [("pca8", False), ("neural8", False)]
+    folders = list(cache.iterdir())
+    assert len(folders) == 1 and not list(cache.rglob(".tmp-*"))
+    assert (folders[0] / "source.json").is_file()
+
+    r = cmp()
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "[fit " not in r.stderr
+    rep = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert [f["cached"] for f in rep["fits"]] == [True, True]
+
+    # another fabric in the same place: a new fingerprint, fitted again (PCA only: the modes it needs)
+    shutil.rmtree(src)
+    assert run([PY, "-m", "trainer", "synth", str(src), "--size", "8", "--sampling", "ubo2014:every=8", "--seed",
+                "7", "--overwrite"]).returncode == 0
+    r = cmp("--methods", "reference,pca")
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "[fit 1/1] fitting pca8" in r.stderr
+    assert len(list(cache.iterdir())) == 2 and not list(cache.rglob(".tmp-*"))
+
+
+def test_default_source_is_written_for_the_trainer_and_fitted(tmp_path, monkeypatch):
+    """The bare run's first use, in process with a tiny embedded default: the source is written to the cache
+    once, both assets are fitted (the neural one with lobes and closure tables) and reused."""
+    rc = render_cmp_module()
+    monkeypatch.setattr(rc, "DEFAULT_SOURCE", {"material": "fabric", "size": 6, "sampling": "ubo2014:every=15",
+                                               "seed": 0})
+    args = rc.build_parser().parse_args(["--cache", str(tmp_path / "cache"), "--fit-steps", "2",
+                                         "--fit-lobe-steps", "2", "--out", str(tmp_path / "out")])
+    cfg = rc.validate(args)
+    records = rc.ensure_assets(cfg, args)
+    assert [(r["label"], r["cached"]) for r in records] == [("pca8", False), ("neural8", False)]
+    folder = cfg["cache_folder"]
+    assert (folder / "source" / "fabric_btf").is_dir()
+    assert (folder / "source" / "fabric_btf" / "synthetic.json").is_file()   # the reference's closed form
+    pca, neural = cfg["assets"]
+    assert (pca.method, neural.method) == ("pca", "neural") and (neural.height, neural.width) == (6, 6)
+    assert neural.lobe_decoder is not None and neural.closure_tables is not None
+    cfg = rc.validate(args)
+    assert [r["cached"] for r in rc.ensure_assets(cfg, args)] == [True, True]
+    assert not list(folder.rglob(".tmp-*"))
+
+
+def test_no_fit_lists_the_asset_modes_as_skipped(small, tmp_path):
+    out = tmp_path / "out"
+    r = run([PY, "render_cmp.py", "--", "--src", str(small / "src"), "--no-fit", "--samples", "1", "--resolution",
+             "40x30", "--out", str(out), "--cache", str(tmp_path / "cache")])
+    assert r.returncode == 0, r.stderr[-2000:]
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["modes"] == ALL_MODES
+    status = {x["method"]: x["status"] for x in rep["renders"]}
+    assert status == {"reference": "done", "closure": "skipped", "closure_nodes": "skipped", "neural": "skipped",
+                      "pca": "skipped", "lambert": "done"}
+    assert "Skipped: " in (out / "report.md").read_text() and not (tmp_path / "cache").exists()
+
+
+@pytest.mark.parametrize("case", ["unwritable cache", "unreadable source", "failing trainer"])
+def test_first_use_bad_input(small, tmp_path, case):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    cache = tmp_path / "cache"
+    extra = {"unwritable cache": ["--src", str(small / "src"), "--cache", str(blocker / "cache")],
+             "unreadable source": ["--src", str(tmp_path / "missing_btf"), "--cache", str(cache)],
+             "failing trainer": ["--src", str(small / "src"), "--cache", str(cache), "--trainer-python",
+                                 shutil.which("false") or "/bin/false"]}[case]
+    r = run([PY, "render_cmp.py", "--", *extra, "--samples", "1", "--resolution", "40x30", "--out",
+             str(tmp_path / "out")], timeout=120)
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr[-2000:]
+    needle = {"unwritable cache": f"{blocker / 'cache'}: cache folder cannot be written",
+              "unreadable source": "missing_btf", "failing trainer": "fitting pca8 failed (exit 1)"}[case]
+    assert needle in r.stderr
+    assert not any((tmp_path / "out").glob("*.exr"))
+    if case == "failing trainer":   # its log is kept and named; no asset, nothing half-written
+        log = next(cache.rglob("pca8-*.failed.log"))
+        assert str(log) in r.stderr
+        assert not list(cache.rglob("*.nbtf")) and not list(cache.rglob(".tmp-*"))

@@ -32,7 +32,7 @@ for i in range(n):
     if mode == "hang" and i == 1:
         time.sleep(60)
     emit(event="progress", fraction=(i + 1) / n, step=i + 1, total=n, loss=1.0 / (i + 1), eta_s=n - i - 1,
-         message="training neural")
+         psnr_db=20.0 + i if i < n - 1 else None, message="training neural")
     time.sleep(float(os.environ.get("FAKE_STEP_S", "0.02")))
 if mode == "noasset":
     sys.exit(0)
@@ -59,6 +59,7 @@ def test_normal_run_reports_progress_and_asset(fake, tmp_path):
     assert st.asset == str(tmp_path / "x.nbtf")
     assert st.fraction == 1.0 and st.eta_s == 0.0
     assert st.loss == pytest.approx(0.2)
+    assert st.psnr_db is None          # a stage's first lines have no check yet: no stale figure
     assert st.step == 5 and st.total == 5
     assert "loading source" in st.tail and "stdout chatter" in st.tail
     assert not any(line.startswith("{") for line in st.tail)
@@ -186,6 +187,35 @@ def test_fit_command_from_preset():
     assert cmd[cmd.index("--seed") + 1] == "7"
     assert cmd[-1] == "--progress-jsonl"
     assert all(isinstance(a, str) for a in cmd)
+
+
+def test_psnr_of_the_last_check_while_running(fake):
+    r = fake(step_s=0.3).start()
+    deadline = time.monotonic() + 10
+    seen = set()
+    while time.monotonic() < deadline and not r.poll().finished:
+        if r.poll().psnr_db is not None:
+            seen.add(r.poll().psnr_db)
+        time.sleep(0.05)
+    assert seen and seen <= {20.0, 21.0, 22.0, 23.0}
+
+
+def test_fit_command_passes_budgets_and_the_validation_split():
+    trainer_cli = pytest.importorskip("trainer.cli_fit")
+    assert presets.HOLDOUT == trainer_cli.DEFAULT_HOLDOUT
+    for key, p in presets.PRESETS.items():
+        cmd = runner.fit_command("python3", "s.btf", "o.nbtf", p)
+        assert cmd[cmd.index("--max-steps") + 1] == str(p["max_steps"]), key
+        assert cmd[cmd.index("--lobe-steps") + 1] == str(p["lobe_steps"]), key
+        assert cmd[cmd.index("--holdout") + 1] == f"{presets.HOLDOUT:g}", key
+        pca = runner.fit_command("python3", "s", "o", p, {"method": "pca"})
+        assert "--max-steps" not in pca and pca[pca.index("--holdout") + 1] == f"{presets.HOLDOUT:g}"
+    with pytest.raises(runner.TrainerStartError, match="max_steps"):
+        runner.fit_command("python3", "s", "o", presets.PRESETS["FAST"], {"max_steps": 0})
+    with pytest.raises(runner.TrainerStartError, match="holdout"):
+        runner.fit_command("python3", "s", "o", presets.PRESETS["FAST"], {"holdout": 1.0})
+    cmd = runner.lobes_command("python3", "a.nbtf", "s.btf", max_steps=300)
+    assert cmd[cmd.index("--max-steps") + 1] == "300"
 
 
 def test_fit_command_passes_the_lobe_decoder_of_the_preset():

@@ -88,6 +88,9 @@ class Asset:
     # Neural with a lobe decoder, optional: the closure node group's tables (trainer.closure_tables),
     # computed by the fit (or `python -m trainer tables`), written and read as they are.
     closure_tables: ClosureTables | None = None
+    # Optional: each texel's arithmetic directional albedo (H, W, 3) float32 (trainer.albedo), the ambient term
+    # of the exact key-light modes; computed by the fit, written and read as it is.
+    albedo: np.ndarray | None = None
 
     @property
     def k(self) -> int:
@@ -139,6 +142,11 @@ class Asset:
             raise AssetError(where, "a lobe decoder belongs to a neural asset only (it reads the latent maps)")
         if self.closure_tables is not None:
             _check_closure_tables(self.closure_tables, self.lobe_decoder, H, W, where)
+        if self.albedo is not None:
+            if np.shape(self.albedo) != (H, W, 3):
+                raise AssetError(where, f"albedo map has shape {np.shape(self.albedo)}, expected ({H}, {W}, 3)")
+            if not np.all(np.isfinite(self.albedo)) or np.any(np.asarray(self.albedo) < 0):
+                raise AssetError(where, "albedo map holds NaN, Inf or negative values")
         if self.pca_grid is not None:
             if self.method != "pca":
                 raise AssetError(where, "a PCA grid atlas belongs to a PCA asset only")
@@ -365,6 +373,113 @@ def build_manifest(asset: Asset, files: dict) -> dict:
     return jsonable(man)
 
 
+# -- summary: what the panel shows after training ----------------------------------------------
+SUMMARY_KEY = "summary"
+_SUMMARY_INTS = ("stored_bytes", "source_float32_bytes", "holdout_configs")
+_SUMMARY_FLOATS = ("compression_ratio", "holdout_psnr_db", "holdout_relative_rmse",
+                   "closure_holdout_psnr_db", "closure_holdout_relative_rmse")
+
+
+def build_summary(manifest: dict, stored_bytes: int) -> dict:
+    """``manifest["summary"]``: stored size, compression against the source as float32, held-out error.
+
+    The held-out figures are copied from ``training.holdout`` (the paper's decoder or PCA) and
+    ``training.holdout_closure`` (closure mode); None where the fit held nothing out."""
+    training = manifest.get("training") or {}
+    shape = (manifest.get("source") or {}).get("shape")
+    source_bytes = None
+    if isinstance(shape, list) and shape and all(isinstance(v, int) and v > 0 for v in shape):
+        source_bytes = int(np.prod(shape, dtype=np.int64)) * 4
+    hold = training.get("holdout") or {}
+    closure = training.get("holdout_closure") or {}
+
+    def num(d, key):
+        v = d.get(key)
+        return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) else None
+
+    return {
+        "stored_bytes": int(stored_bytes),
+        "source_float32_bytes": source_bytes,
+        # rounded so that its JSON text has a bounded length (see _manifest_text)
+        "compression_ratio": round(source_bytes / stored_bytes, 2) if source_bytes and stored_bytes else None,
+        "holdout_configs": int(training.get("holdout_configs") or 0),
+        "holdout_psnr_db": num(hold, "psnr"),
+        "holdout_relative_rmse": num(hold, "relative_rmse"),
+        "closure_holdout_psnr_db": num(closure, "psnr"),
+        "closure_holdout_relative_rmse": num(closure, "relative_rmse"),
+    }
+
+
+def _manifest_text(manifest: dict, data_bytes: int) -> str:
+    """The manifest's JSON text with ``summary.stored_bytes`` = the folder's size *including* this text.
+
+    The size depends on its own digits: iterate to the fixed point; should the text come out shorter than
+    the size it states (a digit fewer somewhere), pad it with spaces, which JSON ignores."""
+    guess = int(data_bytes)
+    for _ in range(16):
+        manifest[SUMMARY_KEY] = build_summary(manifest, guess)
+        text = json.dumps(manifest, indent=2, allow_nan=False) + "\n"
+        total = int(data_bytes) + len(text.encode("utf-8"))
+        if total == guess:
+            return text
+        if total < guess:
+            return text[:-1] + " " * (guess - total) + "\n"
+        guess = total
+    raise AssetError(None, "manifest size did not settle")  # pragma: no cover (the guesses only grow)
+
+
+def read_summary(man: dict, where=None) -> dict | None:
+    """The validated ``summary`` of a manifest, or None for an asset written before it existed."""
+    summ = man.get(SUMMARY_KEY)
+    if summ is None:
+        return None
+    if not isinstance(summ, dict):
+        raise AssetError(where, "summary must be an object")
+    for key in _SUMMARY_INTS:
+        v = summ.get(key)
+        if v is not None and (not isinstance(v, int) or isinstance(v, bool) or v < 0):
+            raise AssetError(where, f"summary.{key} must be a non-negative integer or null, got {v!r}")
+    for key in _SUMMARY_FLOATS:
+        v = summ.get(key)
+        if v is not None and (not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v)
+                              or (key != "holdout_psnr_db" and key != "closure_holdout_psnr_db" and v < 0)):
+            raise AssetError(where, f"summary.{key} must be a finite number or null, got {v!r}")
+    if not isinstance(summ.get("stored_bytes"), int):
+        raise AssetError(where, "summary.stored_bytes is missing")
+    return summ
+
+
+def summary_of(asset: Asset) -> dict:
+    """The asset's summary: the manifest's, else (an older asset) computed from its folder and manifest."""
+    summ = read_summary(asset.manifest or {}, asset.path)
+    if summ is not None:
+        return summ
+    stored = bytes_on_disk(asset.path) if asset.path is not None else 0
+    return build_summary(asset.manifest or {}, stored)
+
+
+def summary_line(asset: Asset) -> str:
+    """One line for the panel: ``"1.2 MiB stored, 38 x smaller, held-out 31.2 dB"``."""
+    from .summary import human_bytes  # noqa: PLC0415
+
+    summ = summary_of(asset)
+    parts = [f"{human_bytes(summ['stored_bytes'])} stored"] if summ.get("stored_bytes") else []
+    ratio = summ.get("compression_ratio")
+    if ratio:
+        parts.append(f"{ratio:.0f} x smaller" if ratio >= 10 else f"{ratio:.1f} x smaller")
+    psnr, closure = summ.get("holdout_psnr_db"), summ.get("closure_holdout_psnr_db")
+    if psnr is not None:
+        text = f"held-out {psnr:.1f} dB"
+        if closure is not None:
+            text += f" (closures {closure:.1f} dB)"
+        parts.append(text)
+    elif closure is not None:
+        parts.append(f"held-out closures {closure:.1f} dB")
+    else:
+        parts.append("no held-out error (nothing held out)")
+    return ", ".join(parts)
+
+
 # -- write ------------------------------------------------------------------------------------------
 def _write_npz(path: pathlib.Path, arrays: dict) -> None:
     with open(path, "wb") as f:
@@ -395,6 +510,11 @@ def _write_contents(asset: Asset, root: pathlib.Path, half) -> dict:
         files[kind] = {"file": name, "channels": ["R", "G", "B"], "pixel_type": "half" if use else "float",
                        "half_max_abs_error": err, "tolerance": tol,
                        "tolerance_kind": "absolute (log units)" if kind == "stats_mean" else "relative"}
+    if asset.albedo is not None:   # float: an albedo is a linear value, half would cost ~1e-3 relative
+        _write_exr(root / "albedo.exr", {c: np.asarray(asset.albedo, np.float32)[:, :, i]
+                                         for i, c in enumerate("RGB")}, half=False)
+        files["albedo"] = {"file": "albedo.exr", "channels": ["R", "G", "B"], "pixel_type": "float",
+                           "meaning": "arithmetic directional albedo per texel (trainer.albedo)"}
     prefix = "latents" if asset.method == "neural" else "pca_coeffs"
     entries = []
     for name, chans, entry in _map_files(prefix, asset.maps.astype(np.float32), half):
@@ -506,9 +626,9 @@ def write_asset(asset: Asset, path, overwrite: bool = False, half="auto") -> pat
         os.chmod(tmp, 0o777 & ~_umask())   # mkdtemp makes 0700; an asset folder is an ordinary folder
         files = _write_contents(asset, tmp, half)
         manifest = build_manifest(asset, files)
+        text = _manifest_text(manifest, bytes_on_disk(tmp))
         with open(tmp / MANIFEST, "w", encoding="utf-8") as f:
-            json.dump(manifest, f, indent=2, allow_nan=False)
-            f.write("\n")
+            f.write(text)
             f.flush()
             os.fsync(f.fileno())
         _fsync_dir(tmp)
@@ -690,6 +810,7 @@ def read_asset(path) -> Asset:
         got = prep.get(key)
         if not isinstance(got, (int, float)) or isinstance(got, bool) or not math.isclose(got, val, rel_tol=1e-9):
             raise AssetError(mpath, f"preprocessing constant {key}={got!r} differs from this reader's {val}")
+    read_summary(man, mpath)
     files = _req(man, "files", dict, root)
     mean = _read_rgb(root, files.get("stats_mean"), H, W, "stats_mean")
     std = _read_rgb(root, files.get("stats_std"), H, W, "stats_std")
@@ -746,6 +867,8 @@ def read_asset(path) -> Asset:
             grid = grid.astype(np.float32)
         asset = Asset(pca_coeffs=coeffs, pca_basis=basis.astype(np.float32), pca_mean=pmean.astype(np.float32),
                       pca_grid=grid, **kw)
+    if "albedo" in files:
+        asset.albedo = _read_rgb(root, files.get("albedo"), H, W, "albedo")
     try:
         asset.validate(root)
     except NBTFError:

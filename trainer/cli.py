@@ -59,7 +59,7 @@ def cmd_synth(args) -> int:
     from .sampling import parse_spec
     from .synth import make_synthetic
     sampling = parse_spec(args.sampling)
-    ds = make_synthetic(args.material, args.size, sampling, seed=args.seed)
+    ds = make_synthetic(args.material, args.size, sampling, seed=args.seed, texel_size_mm=args.texel_size)
     say(f"synthesizing {ds.source}: {ds.n_configs:,} configurations -> {args.out} ({args.format})")
     path = write_btf(ds, args.out, args.format, **({"overwrite": True} if args.overwrite else {}))
     write_sidecar(path, args.material, args.size, args.seed, ds.texel_size_mm)
@@ -112,6 +112,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--sampling", default="ubo2014:every=3",
                    help="ubo2014, ubo2014:every=N, sparse[:N[:SEED]], grid:NL,NV, list:FILE.csv")
     s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--texel-size", type=float, default=0.1, metavar="MM",
+                   help="physical size of one texel in mm (the panel's embedded sample uses 2.0)")
     s.add_argument("--format", choices=("images", "dfmf", "bdi"), default="images")
     s.add_argument("--overwrite", action="store_true")
     s.add_argument("--json", action="store_true")

@@ -18,11 +18,14 @@ import time
 
 import numpy as np
 
-from .asset import Asset, coefficient_counts, jsonable, read_asset, source_fingerprint, write_asset
+from .asset import Asset, coefficient_counts, jsonable, read_asset, source_fingerprint, summary_line, write_asset
 from .errors import BTFFormatError, UsageError
 from .prepare import prepare, split_configs
 
 METHODS = ("neural", "pca")
+# Held out by default, so that every asset can state its error on configurations it never saw (the panel,
+# the manifest's summary); 5 % costs little accuracy and, on UBO2014 samplings, gives thousands of samples.
+DEFAULT_HOLDOUT = 0.05
 
 
 def say(msg: str) -> None:
@@ -37,8 +40,10 @@ class FitOptions:
     layers: int = 4                    # hidden layers of the decoder
     width: int = 106                   # units per hidden layer
     activation: str = "relu"
-    holdout: float = 0.0               # fraction of configurations held out for validation/evaluation
-    max_minutes: float = 10.0
+    holdout: float = DEFAULT_HOLDOUT   # fraction of configurations held out for validation/evaluation
+    max_minutes: float = 10.0          # the time budget; with max_steps a safety cap
+    max_steps: int | None = None       # neural: step budget (reproducible: no dependence on the machine's speed)
+    lobe_steps: int | None = None      # closure mode's lobe fit: step budget (default: max_steps)
     crop: tuple[int, int, int, int] | None = None   # X, Y, W, H
     seed: int = 0
     sanitize: bool = False
@@ -68,6 +73,12 @@ class FitOptions:
             raise UsageError(f"--width must be at least 1, got {self.width}")
         if not (self.max_minutes > 0):
             raise UsageError(f"--max-minutes must be positive, got {self.max_minutes}")
+        for key in ("max_steps", "lobe_steps"):
+            v = getattr(self, key)
+            if v is not None and (not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1):
+                raise UsageError(f"--{key.replace('_', '-')} must be a positive integer (training steps), got {v!r}")
+        if not (isinstance(self.holdout, (int, float)) and 0.0 <= self.holdout < 1.0):
+            raise UsageError(f"--holdout must be a fraction in [0, 1), got {self.holdout!r}")
         if self.lobes and not (0.0 < self.lobe_share < 1.0):
             raise UsageError(f"--lobe-share must be between 0 and 1 (exclusive), got {self.lobe_share}")
         for key in ("lobe_layers", "lobe_width", "lobe_ramps"):
@@ -147,6 +158,8 @@ def fit_asset(dataset, method: str, options: FitOptions | None = None, log=None)
         cfg_kw = dict(latent_dim=int(options.latent), hidden=[int(options.width)] * int(options.layers),
                       activation=options.activation, max_minutes=neural_minutes,
                       seed=int(options.seed), checkpoint=options.checkpoint)
+        if options.max_steps is not None:
+            cfg_kw["max_steps"] = int(options.max_steps)
         unknown = set(options.neural) - fields
         if unknown:
             raise UsageError(f"unknown neural options: {', '.join(sorted(unknown))}")
@@ -155,10 +168,13 @@ def fit_asset(dataset, method: str, options: FitOptions | None = None, log=None)
         val = None
         if hold is not None:
             val = (hold.values, hold.light_dirs, hold.view_dirs)
-        note(f"neural: k={options.latent}, decoder {config.hidden} {config.activation}, "
-             f"at most {config.max_minutes:g} min")
-        result = fit_neural(train.values, train.light_dirs, train.view_dirs, config, val=val, log=log)
+        budget = f"{config.max_steps:,} steps (at most {config.max_minutes:g} min)" \
+            if config.max_steps is not None else f"at most {config.max_minutes:g} min"
+        note(f"neural: k={options.latent}, decoder {config.hidden} {config.activation}, {budget}")
+        result = fit_neural(train.values, train.light_dirs, train.view_dirs, config, val=val, log=log,
+                            whitening=train.whitening)
         del val
+        _warn_time_cap("neural", config.max_steps, result.stats, note)
         asset = Asset(latents=np.asarray(result.latents, np.float32), decoder=result.decoder, **common)
         fit_stats = dict(result.stats)
         fit_stats["config"] = config.to_json() if hasattr(config, "to_json") else dataclasses.asdict(config)
@@ -198,6 +214,13 @@ def fit_asset(dataset, method: str, options: FitOptions | None = None, log=None)
     return asset
 
 
+def _warn_time_cap(stage: str, max_steps, stats: dict, note) -> None:
+    """Say so when a step budget was cut by the time cap: the figures then depend on the machine's speed."""
+    if max_steps is not None and stats.get("stopped") == "max_minutes":
+        note(f"warning: {stage} stopped at the --max-minutes cap after {stats.get('steps', 0):,} of {max_steps:,} "
+             "steps; the result depends on this machine's speed (raise --max-minutes to reproduce it)")
+
+
 HOLDOUT_KEYS = ("rmse", "rmse_preprocessed", "psnr", "relative_rmse", "n_samples")
 
 
@@ -227,15 +250,20 @@ def _fit_lobes(train, hold, latents, options: FitOptions, note, log, minutes: fl
     for key in ("progress", "threads", "max_steps"):   # a step budget stays a step budget (tests, resumes)
         if key in options.neural:
             kw[key] = options.neural[key]
+    steps = options.lobe_steps if options.lobe_steps is not None else options.max_steps
+    if steps is not None:
+        kw["max_steps"] = int(steps)
     kw.update(options.lobe)
     config = LobeConfig(**kw)
-    note(f"closure mode: lobe decoder {config.hidden}, {config.ramps} ramps + GGX, "
-         f"at most {config.max_minutes:g} min")
+    budget = f"{config.max_steps:,} steps (at most {config.max_minutes:g} min)" \
+        if config.max_steps is not None else f"at most {config.max_minutes:g} min"
+    note(f"closure mode: lobe decoder {config.hidden}, {config.ramps} ramps + GGX, {budget}")
     if log is not None:
         log({"event": "stage", "message": "fitting the closure-mode lobes"})
     val = (hold.values, hold.light_dirs, hold.view_dirs) if hold is not None else None
     res = fit_lobes(train.values, train.light_dirs, train.view_dirs, train.whitening.mean, train.whitening.std,
                     config, latents=latents, train_latents=False, val=val, log=log)
+    _warn_time_cap("closure mode's lobe fit", config.max_steps, res.stats, note)
     stats = {k: v for k, v in res.stats.items() if k != "history"}
     stats["history"] = res.stats["history"][-50:]
     return res.decoder, stats
@@ -290,6 +318,7 @@ def _open(src):
 def options_from_args(args) -> FitOptions:
     return FitOptions(latent=args.latent, layers=args.layers, width=args.width, activation=args.activation,
                       holdout=args.holdout, max_minutes=args.max_minutes, crop=parse_crop(args.crop),
+                      max_steps=getattr(args, "max_steps", None), lobe_steps=getattr(args, "lobe_steps", None),
                       seed=args.seed, sanitize=args.sanitize, checkpoint=getattr(args, "checkpoint", None),
                       lobes=not getattr(args, "no_lobes", False), lobe_share=getattr(args, "lobe_share", 0.3),
                       lobe_layers=getattr(args, "lobe_layers", 2), lobe_width=getattr(args, "lobe_width", 32),
@@ -303,9 +332,10 @@ def fit_command(args) -> int:
     out = pathlib.Path(args.out)
     if (out.exists() or out.is_symlink()) and not args.overwrite:
         raise UsageError(f"{out}: already exists; pass --overwrite to replace it")
-    log = progress_jsonl_logger(options.max_minutes) if args.progress_jsonl else None
+    log = progress_jsonl_logger(options) if args.progress_jsonl else None
     if log is not None:
         options.neural.setdefault("progress", False)  # the JSON lines replace the tqdm bar
+        options.lobe.setdefault("progress", False)
         log({"event": "stage", "message": "reading the source"})
     dataset = _open(args.src)
     asset = fit_asset(dataset, args.method, options, log=log)
@@ -314,10 +344,16 @@ def fit_command(args) -> int:
 
 def _write_and_report(asset: Asset, out, overwrite: bool, log, json_doc: bool) -> int:
     """Write the asset (atomically), tell the add-on's runner and the user, emit --json."""
+    if asset.albedo is None:   # the exact key-light modes' ambient term (trainer.albedo), stored at export
+        from .albedo import directional_albedo, quadrature_for
+
+        if log is not None:
+            log({"event": "stage", "message": "integrating the texel albedo"})
+        asset.albedo = directional_albedo(asset, *quadrature_for(asset.height, asset.width))
     if log is not None:
         log({"event": "stage", "message": "writing the asset"})
     path = write_asset(asset, out, overwrite=overwrite)
-    say(f"wrote {path}")
+    say(f"wrote {path}: {summary_line(asset)}")
     if log is not None:
         log({"event": "done", "asset": str(path)})
     if json_doc:
@@ -337,7 +373,11 @@ def lobes_command(args) -> int:
     out = pathlib.Path(args.out) if args.out else pathlib.Path(args.asset)
     if out.resolve() != pathlib.Path(args.asset).resolve() and out.exists() and not args.overwrite:
         raise UsageError(f"{out}: already exists; pass --overwrite to replace it")
-    log = progress_jsonl_logger(args.max_minutes) if args.progress_jsonl else None
+    max_steps = getattr(args, "max_steps", None)
+    if max_steps is not None and max_steps < 1:
+        raise UsageError(f"--max-steps must be a positive integer (training steps), got {max_steps}")
+    log = progress_jsonl_logger(FitOptions(max_minutes=args.max_minutes, lobe_steps=max_steps), lobes_only=True) \
+        if args.progress_jsonl else None
     if log is not None:
         log({"event": "stage", "message": "reading the source"})
     dataset = _open(args.src)
@@ -354,7 +394,9 @@ def lobes_command(args) -> int:
                          f"{asset.sampling.n_configs}; give the source the asset was fitted on")
     options = FitOptions(latent=asset.k, activation=asset.decoder.activation, max_minutes=args.max_minutes,
                          lobe_layers=args.lobe_layers, lobe_width=args.lobe_width, lobe_ramps=args.lobe_ramps,
-                         seed=int(opts.get("seed", 0)))
+                         seed=int(opts.get("seed", 0)), lobe_steps=max_steps)
+    if log is not None:
+        options.lobe["progress"] = False
     options.validate()
     say(f"preparing {dataset.source or 'source'}: {train_idx.size:,} training configurations")
     train = prepare(dataset, train_idx, whitening=asset.whitening)
@@ -369,30 +411,60 @@ def lobes_command(args) -> int:
     return _write_and_report(asset, out, True, log, args.json)
 
 
-def progress_jsonl_logger(max_minutes: float):
+def progress_jsonl_logger(options: FitOptions, lobes_only: bool = False):
     """Machine-readable progress for the add-on's runner: one JSON object per stderr line.
 
-    Training events from ``fit_neural`` become ``{"event": "progress", "fraction", "step",
-    "loss", "eta_s", "message"}``; the fraction is the share of the time budget spent
-    (training stops at the budget or earlier, by early stopping).
+    Training events of ``fit_neural`` and ``fit_lobes`` become ``{"event": "progress", "fraction",
+    "step", "total", "loss", "psnr_db", "psnr_split", "eta_s", "message"}``. ``fraction`` covers the
+    whole fit: the neural stage gets ``1 - lobe_share`` of it, the lobe stage the rest, each by its
+    steps under a step budget, else by its share of the time budget (a stage may end earlier, by
+    early stopping). ``psnr_db``: the last check's PSNR (dB, linear RGB) of the current stage, on
+    the validation split (``psnr_split`` "validation") or, with nothing held out, a training subset;
+    the same unit as the held-out PSNR in the asset's summary. ``loss`` stays the raw training loss.
     """
-    budget = max(float(max_minutes) * 60.0, 1e-9)
+    lobes = lobes_only or options.lobes
+    share = 1.0 if lobes_only else (options.lobe_share if lobes else 0.0)
+    budget = max(float(options.max_minutes) * 60.0, 1e-9)
+    neural_steps = options.max_steps
+    lobe_steps = options.lobe_steps if options.lobe_steps is not None else options.max_steps
+    last = {"stage": None, "psnr_db": None, "psnr_split": None, "eta_s": None}
 
     def write(record: dict) -> None:
         sys.stderr.write(json.dumps(jsonable(record), allow_nan=False) + "\n")
         sys.stderr.flush()
 
+    def fraction(stage: str, event: dict) -> float:
+        steps = lobe_steps if stage == "lobes" else neural_steps
+        span = share if stage == "lobes" else 1.0 - share
+        start = 1.0 - share if stage == "lobes" else 0.0
+        if steps:
+            part = float(event.get("step") or 0) / steps
+        else:
+            part = float(event.get("seconds", 0.0)) / (budget * span) if span > 0 else 1.0
+        return round(min(1.0, start + span * min(1.0, part)), 4)
+
+    def progress_line(stage: str, event: dict, message: str) -> dict:
+        psnr = last["psnr_db"] if last["stage"] == stage else None
+        total = lobe_steps if stage == "lobes" else neural_steps
+        if event.get("eta_s") is not None:   # checks carry none: keep the last estimate
+            last["eta_s"] = event["eta_s"]
+        return {"event": "progress", "fraction": fraction(stage, event), "step": event.get("step"),
+                "total": total, "loss": event.get("train_loss"), "psnr_db": psnr,
+                "psnr_split": last["psnr_split"] if psnr is not None else None,
+                "eta_s": last["eta_s"], "message": message}
+
     def log(event: dict) -> None:
         kind = event.get("event")
-        if kind == "progress":
-            write({"event": "progress", "fraction": min(1.0, float(event.get("seconds", 0.0)) / budget),
-                   "step": event.get("step"), "loss": event.get("train_loss"), "eta_s": event.get("eta_s"),
-                   "message": "training neural"})
-        elif kind == "stage" or (kind == "done" and "asset" in event):  # fit_neural's own "done" has none
+        stage = "lobes" if event.get("stage") == "lobes" else "neural"
+        name = "training closure lobes" if stage == "lobes" else "training neural"
+        if kind == "val":
+            if event.get("psnr_db") is not None:
+                last.update(stage=stage, psnr_db=event["psnr_db"], psnr_split=event.get("psnr_split"))
+            write(progress_line(stage, event, "validating"))
+        elif kind == "progress":
+            write(progress_line(stage, event, name))
+        elif kind == "stage" or (kind == "done" and "asset" in event):  # the fits' own "done" has none
             write(event)
-        elif kind == "val":
-            write({"event": "progress", "fraction": min(1.0, float(event.get("seconds", 0.0)) / budget),
-                   "step": event.get("step"), "loss": event.get("train_loss"), "message": "validating"})
     return log
 
 
@@ -478,9 +550,16 @@ def add_subcommands(subparsers) -> None:
     f.add_argument("--layers", type=int, default=4, metavar="N", help="decoder hidden layers")
     f.add_argument("--width", type=int, default=106, metavar="W", help="decoder units per hidden layer")
     f.add_argument("--activation", default="relu", help="relu, leaky_relu or tanh")
-    f.add_argument("--holdout", type=float, default=0.0, metavar="FRACTION",
-                   help="fraction of configurations held out (validation, held-out metrics)")
-    f.add_argument("--max-minutes", type=float, default=10.0, metavar="M")
+    f.add_argument("--holdout", type=float, default=DEFAULT_HOLDOUT, metavar="FRACTION",
+                   help=f"fraction of configurations held out for validation and the held-out error "
+                        f"(default {DEFAULT_HOLDOUT})")
+    f.add_argument("--max-minutes", type=float, default=10.0, metavar="M",
+                   help="time budget (default 10); with --max-steps a safety cap")
+    f.add_argument("--max-steps", type=int, default=None, metavar="N",
+                   help="neural: step budget; the same command gives the same asset on any machine with the same "
+                        "number of threads")
+    f.add_argument("--lobe-steps", type=int, default=None, metavar="N",
+                   help="closure mode's lobe fit: step budget (default: --max-steps)")
     f.add_argument("--crop", metavar="X,Y,W,H")
     f.add_argument("--seed", type=int, default=0)
     f.add_argument("--checkpoint", default=None, help="neural: checkpoint file (resumed if it exists)")
@@ -503,7 +582,9 @@ def add_subcommands(subparsers) -> None:
     lo.add_argument("asset", help="a neural NAME.nbtf")
     lo.add_argument("src", help="the BTF source it was fitted on")
     lo.add_argument("--out", default=None, help="write here instead of replacing ASSET")
-    lo.add_argument("--max-minutes", type=float, default=3.0, metavar="M")
+    lo.add_argument("--max-minutes", type=float, default=3.0, metavar="M",
+                    help="time budget (default 3); with --max-steps a safety cap")
+    lo.add_argument("--max-steps", type=int, default=None, metavar="N", help="step budget of the lobe fit")
     lo.add_argument("--lobe-layers", type=int, default=2, metavar="N")
     lo.add_argument("--lobe-width", type=int, default=32, metavar="W")
     lo.add_argument("--lobe-ramps", type=int, default=1, metavar="R")

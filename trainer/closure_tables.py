@@ -340,8 +340,10 @@ def closure_inputs(layout: TableLayout, ch: np.ndarray) -> dict[str, np.ndarray]
 
 
 def reflectance(tables: ClosureTables, wi: np.ndarray, wo: np.ndarray, texels: np.ndarray | None = None,
-                channels: np.ndarray | None = None) -> np.ndarray:
+                channels: np.ndarray | None = None, view_fade: float = 0.0) -> np.ndarray:
     """f_cos (N, 3) of the node group's closures (Cycles' Diffuse and GGX Glossy, their numpy twins).
+
+    ``view_fade``: the fade to 0 at the view horizon the node group applies (``trainer.lobes.evaluate``).
 
     ``channels``: (N, C) SVM channels to evaluate instead of the tables' lookup (e.g. ``svm_channels`` of
     the lobe decoder itself: the closures' approximation error without the factorization's).
@@ -364,4 +366,6 @@ def reflectance(tables: ClosureTables, wi: np.ndarray, wo: np.ndarray, texels: n
         g = closures.microfacet_ggx(m, tangent_for(m), a[:, 0], a[:, 1], wi, wo, ng)
         f += p["ggx_color"] * np.asarray(g)[:, None]
     above = (wi[:, 2] > 0.0) & (wo[:, 2] > 0.0)
-    return np.where(above[:, None], np.nan_to_num(f, nan=0.0, posinf=0.0), 0.0)
+    from .lobes import apply_view_fade  # noqa: PLC0415
+
+    return apply_view_fade(np.where(above[:, None], np.nan_to_num(f, nan=0.0, posinf=0.0), 0.0), wo, view_fade)

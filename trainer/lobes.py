@@ -251,7 +251,20 @@ def reflectance(params: dict[str, np.ndarray], wi: np.ndarray, wo: np.ndarray) -
 
 
 def evaluate(dec: LobeDecoderWeights, latents: np.ndarray, mean: np.ndarray, wi: np.ndarray,
-             wo: np.ndarray) -> np.ndarray:
-    """The model's f_cos (N, 3) in linear RGB: decoder, head, closures."""
+             wo: np.ndarray, view_fade: float = 0.0) -> np.ndarray:
+    """The model's f_cos (N, 3) in linear RGB: decoder, head, closures.
+
+    ``view_fade`` > 0: times ``trainer.decoder.smooth_fade(wo_z, view_fade)``, the fade to 0 at the view
+    horizon beyond the sampled range that the closure material applies (1 inside it)."""
     raw = evaluate_raw(dec, latents, wo)
-    return reflectance(lobe_params(dec.layout, raw, mean), wi, wo)
+    return apply_view_fade(reflectance(lobe_params(dec.layout, raw, mean), wi, wo), wo, view_fade)
+
+
+def apply_view_fade(f: np.ndarray, wo: np.ndarray, view_fade: float) -> np.ndarray:
+    """``f`` (N, 3) times the view fade (see :func:`evaluate`); unchanged for ``view_fade`` <= 0."""
+    if not view_fade > 0.0:
+        return f
+    from .decoder import smooth_fade  # noqa: PLC0415
+
+    wo_z = np.broadcast_to(np.asarray(wo, np.float64).reshape(-1, 3)[:, 2], (f.shape[0],))
+    return f * smooth_fade(wo_z, view_fade)[:, None]

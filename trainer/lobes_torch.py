@@ -14,6 +14,12 @@ Training draws (texel, view) pairs and, for each, ``lights_per_view``
 configurations with that view where the sampling is a product (UBO2014, grid):
 the decoder runs once per (texel, view) as it does once per shading point in
 the shader, and every light of the batch reuses its closures.
+
+Budget: ``max_steps`` (reproducible: the same steps on any machine with the same
+thread count), with ``max_minutes`` as a safety cap; without ``max_steps`` the
+time budget alone (the schedule then depends on the machine's speed). Each
+check reports a PSNR (dB, linear RGB, as ``trainer.neural``) on the validation
+samples, or without a validation split on a fixed subset of the training ones.
 """
 
 from __future__ import annotations
@@ -44,7 +50,7 @@ from .lobes import (
     LobeLayout,
 )
 from .models import layer_arrays, load_layers, mlp_forward, stereographic
-from .neural import lr_at
+from .neural import PSNRProbe, lr_at, split_peak
 from .preprocess import LOG_EPS
 from .progress import progress
 from .threads import configure_torch_threads
@@ -250,6 +256,14 @@ def _view_groups(view_dirs: np.ndarray) -> list[np.ndarray]:
     return np.split(order, bounds)
 
 
+def _eta(max_steps: int | None, step: int, run_s: float, budget_s: float) -> float:
+    """Seconds left: by the step rate under a step budget (at most the time cap), else by the time budget."""
+    left = max(budget_s - run_s, 0.0)
+    if max_steps is not None and step > 0:
+        return max(min((max_steps - step) * run_s / step, left), 0.0)
+    return left
+
+
 def fit_lobes(train: np.ndarray, light_dirs: np.ndarray, view_dirs: np.ndarray, mean: np.ndarray,
               std: np.ndarray, config: LobeConfig | None = None, latents: np.ndarray | None = None,
               train_latents: bool | None = None, val=None,
@@ -306,15 +320,28 @@ def fit_lobes(train: np.ndarray, light_dirs: np.ndarray, view_dirs: np.ndarray, 
     padded_t = torch.from_numpy(padded)
     counts_t = torch.from_numpy(counts)
 
-    val_data = None
-    if val is not None and np.asarray(val[0]).shape[2] > 0:
-        vvals = np.asarray(val[0], np.float32).reshape(T, -1, 3)
-        vrng = np.random.default_rng([config.seed, 1])
+    def samples(split, stream: int):
+        """A fixed random subset (texels, wi, wo, whitened targets) of a split, and its PSNR probe."""
+        vvals = np.asarray(split[0], np.float32).reshape(T, -1, 3)
+        vrng = np.random.default_rng([config.seed, stream])
         n = min(config.val_samples, vvals.shape[0] * vvals.shape[1])
-        vt = vrng.integers(0, T, size=n)
-        vc = vrng.integers(0, vvals.shape[1], size=n)
-        val_data = (torch.from_numpy(vt), torch.as_tensor(np.asarray(val[1], np.float32)[vc]),
-                    torch.as_tensor(np.asarray(val[2], np.float32)[vc]), torch.from_numpy(vvals[vt, vc]))
+        if n == vvals.shape[0] * vvals.shape[1]:   # small enough: every sample once, exactly
+            vt, vc = np.divmod(np.arange(n), vvals.shape[1])
+        else:
+            vt = vrng.integers(0, T, size=n)
+            vc = vrng.integers(0, vvals.shape[1], size=n)
+        out = (torch.from_numpy(vt), torch.as_tensor(np.asarray(split[1], np.float32)[vc]),
+               torch.as_tensor(np.asarray(split[2], np.float32)[vc]), torch.from_numpy(vvals[vt, vc]))
+        return out, PSNRProbe(out[0], out[3], mean, std, split_peak(vvals, mean, std))
+
+    val_data = probe_data = None
+    if val is not None and np.asarray(val[0]).shape[2] > 0:
+        val_data, probe = samples(val, 1)
+        psnr_split = "validation"
+    else:   # no validation split: the PSNR of a fixed subset of the training samples
+        probe_data, probe = samples((train, light_dirs, view_dirs), 2)
+        psnr_split = "training"
+    last_psnr = None
 
     def predict(texels, wi, wo):
         z = lat[texels]
@@ -323,15 +350,24 @@ def fit_lobes(train: np.ndarray, light_dirs: np.ndarray, view_dirs: np.ndarray, 
                             std_t[texels])
 
     @torch.no_grad()
+    def evaluate(data) -> float:
+        """Whitened MSE at ``data``; sets ``last_psnr`` (linear RGB, the probe's split)."""
+        nonlocal last_psnr
+        t, wi, wo, target = data
+        total = lin = 0.0
+        for s in range(0, t.numel(), 16384):
+            rows = slice(s, s + 16384)
+            pred = predict(t[rows], wi[rows], wo[rows])
+            total += float(((pred - target[rows]) ** 2).sum())
+            lin += float(((probe.linear(pred, rows) - probe.reference[rows]) ** 2).sum())
+        last_psnr = probe.psnr(lin, t.numel() * 3)
+        return total / (t.numel() * 3)
+
     def validate() -> float | None:
         if val_data is None:
+            evaluate(probe_data)
             return None
-        t, wi, wo, target = val_data
-        total = 0.0
-        for s in range(0, t.numel(), 16384):
-            total += float(((predict(t[s:s + 16384], wi[s:s + 16384], wo[s:s + 16384])
-                             - target[s:s + 16384]) ** 2).sum())
-        return total / (t.numel() * 3)
+        return evaluate(val_data)
 
     budget = config.max_minutes * 60.0
     total_steps = config.max_steps
@@ -348,7 +384,8 @@ def fit_lobes(train: np.ndarray, light_dirs: np.ndarray, view_dirs: np.ndarray, 
         elapsed = time.perf_counter() - t0
         if config.max_steps is not None and step >= config.max_steps:
             break
-        if config.max_steps is None and elapsed >= budget:
+        if elapsed >= budget:   # the time budget, or the safety cap of a step budget
+            stopped = "max_minutes"
             break
         if config.max_steps is None:
             total_steps = int(step + (budget - elapsed) * step / elapsed) if step >= 20 else 10 * config.warmup_steps
@@ -389,7 +426,7 @@ def fit_lobes(train: np.ndarray, light_dirs: np.ndarray, view_dirs: np.ndarray, 
                 best = v
                 best_state = (copy.deepcopy(decoder.state_dict()), lat.detach().clone() if train_latents else None)
             emit({"event": "val", "step": step, "seconds": history[-1][0], "train_loss": history[-1][2],
-                  "val_loss": v})
+                  "val_loss": v, "psnr_db": last_psnr, "psnr_split": psnr_split, "stage": "lobes"})
         now = time.perf_counter()
         if now - last_report >= 0.5:
             last_report = now
@@ -398,7 +435,7 @@ def fit_lobes(train: np.ndarray, light_dirs: np.ndarray, view_dirs: np.ndarray, 
             bar_pos = pos
             bar.set_postfix(loss=f"{value:.4g}", lr=f"{lr:.2g}")
             emit({"event": "progress", "step": step, "seconds": round(now - t0, 3), "train_loss": value,
-                  "lr": lr, "eta_s": round(max(budget - (now - t0), 0.0), 1), "stage": "lobes"})
+                  "lr": lr, "eta_s": round(_eta(config.max_steps, step, now - t0, budget), 1), "stage": "lobes"})
     v = validate()
     history.append([round(time.perf_counter() - t0, 3), step, float(np.mean(losses)) if losses else None, v])
     if v is not None and v < best:
@@ -411,6 +448,7 @@ def fit_lobes(train: np.ndarray, light_dirs: np.ndarray, view_dirs: np.ndarray, 
     bar.close()
     stats = {"steps": step, "seconds": time.perf_counter() - t0, "stopped": stopped, "threads": threads,
              "train_loss": history[-1][2], "best_val_loss": best if math.isfinite(best) else None,
+             "last_psnr_db": last_psnr, "psnr_split": psnr_split,
              "history": history, "latents_trained": bool(train_latents), "compiled": compiled,
              "decoder_parameters": int(sum(p.numel() for p in decoder.parameters())), "config": config.to_json()}
     emit({"event": "done", "stage": "lobes", "steps": step})

@@ -44,6 +44,14 @@ Training loop
     every ``val_every`` steps; training stops after ``early_stopping_patience``
     checks without improvement and the best state is returned.
 
+    PSNR in progress (``whitening``: the training data's per-texel mean and std):
+    each check also reports ``psnr_db`` = 20 log10(peak / RMSE) in linear RGB,
+    the unit of the held-out metrics of ``trainer.evaluate`` (peak: the largest
+    reference value of the split), on the validation subset, or without a
+    validation split on a fixed subset of the training samples
+    (``psnr_split`` "validation" or "training"). The whitened loss cannot be
+    read as an error by an artist; this can.
+
 Checkpoints (``checkpoint`` path)
     One dict saved with ``torch.save`` atomically (temporary file, then
     ``os.replace``) every ``checkpoint_every_s`` seconds, at the end and on
@@ -78,6 +86,7 @@ import torch
 from .decoder import ACTIVATIONS, DecoderWeights
 from .errors import UsageError
 from .models import Decoder, Encoder, abrdf_order, direction_features
+from .preprocess import LOG_EPS, LOG_MAX, LOG_MIN
 from .progress import progress
 from .threads import configure_torch_threads
 
@@ -234,11 +243,39 @@ def _check_inputs(train, light_dirs, view_dirs, val) -> tuple[np.ndarray, np.nda
     return train, light_dirs, view_dirs
 
 
+class PSNRProbe:
+    """Linear-RGB PSNR of whitened predictions at fixed samples (texel indices ``t``, whitened ``target``).
+
+    ``peak``: the largest linear reference value of the split the samples come from."""
+
+    def __init__(self, t: torch.Tensor, target: torch.Tensor, mean: np.ndarray, std: np.ndarray, peak: float):
+        self.mean = torch.as_tensor(np.asarray(mean, np.float32).reshape(-1, 3))[t]
+        self.std = torch.as_tensor(np.asarray(std, np.float32).reshape(-1, 3))[t]
+        self.peak = float(peak)
+        self.reference = self.linear(target, slice(None))
+
+    def linear(self, y: torch.Tensor, rows) -> torch.Tensor:
+        z = (y.double() * self.std[rows] + self.mean[rows]).clamp(LOG_MIN, LOG_MAX)
+        return (z.exp() - LOG_EPS).clamp_min(0.0)
+
+    def psnr(self, sse: float, n: int) -> float | None:
+        rmse = math.sqrt(sse / max(n, 1))
+        return 20.0 * math.log10(self.peak / rmse) if rmse > 0 and self.peak > 0 else None
+
+
+def split_peak(values: np.ndarray, mean: np.ndarray, std: np.ndarray) -> float:
+    """The largest linear value of whitened ``values`` (H, W, C, 3): the inverse is monotonic per texel."""
+    top = np.asarray(values, np.float32).reshape(np.asarray(mean).reshape(-1, 3).shape[0], -1, 3).max(axis=1)
+    z = np.clip(top.astype(np.float64) * np.asarray(std, np.float64).reshape(-1, 3)
+                + np.asarray(mean, np.float64).reshape(-1, 3), LOG_MIN, LOG_MAX)
+    return float(np.max(np.exp(z) - LOG_EPS))
+
+
 class _Fit:
     """The state of one fit: model, optimizer, data views, RNG; one training step; checkpoints."""
 
     def __init__(self, train: np.ndarray, light_dirs: np.ndarray, view_dirs: np.ndarray,
-                 config: NeuralConfig, val):
+                 config: NeuralConfig, val, whitening=None):
         self.config = config
         self.bf16 = resolve_precision(config.precision) == "bf16"
         self.height, self.width, self.n_configs, _ = train.shape
@@ -275,13 +312,27 @@ class _Fit:
         self.history: list[list] = []
         self.samples_seen = 0
         self._val = self._prepare_val(val) if val is not None else None
+        # PSNR (linear RGB) at the validation samples, else at a fixed subset of the training samples
+        self._psnr = self._psnr_probe = None
+        self.psnr_split = None
+        if whitening is not None:
+            mean, std = whitening
+            if self._val is not None:
+                self._psnr = PSNRProbe(self._val[0], self._val[2], mean, std, split_peak(val[0], mean, std))
+                self.psnr_split = "validation"
+            else:
+                self._psnr_probe = self._prepare_val((train, light_dirs, view_dirs), stream=2)
+                self._psnr = PSNRProbe(self._psnr_probe[0], self._psnr_probe[2], mean, std,
+                                       split_peak(train, mean, std))
+                self.psnr_split = "training"
+        self.last_psnr = None
 
     # -- validation ----------------------------------------------------------------------------
-    def _prepare_val(self, val):
+    def _prepare_val(self, val, stream: int = 1):
         vdata, vl, vv = val
         vdata = np.asarray(vdata)
         cv = vdata.shape[2]
-        rng = np.random.default_rng([self.config.seed, 1])  # independent of the training stream
+        rng = np.random.default_rng([self.config.seed, stream])  # independent of the training stream
         n = min(self.config.val_samples, self.n_texels * cv)
         if n == self.n_texels * cv:  # small enough: every validation sample, exactly
             t, c = np.divmod(np.arange(n), cv)
@@ -313,12 +364,28 @@ class _Fit:
 
     @torch.no_grad()
     def validate(self) -> float:
-        t, dirs, target = self._val
+        """Whitened MSE on the validation samples (and, with a PSNR probe on them, ``last_psnr``)."""
+        return self._evaluate(self._val, self._psnr if self._psnr_probe is None else None)
+
+    @torch.no_grad()
+    def probe_psnr(self) -> float | None:
+        """PSNR (dB) at the probe: the validation samples' (set by ``validate``) or the training subset's."""
+        if self._psnr_probe is not None:
+            self._evaluate(self._psnr_probe, self._psnr)
+        return self.last_psnr
+
+    def _evaluate(self, samples, probe: PSNRProbe | None) -> float:
+        t, dirs, target = samples
         lat = self._latents_for(t)
-        total = 0.0
+        total = lin = 0.0
         for i in range(0, t.numel(), 65536):
-            out = self.decoder(torch.cat([lat[i:i + 65536], dirs[i:i + 65536]], 1))
-            total += float(((out - target[i:i + 65536]) ** 2).sum())
+            rows = slice(i, i + 65536)
+            out = self.decoder(torch.cat([lat[rows], dirs[rows]], 1))
+            total += float(((out - target[rows]) ** 2).sum())
+            if probe is not None:
+                lin += float(((probe.linear(out, rows) - probe.reference[rows]) ** 2).sum())
+        if probe is not None:
+            self.last_psnr = probe.psnr(lin, t.numel() * 3)
         return total / (t.numel() * 3)
 
     # -- one step ------------------------------------------------------------------------------
@@ -453,12 +520,13 @@ class _Fit:
 
 def fit_neural(train: np.ndarray, light_dirs: np.ndarray, view_dirs: np.ndarray,
                config: NeuralConfig | None = None, val=None,
-               log: Callable[[dict], None] | None = None) -> NeuralResult:
+               log: Callable[[dict], None] | None = None, whitening=None) -> NeuralResult:
     """Fit latents and decoder to whitened log values ``train`` (H, W, C, 3); see the module docstring.
 
     ``val``: ``(values (H, W, Cv, 3), light_dirs (Cv, 3), view_dirs (Cv, 3))`` or None.
     ``log``: called with one dict per event (``{"event": "progress" | "val" | "checkpoint" |
     "done", ...}``), for machine-readable progress.
+    ``whitening``: ``(mean, std)`` (H, W, 3) of ``train``; with it every check reports a PSNR (dB).
     """
     config = copy.deepcopy(config) if config is not None else NeuralConfig()
     config.validate()
@@ -468,7 +536,10 @@ def fit_neural(train: np.ndarray, light_dirs: np.ndarray, view_dirs: np.ndarray,
     threads = configure_torch_threads(config.threads)
     emit = log or (lambda record: None)
 
-    fit = _Fit(train, light_dirs, view_dirs, config, val)
+    if whitening is not None:
+        whitening = (getattr(whitening, "mean", None), getattr(whitening, "std", None)) \
+            if not isinstance(whitening, tuple) else whitening
+    fit = _Fit(train, light_dirs, view_dirs, config, val, whitening)
     resumed = False
     if config.checkpoint and os.path.exists(config.checkpoint):
         fit.load_checkpoint(config.checkpoint)
@@ -514,8 +585,12 @@ def fit_neural(train: np.ndarray, light_dirs: np.ndarray, view_dirs: np.ndarray,
         train_loss = float(np.mean(report_losses)) if report_losses else last_train_loss
         report_losses = []
         val_loss = fit.validate() if fit._val is not None else None
+        psnr = fit.probe_psnr()
         fit.history.append([round(elapsed(), 3), fit.step, train_loss, val_loss])
         stop = False
+        if val_loss is None and psnr is not None:
+            emit({"event": "val", "step": fit.step, "seconds": round(elapsed(), 3), "train_loss": train_loss,
+                  "val_loss": None, "psnr_db": psnr, "psnr_split": fit.psnr_split})
         if val_loss is not None:
             if val_loss < fit.best_val * (1.0 - 1e-4):
                 fit.best_val = val_loss
@@ -526,7 +601,8 @@ def fit_neural(train: np.ndarray, light_dirs: np.ndarray, view_dirs: np.ndarray,
                 patience = config.early_stopping_patience
                 stop = patience is not None and fit.bad_checks >= patience
             emit({"event": "val", "step": fit.step, "seconds": round(elapsed(), 3), "train_loss": train_loss,
-                  "val_loss": val_loss, "best_val_loss": fit.best_val})
+                  "val_loss": val_loss, "best_val_loss": fit.best_val, "psnr_db": psnr,
+                  "psnr_split": fit.psnr_split})
         return stop
 
     try:
@@ -596,6 +672,7 @@ def fit_neural(train: np.ndarray, light_dirs: np.ndarray, view_dirs: np.ndarray,
         "samples_per_s": run_samples / run_s if run_s > 0 and run_samples else 0.0,
         "train_loss": float(np.mean([h[2] for h in fit.history[-1:]])) if fit.history else math.nan,
         "best_val_loss": fit.best_val if math.isfinite(fit.best_val) else None,
+        "last_psnr_db": fit.last_psnr, "psnr_split": fit.psnr_split,
         "history": [tuple(h) for h in fit.history],
         "resumed": resumed,
         "stopped": stopped,

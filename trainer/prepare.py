@@ -57,8 +57,8 @@ class Prepared:
 def split_configs(n_configs: int, holdout: float, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """Deterministic random split of configuration indices into (train, holdout), both sorted.
 
-    ``round(holdout * n)`` configurations are held out, at most ``n - 1`` so
-    training keeps one; ``holdout`` must lie in [0, 1).
+    ``round(holdout * n)`` configurations are held out; ``holdout`` must lie in
+    [0, 1), and a split that would leave no configuration to train on is refused.
     """
     n = int(n_configs)
     if n < 1:
@@ -66,7 +66,10 @@ def split_configs(n_configs: int, holdout: float, seed: int = 0) -> tuple[np.nda
     holdout = float(holdout)
     if not (0.0 <= holdout < 1.0) or not np.isfinite(holdout):
         raise UsageError(f"--holdout must be a fraction in [0, 1), got {holdout}")
-    n_hold = min(int(round(holdout * n)), n - 1)
+    n_hold = int(round(holdout * n))
+    if n_hold >= n:
+        raise UsageError(f"--holdout {holdout:g} holds out all {n} configurations and leaves none to train on; "
+                         f"choose a smaller fraction (below {(n - 0.5) / n:.3g})")
     perm = np.random.default_rng(seed).permutation(n)
     return np.sort(perm[n_hold:]).astype(np.int64), np.sort(perm[:n_hold]).astype(np.int64)
 

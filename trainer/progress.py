@@ -34,5 +34,19 @@ class _NullBar:
         return False
 
 
+def parse_event(line: str) -> dict | None:
+    """The JSON event of a ``--progress-jsonl`` line (an object with an "event" key), or None for human text."""
+    import json  # noqa: PLC0415
+
+    s = line.strip()
+    if not (s.startswith("{") and s.endswith("}")):
+        return None
+    try:
+        doc = json.loads(s)
+    except ValueError:
+        return None
+    return doc if isinstance(doc, dict) and "event" in doc else None
+
+
 def say(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)

@@ -9,7 +9,7 @@ reference. All are tileable, deterministic by seed and numpy-only. See
 
 from __future__ import annotations
 
-from .generator import SyntheticBTF, make_synthetic
+from .generator import SAMPLE_TEXEL_MM, SyntheticBTF, make_synthetic
 from .materials import DEFAULTS, MATERIALS
 
-__all__ = ["DEFAULTS", "MATERIALS", "SyntheticBTF", "make_synthetic"]
+__all__ = ["DEFAULTS", "MATERIALS", "SAMPLE_TEXEL_MM", "SyntheticBTF", "make_synthetic"]

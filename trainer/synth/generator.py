@@ -370,6 +370,11 @@ def _unit32(w) -> np.ndarray:
     return (w / np.maximum(norm, 1e-300)).astype(np.float32)
 
 
+# The embedded sample's physical texel: a 32-texel tile is 6.4 cm and a fabric thread (4 texels) 8 mm, so the weave
+# shows on Blender's default 2 m cube (0.1 mm, a measured fabric's, renders as grey speckle there).
+SAMPLE_TEXEL_MM = 2.0
+
+
 def make_synthetic(material: str, size: int | tuple[int, int], sampling: AngularSampling | str,
                    seed: int = 0, texel_size_mm: float = 0.1, *, params: dict | None = None,
                    meso: bool = True, parallax: bool | None = None, shadows: bool | None = None,
