@@ -25,8 +25,10 @@ measured is None, and the tooltip says so instead of quoting one:
   render cost per camera sample against a Principled BSDF in the same run (OSL, one sun, 2 threads);
   these vary about +-30 % between runs.
 
-Measured on 2 CPU cores shared with other work, with ``--cap-minutes 60`` so that the load could not cut
-the budgets short (the figures are the step budgets'). Update the dict, not the UI: ``tooltip()`` and the
+Fast was measured on 2 CPU cores shared with other work, with ``--cap-minutes 60`` so that the load could
+not cut the budgets short (the figures are the step budgets'); Balanced on the same 2 cores idle, with its
+own cap (``bench_presets.py --presets BALANCED``; its budget ran whole). Accurate is not measured yet
+(about 20 minutes of training here). Update the dict, not the UI: ``tooltip()`` and the
 panel read it.
 """
 
@@ -47,8 +49,9 @@ PRESETS: dict[str, dict] = {
         "label": "Balanced",
         "latent": 8, "layers": 3, "width": 64, "max_minutes": 10.0, "max_steps": 6000, "lobe_steps": 4000,
         "holdout": HOLDOUT, "lobe_layers": 2, "lobe_width": 32, "lobe_ramps": 1,
-        "psnr_db": None, "closure_psnr_db": None, "train_s": None,
-        "closure_x_principled": None, "key_x_principled": None,
+        # bench_presets.py --presets BALANCED, 2 cores, idle (load 0.2): 6,000 + 4,000 steps done in 318 s
+        "psnr_db": 31.13, "closure_psnr_db": 27.88, "train_s": 318,
+        "closure_x_principled": 2.92, "key_x_principled": 4.87,
     },
     "ACCURATE": {
         "label": "Accurate",
