@@ -6,6 +6,9 @@ object). When the artist swaps that material for another in the slot, or deletes
 the add-on runs, yet the object would stay dark under those lights. ``depsgraph_update_post`` sees the
 swap; it only looks at objects that carry our link record (``material.LINK_RECORD``), so it costs
 nothing in scenes without such objects.
+
+The same handler fits a library material just dropped from the Asset Browser to its object
+(``library.adapt_pending``: only materials marked pending are looked at).
 """
 
 from __future__ import annotations

@@ -15,24 +15,16 @@ import math
 import bpy_scene as bs
 import numpy as np
 import pytest
+from test_key_light_settings import lambert_neural_asset as lambert_asset  # value = albedo / pi
 
 albedo_mod = bs.load("trainer.albedo")
 
 
-def lambert_asset(albedo, size=4, cosine_included=False):
-    """A neural asset that is Lambertian of ``albedo`` (zero decoder, value = albedo / pi)."""
-    eps = bs.load("trainer.preprocess").LOG_EPS
-    asset = bs.random_asset(size, latent_dim=4, hidden=(8,), seed=5, uniform=True, cosine_included=cosine_included)
-    asset.whitening.mean[...] = np.log(np.asarray(albedo) / math.pi + eps)
-    asset.whitening.std[...] = 1.0
-    asset.decoder.weights[-1][...] = 0.0
-    asset.decoder.biases[-1][...] = 0.0
-    return asset
 
 
 # -- the albedo map (numpy) ---------------------------------------------------------------------------------------
 def test_a_lambertian_has_its_albedo():
-    rho = albedo_mod.directional_albedo(lambert_asset((0.2, 0.5, 0.9)))
+    rho = albedo_mod.directional_albedo(lambert_asset((0.2, 0.5, 0.9), size=4))
     assert rho.shape == (4, 4, 3) and rho.dtype == np.float32
     # the horizon fade of the 89-degree sampling takes a little at grazing light and view
     np.testing.assert_allclose(rho.mean(axis=(0, 1)), (0.2, 0.5, 0.9), rtol=5e-3)
@@ -139,7 +131,7 @@ def test_key_closure_has_no_ambient_glow(material, tmp_path, representation):
     """A Lambertian of albedo 0.5 under a white world of 1, its key light off: 0.5, as a Diffuse BSDF (it was
     0.999: an ambient emission on top of the closure that the world already lights). ambient_strength is
     refused in this mode."""
-    asset = lambert_asset(0.5, size=8, cosine_included=False)
+    asset = lambert_asset(0.5, size=8)
     if representation == "pca":
         asset = bs.random_pca_asset(8, k=4, seed=3)
     scene, plane, _ = bs.reset_scene(8)
@@ -167,7 +159,7 @@ def test_key_closure_caps_the_albedo_and_emits_the_rest(material, tmp_path):
     over half the plane the emitted rest is shadowed too."""
     import bpy
 
-    asset = lambert_asset(3.0, size=8, cosine_included=False)
+    asset = lambert_asset(3.0, size=8)
     wi = bs.direction(30.0, 0.0)
     scene, plane, _ = bs.reset_scene(8)
     sun = bs.add_sun(scene, wi, strength=1.0)
@@ -178,13 +170,12 @@ def test_key_closure_caps_the_albedo_and_emits_the_rest(material, tmp_path):
     bpy.data.objects.remove(sun)   # the world alone: the diffuse closure's albedo is capped at 1
     scene.cycles.samples = 16
     _world(scene, 0.2)
-    mat = material.build_material(asset, plane, mode="key_closure", lights=[bs.add_sun(scene, wi, 0.0)])
+    material.build_material(asset, plane, mode="key_closure", lights=[bs.add_sun(scene, wi, 0.0)])
     world_only = bs.render_rgb(scene, tmp_path, "world").astype(np.float64)
     _diffuse(plane, (1.0, 1.0, 1.0))
     ref = bs.render_rgb(scene, tmp_path, "white").astype(np.float64)
     np.testing.assert_allclose(world_only, ref, rtol=2e-3, atol=1e-5)     # uncapped: 3 x this
     assert "min(key_albedo" in bpy.data.texts[material.text_name(asset)].as_string()
-    del mat
 
     scene, plane, _ = bs.reset_scene(8)   # a blocker over the half x < 0, between the plane and the sun
     bs.add_sun(scene, wi, strength=1.0)

@@ -102,7 +102,6 @@ def gradient_sky(scene):
 def test_any_world_node_tree_is_captured_and_sampled(tmp_path):
     import bpy
 
-    n_scenes, n_images, n_objects = len(bpy.data.scenes), len(bpy.data.images), len(bpy.data.objects)
     scene, mat, truth, model = render_pair(tmp_path, lambda: sphere_scene(32), gradient_sky, k=64)
     mask = facing_mask(32)
     ratio = model[mask].mean(axis=0) / truth[mask].mean(axis=0)
@@ -114,7 +113,6 @@ def test_any_world_node_tree_is_captured_and_sampled(tmp_path):
     # the capture leaves nothing behind
     assert (len(bpy.data.scenes), len(bpy.data.objects)) == (1, 2) and not any(
         im.name.startswith("nbtf_world_") for im in bpy.data.images)
-    del n_scenes, n_images, n_objects
 
 
 def test_a_sky_texture_world_builds_and_lights(tmp_path):
