@@ -165,16 +165,18 @@ def modeled_lights(scene, settings, lighting_mode: str | None = None) -> list:
     return lights[:settings.max_lights]
 
 
-def training_output(settings, context, method: str | None = None) -> str:
+def training_output(settings, context, method: str | None = None, preset: str | None = None,
+                    suffix: str = "") -> str:
     """Where Train writes the asset: next to the source, else in the work folder (``preferences.work_folder``).
 
     The name carries the method and the preset (``fabric_neural_balanced.nbtf``), so training the PCA
-    fallback never overwrites the neural asset of the same source."""
+    fallback never overwrites the neural asset of the same source; ``suffix`` (Train for This Scene: the scene
+    and camera) keeps a focused asset beside the uniform one."""
     src = pathlib.Path(abspath(settings.source_path, "BTF source"))
     if src.name == "btf.json":
         src = src.parent
     method = method or properties.REPRESENTATION_ARGUMENT[settings.representation]
-    name = f"{bpy.path.clean_name(src.stem)}_{method}_{settings.preset.lower()}.nbtf"
+    name = f"{bpy.path.clean_name(src.stem)}_{method}_{(preset or settings.preset).lower()}{suffix}.nbtf"
     if os.path.isdir(src.parent) and os.access(src.parent, os.W_OK):
         return str(src.parent / name)
     folder = preferences.work_folder(context)

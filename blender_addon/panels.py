@@ -80,9 +80,13 @@ def draw_settings(layout, context) -> None:
     row = box.row(align=True)
     row.operator(operators.NBTF_OT_train.bl_idname, icon="PLAY")
     row.operator(operators.NBTF_OT_cancel_training.bl_idname, text="Cancel", icon="CANCEL")
-    box.operator("nbtf.analyze_scene", icon="VIEW_CAMERA")   # scene_operators.py: the shot's requirements
+    row = box.row(align=True)    # scene_operators.py: the shot's requirements, and training to them
+    row.operator("nbtf.analyze_scene", icon="VIEW_CAMERA")
+    row.operator("nbtf.train_for_scene", icon="RENDER_STILL")
     if s.focus_summary:
         box.label(text=s.focus_summary, icon="INFO")
+    if s.focus_suggestion:
+        box.label(text=s.focus_suggestion)
     setup_operators.draw_trainer_status(box, context)  # the trainer Python lacks torch: one line, Set Up Trainer
     if s.asset_summary.endswith("no closures"):   # an asset from before closure mode, or fit --no-lobes
         box.operator(operators.NBTF_OT_fit_lobes.bl_idname, icon="SHADING_RENDERED")

@@ -111,5 +111,32 @@ def short_line(key: str) -> str:
     return text
 
 
+# Train for This Scene: the preset a shot's screen coverage needs (pixels of the material per frame, at most).
+# A sample that covers a few thousand pixels shows no difference between Fast's and Balanced's ~2.7 dB of
+# held-out PSNR that a viewer could see at that size; Accurate pays only on close-ups.
+SUGGEST_PIXELS = (("FAST", 64 * 64), ("BALANCED", 512 * 512))
+
+
+def screen_pixels(req) -> float:
+    """Pixels of the shot that show the material, per frame: the share of the analysis rays that hit it times
+    the render's pixels (a requirements file of trainer.focus: ``hits``, ``scene`` resolution, rays, frames)."""
+    scene = getattr(req, "scene", None) or {}
+    rays = int(scene.get("rays_per_side") or 0)
+    frames = max(len(scene.get("frames") or [0]), 1)
+    res = scene.get("resolution") or [0, 0]
+    if rays <= 0 or not res:
+        return 0.0
+    return float(req.hits) / (rays * rays * frames) * float(res[0]) * float(res[1])
+
+
+def suggest_preset(req) -> tuple[str, float]:
+    """(preset key, screen pixels) for a shot: the cheapest preset whose pixel limit the coverage is under."""
+    pixels = screen_pixels(req)
+    for key, limit in SUGGEST_PIXELS:
+        if pixels <= limit:
+            return key, pixels
+    return "ACCURATE", pixels
+
+
 def enum_items() -> list[tuple[str, str, str]]:
     return [(key, p["label"], tooltip(key)) for key, p in PRESETS.items()]

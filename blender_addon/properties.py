@@ -155,6 +155,8 @@ class NBTF_MaterialSettings(bpy.types.PropertyGroup):
         description="The requirements file NAME.focus.json Analyze Scene wrote for this material (docs/focus.md)")
     focus_summary: bpy.props.StringProperty(
         name="Scene Requirements", description="What the analyzed shot needs: texels used, view angles, level")
+    focus_suggestion: bpy.props.StringProperty(
+        name="Suggested Preset", description="The preset the analyzed shot's screen coverage needs")
 
     # status
     status: bpy.props.StringProperty(name="Status", description="What happened last")
@@ -186,7 +188,8 @@ COPIED_FIELDS = ("source_path", "source_summary", "source_width", "source_height
                  "use_crop", "crop_x", "crop_y", "crop_width", "crop_height", "seed", "train_fallback", "lighting_mode",
                  "light_collection", "key_light", "max_lights", "area_samples", "world_directions",
                  "exclude_whole_object",
-                 "mapping_scale", "tile_size", "status", "status_level", "focus_path", "focus_summary")
+                 "mapping_scale", "tile_size", "status", "status_level", "focus_path", "focus_summary",
+                 "focus_suggestion")
 
 
 def copy_settings(src, dst) -> None:

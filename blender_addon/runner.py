@@ -60,7 +60,8 @@ def fit_command(python: str, src: str | os.PathLike, out: str | os.PathLike, pre
     the step budgets ``max_steps`` and ``lobe_steps``, ``holdout`` (the validation split) and the
     closure-mode lobe decoder's ``lobe_layers``, ``lobe_width`` (see presets.py);
     ``options`` may override any of them and add ``method`` ("neural" | "pca"),
-    ``crop`` (x, y, w, h), ``seed``, ``overwrite`` and ``progress`` (default True: ``--progress-jsonl``).
+    ``crop`` (x, y, w, h), ``focus`` (a requirements file: ``--focus``), ``seed``, ``overwrite`` and
+    ``progress`` (default True: ``--progress-jsonl``).
     """
     if not python:
         raise TrainerStartError("no trainer interpreter set (Preferences > Add-ons > Neural BTF)")
@@ -95,6 +96,10 @@ def fit_command(python: str, src: str | os.PathLike, out: str | os.PathLike, pre
         if w <= 0 or h <= 0 or x < 0 or y < 0:
             raise TrainerStartError(f"crop {x},{y},{w},{h}: position must be >= 0 and size > 0")
         cmd += ["--crop", f"{x},{y},{w},{h}"]
+    if opts.get("focus"):   # Train for This Scene: the shot's requirements file (docs/focus.md)
+        if crop:
+            raise TrainerStartError("a focused fit crops to what the shot sees: turn Crop off")
+        cmd += ["--focus", os.fspath(opts["focus"])]
     if opts.get("seed") is not None:
         cmd += ["--seed", str(int(opts["seed"]))]
     if opts.get("overwrite"):

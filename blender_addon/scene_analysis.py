@@ -91,10 +91,24 @@ def texel_grid(mat) -> tuple[int, int, dict]:
             raise AnalysisError(f"cannot read the asset's manifest {man_path}: {exc}") from None
         src = man.get("source") or {}
         uncropped = src.get("uncropped") or {}
-        return h, w, {"name": man.get("name"), "path": path, "texel_size_mm": man.get("texel_size_mm"),
-                      "source_sha256": src.get("sha256"), "source_shape": src.get("shape"),
-                      "source_crop": src.get("crop"),
-                      "source_uncropped_shape": uncropped.get("shape") if isinstance(uncropped, dict) else None}
+        info = {"name": man.get("name"), "path": path, "texel_size_mm": man.get("texel_size_mm"),
+                "source_sha256": src.get("sha256"), "source_shape": src.get("shape"), "source_crop": src.get("crop"),
+                "source_uncropped_shape": uncropped.get("shape") if isinstance(uncropped, dict) else None}
+        focused = src.get("focus")
+        if isinstance(focused, dict):   # fit --focus: the asset is its source's tile at a coarser level; analyze
+            try:                        # on the level-0 tile, so that the file applies to that source again
+                th, tw = (int(v) for v in focused["tile"])
+                ox, oy = (int(v) for v in focused.get("offset", (0, 0)))
+                level = int(focused.get("level", 0))
+            except (KeyError, TypeError, ValueError) as exc:
+                raise AnalysisError(f"the asset's manifest {man_path} has a malformed source.focus: {exc}") from None
+            shape = src.get("shape") or [th, tw]
+            if man.get("texel_size_mm"):
+                info["texel_size_mm"] = float(man["texel_size_mm"]) / (1 << level)
+            if (ox, oy) != (0, 0) or (int(shape[0]), int(shape[1])) != (th, tw):
+                info.update(source_crop=[ox, oy, tw, th], source_uncropped_shape=list(shape))
+            return th, tw, info
+        return h, w, info
     if s is not None and s.source_width and s.source_height:
         return int(s.source_height), int(s.source_width), {
             "name": None, "path": None, "source_path": bpy.path.abspath(s.source_path) if s.source_path else None,

@@ -1,10 +1,14 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
-"""The scene-analysis operator ``nbtf.analyze_scene`` (thin: the work is in scene_analysis.py and trainer/focus.py).
+"""The scene operators ``nbtf.analyze_scene`` and ``nbtf.train_for_scene`` (thin: the work is in scene_analysis.py,
+trainer/focus.py and, in the trainer process, trainer/focus_fit.py).
 
 Analyze Scene samples what the active camera sees of the panel's material (at the current frame, or a few
 frames of the scene's range), writes the requirements file ``NAME_SCENE_CAMERA.focus.json`` (+ ``.npz``) next
 to the asset (else in the work folder), and stores its path and one-line summary on ``material.nbtf``
-(``focus_path``, ``focus_summary``). A failure reports ERROR and changes nothing: no file, no property.
+(``focus_path``, ``focus_summary``, ``focus_suggestion``). Train for This Scene does the same, then starts
+``fit --focus FILE`` with the preset the shot's screen coverage suggests (``presets.suggest_preset``), writing
+``SOURCE_METHOD_PRESET_SCENE_CAMERA.nbtf`` beside the uniform asset; the finished asset is loaded like Train's.
+A failure reports ERROR and changes nothing: no file, no property, no trainer started.
 """
 
 from __future__ import annotations
@@ -16,7 +20,7 @@ import bpy
 
 from ..trainer import focus
 from ..trainer.errors import NBTFError
-from . import operators, preferences, scene_analysis
+from . import operators, paths, preferences, presets, properties, runner, scene_analysis, timers
 
 
 def output_path(context, mat) -> pathlib.Path:
@@ -34,6 +38,30 @@ def output_path(context, mat) -> pathlib.Path:
     else:
         folder, stem = pathlib.Path(preferences.work_folder(context)), mat.name
     return focus.requirements_path(folder, f"{stem}_{scene.name}_{cam}")
+
+
+def analyze_into(context, mat, use_frame_range: bool = False, frames: int = scene_analysis.DEFAULT_FRAMES,
+                 rays: int = scene_analysis.DEFAULT_RAYS):
+    """Analyze the shot for ``mat``, write its requirements file, store its path, summary and preset suggestion
+    on ``mat.nbtf``; returns (requirements, path). Raises AnalysisError / NBTFError / OSError (nothing stored)."""
+    scene = context.scene
+    s = mat.nbtf
+    frame_list = None
+    if use_frame_range:
+        frame_list = scene_analysis.frame_list(scene.frame_start, scene.frame_end, frames)
+    lights = operators.modeled_lights(scene, s, "KEY_LIGHTS")   # the key lights, whatever the mode
+    req = scene_analysis.analyze_scene(scene, mat, frames=frame_list, rays=rays, lights=lights,
+                                       world_directions=s.world_directions)
+    path = output_path(context, mat)
+    focus.write_requirements(req, path)
+    key, pixels = presets.suggest_preset(req)
+    s.focus_path = str(path)
+    s.focus_summary = req.summary()
+    s.focus_suggestion = f"{presets.PRESETS[key]['label']} suffices: the material covers about {pixels:,.0f} pixels"
+    return req, path
+
+
+ANALYSIS_ERRORS = (scene_analysis.AnalysisError, NBTFError, OSError, ValueError)
 
 
 class NBTF_OT_analyze_scene(bpy.types.Operator):
@@ -54,28 +82,91 @@ class NBTF_OT_analyze_scene(bpy.types.Operator):
     def execute(self, context):
         mat = operators.settings_material(context)
         if mat is None:
-            return self._fail("Select an object with a Neural BTF material first")
-        scene = context.scene
-        s = mat.nbtf
+            return _fail(self, "Select an object with a Neural BTF material first")
         try:
-            frames = None
-            if self.use_frame_range:
-                frames = scene_analysis.frame_list(scene.frame_start, scene.frame_end, self.frames)
-            lights = operators.modeled_lights(scene, s, "KEY_LIGHTS")   # the key lights, whatever the mode
-            req = scene_analysis.analyze_scene(scene, mat, frames=frames, rays=self.rays, lights=lights,
-                                               world_directions=s.world_directions)
-            path = output_path(context, mat)
-            focus.write_requirements(req, path)
-        except (scene_analysis.AnalysisError, NBTFError, OSError, ValueError) as exc:
-            return self._fail(str(exc))
-        s.focus_path = str(path)
-        s.focus_summary = req.summary()
+            req, path = analyze_into(context, mat, self.use_frame_range, self.frames, self.rays)
+        except ANALYSIS_ERRORS as exc:
+            return _fail(self, str(exc))
         self.report({"INFO"}, f"{os.path.basename(path)}: {req.summary()}")
         return {"FINISHED"}
 
-    def _fail(self, message: str) -> set[str]:
-        self.report({"ERROR"}, message)
-        return {"CANCELLED"}
+
+class NBTF_OT_train_for_scene(bpy.types.Operator):
+    bl_idname = "nbtf.train_for_scene"
+    bl_label = "Train for This Scene"
+    bl_description = ("Analyze what the active camera sees of this material, then train to that shot only "
+                      "(fit --focus: the texels it uses, the level its screen size needs, its view and light "
+                      "directions weighted), with the preset its screen coverage suggests")
+    bl_options = {"REGISTER"}
+
+    use_frame_range: bpy.props.BoolProperty(name="Frame Range", default=False,
+                                            description="Analyze several frames of the scene's frame range")
+    frames: bpy.props.IntProperty(name="Frames", default=scene_analysis.DEFAULT_FRAMES, min=1, max=64)
+    rays: bpy.props.IntProperty(name="Rays", default=scene_analysis.DEFAULT_RAYS, min=4, max=512)
+    use_suggested_preset: bpy.props.BoolProperty(
+        name="Suggested Preset", default=True,
+        description="Train with the preset the shot's screen coverage suggests (else the panel's preset)")
+
+    @classmethod
+    def poll(cls, context):
+        mat = operators.settings_material(context)
+        if mat is None or not mat.nbtf.source_path:
+            cls.poll_message_set("Import a BTF source first")
+            return False
+        if timers.is_training(mat):
+            cls.poll_message_set("Training is running")
+            return False
+        return True
+
+    def execute(self, context):
+        mat = operators.settings_material(context)
+        s = mat.nbtf
+        if s.use_crop:
+            return _fail(self, "Train for This Scene crops to what the camera sees: turn Crop off first")
+        try:
+            src = operators.abspath(s.source_path, "BTF source")
+        except paths.PathError as exc:
+            return _fail(self, str(exc))
+        if not os.path.exists(src):
+            return _fail(self, f"{src}: BTF source not found")
+        try:
+            req, path = analyze_into(context, mat, self.use_frame_range, self.frames, self.rays)
+        except ANALYSIS_ERRORS as exc:
+            return _fail(self, str(exc))
+        key = presets.suggest_preset(req)[0] if self.use_suggested_preset else s.preset
+        cam = context.scene.camera.name if context.scene.camera is not None else "camera"
+        suffix = "_" + bpy.path.clean_name(f"{context.scene.name}_{cam}")
+        method = properties.REPRESENTATION_ARGUMENT[s.representation]
+        options = {"method": method, "focus": str(path), "seed": s.seed, "overwrite": True}
+        python, _why = preferences.trainer_python(context)
+        label = presets.PRESETS[key]["label"]
+        try:
+            out = operators.training_output(s, context, preset=key, suffix=suffix)
+            cmd = runner.fit_command(python, src, out, presets.PRESETS[key], options)
+            fallback = None
+            if method == "neural" and s.train_fallback:
+                pca_out = operators.training_output(s, context, method="pca", preset=key, suffix=suffix)
+                pca_cmd = runner.fit_command(python, src, pca_out, presets.PRESETS[key], {**options, "method": "pca"})
+                fallback = (pca_cmd, pca_out)
+        except (paths.PathError, *operators.USER_ERRORS) as exc:
+            return _fail(self, f"Cannot start the trainer: {exc}")
+        what = f"Training for this scene ({label}: {req.summary()})"
+        try:
+            operators.start_trainer(context, mat, cmd, out, what)
+        except operators.USER_ERRORS as exc:
+            return _fail(self, f"Cannot start the trainer: {exc}")
+        if fallback is not None:
+            def then(m, cmd=fallback[0], pca_out=fallback[1]):
+                operators.start_trainer(bpy.context, m, cmd, pca_out, f"Training the PCA fallback for this scene "
+                                        f"({label})", "fallback")
+            timers.then(mat, then)
+        self.report({"INFO"}, f"Neural BTF: {what.lower()} started -> {os.path.basename(out)}")
+        return {"FINISHED"}
 
 
-CLASSES = (NBTF_OT_analyze_scene,)
+def _fail(op, message: str) -> set[str]:
+    op.report({"ERROR"}, message)
+    return {"CANCELLED"}
+
+
+CLASSES = (NBTF_OT_analyze_scene, NBTF_OT_train_for_scene)

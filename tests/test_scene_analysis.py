@@ -279,5 +279,59 @@ def test_panel_shows_the_button_and_the_line():
     mat.nbtf.focus_summary = "uses 38 % of the texels, views 10-60 degrees, level 1 suffices"
     log: list = []
     panels.draw_settings(_Layout(log), bpy.context)
-    assert ("operator", "nbtf.analyze_scene") in log
+    assert ("operator", "nbtf.analyze_scene") in log and ("operator", "nbtf.train_for_scene") in log
     assert ("label", "uses 38 % of the texels, views 10-60 degrees, level 1 suffices") in log
+
+
+# -- Train for This Scene -------------------------------------------------------------------------------
+def test_train_for_this_scene_fits_the_shot_and_suggests_the_preset(sa, focus, tmp_path):
+    """The operator analyzes the shot, starts the real ``fit --focus`` with the preset its screen size suggests,
+    and loads the focused asset; analyzing again with that asset gives the source's level-0 grid."""
+    import subprocess
+    import sys
+
+    from test_addon_operators import run_timers
+
+    src = tmp_path / "fabric"
+    subprocess.run([sys.executable, "-m", "trainer", "synth", str(src), "--size", "16", "--sampling",
+                    "ubo2014:every=8"], cwd=addon_env.ROOT, check=True, capture_output=True)
+    addon_env.register()
+    addon_env.enable_preferences(work_folder=str(tmp_path / "work"), trainer_python=sys.executable)
+    scene, plane, cam, mat = _scene(8)                 # 16 texels over 8 pixels: level 1
+    bs.add_sun(scene, bs.direction(30.0, 90.0))
+    bpy.context.view_layer.objects.active = plane
+    s = mat.nbtf
+    s.source_path, s.source_width, s.source_height = str(src), 16, 16
+    s.representation, s.train_fallback = "PCA", False
+    assert bpy.ops.nbtf.train_for_scene(rays=16) == {"FINISHED"}
+    assert s.focus_suggestion.startswith("Fast suffices: the material covers about 64 pixels"), s.focus_suggestion
+    run_timers(mat, 120)
+    assert s.training_state == "DONE", (s.status, s.training_log)
+    assert s.asset_path.endswith("fabric_pca_fast_Scene_OrthoCam.nbtf")
+    man = json.loads((tmp_path / "fabric_pca_fast_Scene_OrthoCam.nbtf" / "manifest.json").read_text())
+    assert man["training"]["focus"]["file"] == s.focus_path and man["training"]["focus"]["level"] == 1
+    assert (man["height"], man["width"]) == (8, 8)
+    # the focused asset analyzes on its source's level-0 tile, so the new file applies to the source again
+    assert bpy.ops.nbtf.analyze_scene(rays=16) == {"FINISHED"}
+    req = focus.read_requirements(s.focus_path)
+    assert (req.height, req.width) == (16, 16)
+    assert focus.check_source(req, 16, 16, req.asset["source_shape"][2]) == (0, 0)
+
+
+def test_train_for_this_scene_refuses_a_crop_and_a_camera_that_sees_nothing(sa, tmp_path):
+    addon_env.register()
+    addon_env.enable_preferences(work_folder=str(tmp_path / "work"), trainer_python="/nonexistent/python")
+    scene, plane, cam, mat = _scene(8)
+    bpy.context.view_layer.objects.active = plane
+    s = mat.nbtf
+    src = tmp_path / "src.btf"
+    src.write_bytes(b"x")
+    s.source_path, s.source_width, s.source_height = str(src), 16, 16
+    s.use_crop = True
+    with pytest.raises(RuntimeError, match="turn Crop off"):
+        bpy.ops.nbtf.train_for_scene(rays=8)
+    s.use_crop = False
+    cam.location = (0.0, 0.0, -5.0)                    # looks away from the plane
+    with pytest.raises(RuntimeError, match="sees none"):
+        bpy.ops.nbtf.train_for_scene(rays=8)
+    assert s.focus_path == "" and s.training_state == "IDLE"

@@ -45,6 +45,9 @@ class FitOptions:
     max_steps: int | None = None       # neural: step budget (reproducible: no dependence on the machine's speed)
     lobe_steps: int | None = None      # closure mode's lobe fit: step budget (default: max_steps)
     crop: tuple[int, int, int, int] | None = None   # X, Y, W, H
+    focus: str | None = None           # a requirements file NAME.focus.json: train to that shot (trainer.focus_fit)
+    focus_floor: float | None = None   # the weight every configuration keeps (None: focus_fit.DEFAULT_FLOOR)
+    focus_level: int | None = None     # override the file's level (0: full resolution)
     seed: int = 0
     sanitize: bool = False
     checkpoint: str | None = None
@@ -85,6 +88,12 @@ class FitOptions:
             v = getattr(self, key)
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < (1 if key == "lobe_width" else 0):
                 raise UsageError(f"--{key.replace('_', '-')} must be a non-negative integer, got {v!r}")
+        if self.focus is not None and self.crop is not None:
+            raise UsageError("--focus crops to the texels the shot uses by itself; drop --crop")
+        if self.focus_floor is not None and not (0.0 <= float(self.focus_floor) <= 1.0):
+            raise UsageError(f"--focus-floor must be a share in 0..1, got {self.focus_floor}")
+        if self.focus_level is not None and (isinstance(self.focus_level, bool) or int(self.focus_level) < 0):
+            raise UsageError(f"--focus-level must be a level >= 0, got {self.focus_level!r}")
         from .decoder import ACTIVATIONS
         if self.activation not in ACTIVATIONS:
             raise UsageError(f"--activation {self.activation!r} unknown; choose one of {', '.join(ACTIVATIONS)}")
@@ -114,8 +123,18 @@ def fit_asset(dataset, method: str, options: FitOptions | None = None, log=None)
         raise UsageError(f"--method {method!r} unknown; choose one of {', '.join(METHODS)}")
     note = (lambda m: None) if options.quiet else say
     source_full = dataset
+    plan = None
     if options.crop is not None:
         dataset = dataset.crop(*parse_crop(options.crop))
+    if options.focus is not None:
+        from .focus_fit import DEFAULT_FLOOR, focus_dataset, plan_focus
+        floor = DEFAULT_FLOOR if options.focus_floor is None else float(options.focus_floor)
+        plan = plan_focus(options.focus, dataset, floor, options.focus_level)
+        dataset = focus_dataset(dataset, plan)
+        x, y, w, h = plan.crop
+        note(f"focus {plan.path}: {plan.req.summary()}; training {w} x {h} texels at ({x}, {y}) of the "
+             f"{plan.req.width} x {plan.req.height} tile at level {plan.level} ({dataset.width} x {dataset.height}), "
+             f"weight floor {plan.floor:g}")
     t0 = time.perf_counter()
     train_idx, hold_idx = split_configs(dataset.n_configs, options.holdout, options.seed)
     if method == "pca":   # the rank bound is known before any data is read
@@ -130,6 +149,10 @@ def fit_asset(dataset, method: str, options: FitOptions | None = None, log=None)
     hold = None
     if hold_idx.size and method == "neural":   # validation split for early stopping (PCA does not use it)
         hold = prepare(dataset, hold_idx, whitening=train.whitening, sanitize=options.sanitize)
+    weights = None
+    if plan is not None:
+        from .focus_fit import sampling_weights
+        weights = sampling_weights(plan, train.sampling)
     t_prep = time.perf_counter() - t0
     sampling = train.sampling
     name = options.name or "asset"
@@ -140,7 +163,7 @@ def fit_asset(dataset, method: str, options: FitOptions | None = None, log=None)
     if method == "pca":
         from .pca import fit_pca
         note(f"PCA: k={options.latent} of a {train.height * train.width:,} x {train.n_configs * 3:,} matrix")
-        model = fit_pca(train, options.latent, seed=options.seed)
+        model = fit_pca(train, options.latent, seed=options.seed, config_weights=weights)
         asset = Asset(pca_coeffs=model.coeffs, pca_basis=model.basis, pca_mean=model.mean, **common)
         # residual of an orthogonal projection: |Xc|^2 - |coeffs|^2 (no reconstructed copy of the data)
         resid = model.total_variance - float(np.sum(model.coeffs.astype(np.float64) ** 2))
@@ -172,15 +195,17 @@ def fit_asset(dataset, method: str, options: FitOptions | None = None, log=None)
             if config.max_steps is not None else f"at most {config.max_minutes:g} min"
         note(f"neural: k={options.latent}, decoder {config.hidden} {config.activation}, {budget}")
         result = fit_neural(train.values, train.light_dirs, train.view_dirs, config, val=val, log=log,
-                            whitening=train.whitening)
+                            whitening=train.whitening, config_weights=weights)
         del val
         _warn_time_cap("neural", config.max_steps, result.stats, note)
         asset = Asset(latents=np.asarray(result.latents, np.float32), decoder=result.decoder, **common)
         fit_stats = dict(result.stats)
         fit_stats["config"] = config.to_json() if hasattr(config, "to_json") else dataclasses.asdict(config)
         if options.lobes:
-            asset.lobe_decoder, fit_stats["lobes"] = _fit_lobes(train, hold, asset.latents, options, note, log)
-            fit_stats["closure_tables"] = attach_tables(asset, note, log)
+            asset.lobe_decoder, fit_stats["lobes"] = _fit_lobes(train, hold, asset.latents, options, note, log,
+                                                                config_weights=weights)
+            if plan is None:   # a focused fit tabulates the whole tile, after pad_to_tile below
+                fit_stats["closure_tables"] = attach_tables(asset, note, log)
     t_fit = time.perf_counter() - t1
     training = {
         "options": {**dataclasses.asdict(options), "method": method},
@@ -192,10 +217,18 @@ def fit_asset(dataset, method: str, options: FitOptions | None = None, log=None)
         "seconds_fit": t_fit,
         "fit": fit_stats,
     }
+    if plan is not None:
+        training["focus"] = plan.to_json()
+        training["focus"]["weights"] = {"min": float(weights.min()), "max": float(weights.max())}
     del train
     asset.manifest = {"training": training, "source": source_fingerprint(dataset)}
     asset.manifest["source"]["uncropped"] = source_full.source if options.crop is not None else None
     asset.manifest["source"]["crop"] = list(parse_crop(options.crop)) if options.crop is not None else None
+    if plan is not None:   # the asset covers the requirements' tile (scene analysis reads its level-0 grid here)
+        asset.manifest["source"] = source_fingerprint(source_full)
+        asset.manifest["source"].update(uncropped=None, crop=None, focus={
+            "tile": [plan.req.height, plan.req.width], "offset": list(plan.offset), "level": plan.level,
+            "crop": list(plan.crop)})
     asset.manifest["coefficients"] = coefficient_counts(asset)
     hold = None
     if hold_idx.size and options.evaluate_holdout:
@@ -211,6 +244,12 @@ def fit_asset(dataset, method: str, options: FitOptions | None = None, log=None)
         note(f"held-out configurations: rmse {res['rmse']:.5g}, preprocessed {res['rmse_preprocessed']:.5g}")
         if asset.lobe_decoder is not None:
             training["holdout_closure"] = _holdout_closure(asset, dataset, hold_idx, note)
+    if plan is not None:   # held out on the crop it was fitted on; then the whole tile
+        from .focus_fit import pad_to_tile
+        pad_to_tile(asset, plan)
+        if asset.lobe_decoder is not None:
+            training["fit"]["closure_tables"] = attach_tables(asset, note, log)
+        asset.manifest["coefficients"] = coefficient_counts(asset)
     return asset
 
 
@@ -233,7 +272,8 @@ def _holdout_closure(asset: Asset, dataset, hold_idx, note) -> dict:
     return {k: res[k] for k in HOLDOUT_KEYS}
 
 
-def _fit_lobes(train, hold, latents, options: FitOptions, note, log, minutes: float | None = None):
+def _fit_lobes(train, hold, latents, options: FitOptions, note, log, minutes: float | None = None,
+               config_weights=None):
     """The lobe decoder on the neural fit's latents (frozen, so the asset keeps one set of maps).
 
     ``minutes``: its budget (default: ``lobe_share`` of ``max_minutes``)."""
@@ -262,7 +302,7 @@ def _fit_lobes(train, hold, latents, options: FitOptions, note, log, minutes: fl
         log({"event": "stage", "message": "fitting the closure-mode lobes"})
     val = (hold.values, hold.light_dirs, hold.view_dirs) if hold is not None else None
     res = fit_lobes(train.values, train.light_dirs, train.view_dirs, train.whitening.mean, train.whitening.std,
-                    config, latents=latents, train_latents=False, val=val, log=log)
+                    config, latents=latents, train_latents=False, val=val, log=log, config_weights=config_weights)
     _warn_time_cap("closure mode's lobe fit", config.max_steps, res.stats, note)
     stats = {k: v for k, v in res.stats.items() if k != "history"}
     stats["history"] = res.stats["history"][-50:]
@@ -322,7 +362,8 @@ def options_from_args(args) -> FitOptions:
                       seed=args.seed, sanitize=args.sanitize, checkpoint=getattr(args, "checkpoint", None),
                       lobes=not getattr(args, "no_lobes", False), lobe_share=getattr(args, "lobe_share", 0.3),
                       lobe_layers=getattr(args, "lobe_layers", 2), lobe_width=getattr(args, "lobe_width", 32),
-                      lobe_ramps=getattr(args, "lobe_ramps", 1),
+                      lobe_ramps=getattr(args, "lobe_ramps", 1), focus=getattr(args, "focus", None),
+                      focus_floor=getattr(args, "focus_floor", None), focus_level=getattr(args, "focus_level", None),
                       name=pathlib.Path(args.out).stem)
 
 
@@ -370,6 +411,9 @@ def lobes_command(args) -> int:
     asset = read_asset(args.asset)
     if asset.method != "neural":
         raise UsageError(f"{args.asset}: a {asset.method} asset has no latents for a lobe decoder; fit a neural one")
+    if asset.manifest.get("training", {}).get("focus"):
+        raise UsageError(f"{args.asset}: was fitted to a shot (fit --focus); fit it again with --focus, which "
+                         "fits the lobes too")
     out = pathlib.Path(args.out) if args.out else pathlib.Path(args.asset)
     if out.resolve() != pathlib.Path(args.asset).resolve() and out.exists() and not args.overwrite:
         raise UsageError(f"{out}: already exists; pass --overwrite to replace it")
@@ -561,6 +605,12 @@ def add_subcommands(subparsers) -> None:
     f.add_argument("--lobe-steps", type=int, default=None, metavar="N",
                    help="closure mode's lobe fit: step budget (default: --max-steps)")
     f.add_argument("--crop", metavar="X,Y,W,H")
+    f.add_argument("--focus", metavar="FILE.focus.json", default=None,
+                   help="train to one shot's requirements (Analyze Scene): its texels, level and (wi, wo) weights")
+    f.add_argument("--focus-floor", type=float, default=None, metavar="F",
+                   help="with --focus: the weight every configuration keeps, 0..1 (default 0.1)")
+    f.add_argument("--focus-level", type=int, default=None, metavar="L",
+                   help="with --focus: train at this level instead of the file's (0: full resolution)")
     f.add_argument("--seed", type=int, default=0)
     f.add_argument("--checkpoint", default=None, help="neural: checkpoint file (resumed if it exists)")
     f.add_argument("--sanitize", action="store_true", help="replace NaN/Inf source values by 0 (counted)")

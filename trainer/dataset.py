@@ -147,6 +147,16 @@ class Dataset:
         self._check_rect(x, y, w, h)
         return CropView(self, x, y, w, h)
 
+    def crop_torus(self, x: int, y: int, w: int, h: int) -> Dataset:
+        """A lazy view of ``w x h`` texels from (x, y) on the torus: indices wrap past the last column / row
+        (a texture repeats, so a shot may see both sides of the seam; trainer.focus's crops)."""
+        if not (0 <= x < self.width and 0 <= y < self.height and 1 <= w <= self.width and 1 <= h <= self.height):
+            raise UsageError(f"torus crop x={x},y={y},w={w},h={h} does not fit the {self.width} x {self.height} "
+                             f"texture of {self.source or 'the dataset'}")
+        if x + w <= self.width and y + h <= self.height:
+            return self.crop(x, y, w, h)
+        return TorusCropView(self, x, y, w, h)
+
     def downsample(self, factor: int) -> Dataset:
         """A lazy box-filtered level: each texel is the mean of ``factor`` x ``factor`` texels."""
         if factor < 1 or factor > min(self.height, self.width):
@@ -209,6 +219,31 @@ class CropView(Dataset):
 
     def _block(self, y, x, h, w, configs):
         return self.base._block(y + self.y0, x + self.x0, h, w, configs)
+
+
+class TorusCropView(Dataset):
+    """A crop that continues across the seam (column 0 after the last, row 0 after the last)."""
+
+    def __init__(self, base: Dataset, x: int, y: int, w: int, h: int):
+        info = dataclasses.replace(base.info, source=f"{base.source} [torus crop {x},{y},{w},{h}]",
+                                   extra=dict(base.info.extra))
+        super().__init__(h, w, base.sampling, info)
+        self.base, self.x0, self.y0 = base, x, y
+
+    def _gather(self, ty, tx, configs):
+        return self.base._gather((ty + self.y0) % self.base.height, (tx + self.x0) % self.base.width, configs)
+
+    @staticmethod
+    def _runs(start: int, length: int, n: int) -> list[tuple[int, int]]:
+        """(base start, length) runs of ``start .. start + length - 1`` modulo ``n``: one, or two at the seam."""
+        first = min(length, n - start)
+        return [(start, first)] + ([(0, length - first)] if length > first else [])
+
+    def _block(self, y, x, h, w, configs):
+        rows = [np.concatenate([self.base._block(by, bx, bh, bw, configs)
+                                for bx, bw in self._runs((self.x0 + x) % self.base.width, w, self.base.width)], axis=1)
+                for by, bh in self._runs((self.y0 + y) % self.base.height, h, self.base.height)]
+        return np.concatenate(rows, axis=0)
 
 
 class DownsampleView(Dataset):

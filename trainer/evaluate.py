@@ -104,6 +104,31 @@ class _LobeBatch:
         return out
 
 
+def predict_texels(asset, rows, cols, light_dirs: np.ndarray, view_dirs: np.ndarray,
+                   closure: bool = False) -> np.ndarray:
+    """Linear RGB (n, C, 3) float32 of ``asset`` at texels (rows, cols) (n,) for the C configurations
+    (light_dirs, view_dirs) (C, 3): the paper's decoder, PCA (interpolated) or, with ``closure``, closure
+    mode; 0 below the horizon. The same evaluation as ``evaluate_asset``."""
+    rows = np.asarray(rows, np.int64).reshape(-1)
+    cols = np.asarray(cols, np.int64).reshape(-1)
+    light = np.asarray(light_dirs, np.float64).reshape(-1, 3)
+    view = np.asarray(view_dirs, np.float64).reshape(-1, 3)
+    mask = horizon_mask(light, view).astype(np.float32)
+    wh = Whitening(asset.whitening.mean[rows, cols], asset.whitening.std[rows, cols])
+    if closure:
+        if getattr(asset, "lobe_decoder", None) is None:
+            raise UsageError(f"{asset.path or asset.name} has no lobe decoder (closure mode)")
+        pred = _LobeBatch(asset.lobe_decoder, light, view)(asset.latents[rows, cols],
+                                                           asset.whitening.mean[rows, cols])
+    elif asset.method == "pca":
+        pmean, pbasis = pca_at_directions(asset, light, view)
+        pred_w = pmean[None] + np.einsum("nk,kcj->ncj", asset.pca_coeffs[rows, cols].astype(np.float64), pbasis)
+        pred = wh.inverse(pred_w.astype(np.float32))
+    else:
+        pred = wh.inverse(_NeuralBatch(asset.decoder, light, view)(asset.latents[rows, cols]))
+    return (pred * mask[None, :, None]).astype(np.float32)
+
+
 def evaluate_asset(asset, dataset, rows: int | None = None, progress=None, closure: bool = False) -> dict:
     """Metrics of ``asset`` against every sample of ``dataset`` (see the module docstring).
 

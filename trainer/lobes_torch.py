@@ -50,7 +50,7 @@ from .lobes import (
     LobeLayout,
 )
 from .models import layer_arrays, load_layers, mlp_forward, stereographic
-from .neural import PSNRProbe, lr_at, split_peak
+from .neural import PSNRProbe, draw, lr_at, sampling_cdf, split_peak
 from .preprocess import LOG_EPS
 from .progress import progress
 from .threads import configure_torch_threads
@@ -267,13 +267,14 @@ def _eta(max_steps: int | None, step: int, run_s: float, budget_s: float) -> flo
 def fit_lobes(train: np.ndarray, light_dirs: np.ndarray, view_dirs: np.ndarray, mean: np.ndarray,
               std: np.ndarray, config: LobeConfig | None = None, latents: np.ndarray | None = None,
               train_latents: bool | None = None, val=None,
-              log: Callable[[dict], None] | None = None) -> LobeResult:
+              log: Callable[[dict], None] | None = None, config_weights=None) -> LobeResult:
     """Fit the lobe decoder to whitened log values ``train`` (H, W, C, 3).
 
     ``mean``, ``std`` (H, W, 3): the whitening of ``train``. ``latents`` (H, W, k): start from these
     (e.g. a neural fit's); they stay fixed unless ``train_latents`` (default: trained when not given).
     ``val``: ``(values (H, W, Cv, 3), light_dirs, view_dirs)`` or None: its loss is reported, and the
-    best decoder on it is kept.
+    best decoder on it is kept. ``config_weights``: (C,) >= 0 or None: views, and the lights of a view, are
+    drawn in proportion to them (``fit --focus``), so each configuration is drawn in proportion to its weight.
     """
     config = copy.deepcopy(config) if config is not None else LobeConfig()
     if latents is not None:
@@ -319,6 +320,14 @@ def fit_lobes(train: np.ndarray, light_dirs: np.ndarray, view_dirs: np.ndarray, 
     padded = np.stack([g[np.arange(counts.max()) % g.size] for g in groups_by_view])  # (V, maxL)
     padded_t = torch.from_numpy(padded)
     counts_t = torch.from_numpy(counts)
+    view_cdf = light_cdf = None
+    if config_weights is not None:   # fit --focus: P(view) ~ its configurations' weight, P(light | view) ~ weight
+        cw = np.asarray(sampling_cdf(config_weights, C), np.float64)
+        cw = np.diff(cw, prepend=0.0)
+        per = np.where(np.arange(counts.max())[None, :] < counts[:, None], cw[padded], 0.0)   # (V, maxL)
+        view_cdf = sampling_cdf(per.sum(axis=1), n_views)
+        rows = np.cumsum(per, axis=1)
+        light_cdf = torch.from_numpy(rows / np.maximum(rows[:, -1:], 1e-300))
 
     def samples(split, stream: int):
         """A fixed random subset (texels, wi, wo, whitened targets) of a split, and its PSNR probe."""
@@ -394,8 +403,13 @@ def fit_lobes(train: np.ndarray, light_dirs: np.ndarray, view_dirs: np.ndarray, 
             g["lr"] = lr * g["lr_scale"]
         B = config.batch_views
         texels = torch.from_numpy(rng.integers(0, T, size=B))
-        views = torch.from_numpy(rng.integers(0, n_views, size=B))
-        pick = (torch.from_numpy(rng.random((B, L))) * counts_t[views, None]).long()
+        if view_cdf is None:
+            views = torch.from_numpy(rng.integers(0, n_views, size=B))
+            pick = (torch.from_numpy(rng.random((B, L))) * counts_t[views, None]).long()
+        else:
+            views = torch.from_numpy(draw(view_cdf, rng, B))
+            pick = torch.searchsorted(light_cdf[views], torch.from_numpy(rng.random((B, L))), right=True)
+            pick = torch.minimum(pick, counts_t[views, None] - 1)
         cfg = padded_t[views[:, None], pick]                                  # (B, L) configuration indices
         wo = vi[cfg[:, 0]]
         raw = decoder.raw(lat[texels], wo)

@@ -172,6 +172,25 @@ class NeuralResult:
     stats: dict
 
 
+def sampling_cdf(weights, n: int) -> np.ndarray | None:
+    """The cumulative distribution (n,) float64 of drawing index i in proportion to ``weights[i]``; None for
+    None (uniform). Refuses weights of another length, negative, non-finite or all zero."""
+    if weights is None:
+        return None
+    w = np.asarray(weights, dtype=np.float64).reshape(-1)
+    if w.size != n:
+        raise UsageError(f"{w.size} configuration weights for {n} configurations")
+    if not np.all(np.isfinite(w)) or np.any(w < 0) or not w.sum() > 0:
+        raise UsageError("configuration weights must be finite, >= 0 and not all 0")
+    cdf = np.cumsum(w)
+    return cdf / cdf[-1]
+
+
+def draw(cdf: np.ndarray, rng: np.random.Generator, size) -> np.ndarray:
+    """Indices drawn from the distribution ``cdf`` (sampling_cdf), int64 of ``size``."""
+    return np.minimum(np.searchsorted(cdf, rng.random(size), side="right"), cdf.size - 1).astype(np.int64)
+
+
 def lr_at(step: int, base_lr: float, warmup_steps: int, total_steps: int, final_ratio: float = 0.05) -> float:
     """Learning rate at ``step`` (0-based): linear warmup to ``base_lr``, then cosine to ``final_ratio * base_lr``.
 
@@ -275,7 +294,7 @@ class _Fit:
     """The state of one fit: model, optimizer, data views, RNG; one training step; checkpoints."""
 
     def __init__(self, train: np.ndarray, light_dirs: np.ndarray, view_dirs: np.ndarray,
-                 config: NeuralConfig, val, whitening=None):
+                 config: NeuralConfig, val, whitening=None, config_weights=None):
         self.config = config
         self.bf16 = resolve_precision(config.precision) == "bf16"
         self.height, self.width, self.n_configs, _ = train.shape
@@ -287,6 +306,9 @@ class _Fit:
         self.data = torch.from_numpy(train.reshape(self.n_texels * self.n_configs, 3))  # no copy
         self.data_texels = self.data.view(self.n_texels, self.n_configs, 3)
         self.dirs = direction_features(light_dirs, view_dirs)
+        # fit --focus: configurations drawn in proportion to the scene's weights (an importance-sampled weighted
+        # loss: the same expected gradient as weighting each sample, with less variance); None: uniform
+        self.config_cdf = sampling_cdf(config_weights, self.n_configs)
 
         torch.manual_seed(config.seed)
         self.rng = np.random.default_rng(config.seed)
@@ -399,9 +421,14 @@ class _Fit:
     def train_step(self) -> float:
         cfg = self.config
         if self.latents is not None:
-            flat = torch.from_numpy(self.rng.integers(0, self.n_texels * self.n_configs, size=cfg.batch_size))
-            texels = flat // self.n_configs
-            configs = flat - texels * self.n_configs
+            if self.config_cdf is None:
+                flat = torch.from_numpy(self.rng.integers(0, self.n_texels * self.n_configs, size=cfg.batch_size))
+                texels = flat // self.n_configs
+                configs = flat - texels * self.n_configs
+            else:
+                texels = torch.from_numpy(self.rng.integers(0, self.n_texels, size=cfg.batch_size))
+                configs = torch.from_numpy(draw(self.config_cdf, self.rng, cfg.batch_size))
+                flat = texels * self.n_configs + configs
             target = self.data[flat]
             lat = torch.nn.functional.embedding(texels, self.latents)
             penalty = cfg.latent_l2 * (lat ** 2).sum(1).mean() if cfg.latent_l2 > 0 else None
@@ -409,7 +436,10 @@ class _Fit:
             n_tex = min(cfg.encoder_texels, self.n_texels)
             per = max(1, cfg.batch_size // n_tex)
             texels = torch.from_numpy(self.rng.integers(0, self.n_texels, size=n_tex))
-            configs = torch.from_numpy(self.rng.integers(0, self.n_configs, size=(n_tex, per))).reshape(-1)
+            if self.config_cdf is None:
+                configs = torch.from_numpy(self.rng.integers(0, self.n_configs, size=(n_tex, per))).reshape(-1)
+            else:
+                configs = torch.from_numpy(draw(self.config_cdf, self.rng, n_tex * per))
             abrdf = self.data_texels[texels]                      # (T, C, 3)
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16):
                 lat = self.encoder(abrdf[:, self.order]).float().repeat_interleave(per, dim=0)
@@ -520,13 +550,15 @@ class _Fit:
 
 def fit_neural(train: np.ndarray, light_dirs: np.ndarray, view_dirs: np.ndarray,
                config: NeuralConfig | None = None, val=None,
-               log: Callable[[dict], None] | None = None, whitening=None) -> NeuralResult:
+               log: Callable[[dict], None] | None = None, whitening=None, config_weights=None) -> NeuralResult:
     """Fit latents and decoder to whitened log values ``train`` (H, W, C, 3); see the module docstring.
 
     ``val``: ``(values (H, W, Cv, 3), light_dirs (Cv, 3), view_dirs (Cv, 3))`` or None.
     ``log``: called with one dict per event (``{"event": "progress" | "val" | "checkpoint" |
     "done", ...}``), for machine-readable progress.
     ``whitening``: ``(mean, std)`` (H, W, 3) of ``train``; with it every check reports a PSNR (dB).
+    ``config_weights``: (C,) >= 0, or None: configurations are drawn in proportion to them (``fit --focus``:
+    the loss weighted by a scene's (wi, wo) distribution); the validation loss stays unweighted.
     """
     config = copy.deepcopy(config) if config is not None else NeuralConfig()
     config.validate()
@@ -539,7 +571,7 @@ def fit_neural(train: np.ndarray, light_dirs: np.ndarray, view_dirs: np.ndarray,
     if whitening is not None:
         whitening = (getattr(whitening, "mean", None), getattr(whitening, "std", None)) \
             if not isinstance(whitening, tuple) else whitening
-    fit = _Fit(train, light_dirs, view_dirs, config, val, whitening)
+    fit = _Fit(train, light_dirs, view_dirs, config, val, whitening, config_weights)
     resumed = False
     if config.checkpoint and os.path.exists(config.checkpoint):
         fit.load_checkpoint(config.checkpoint)

@@ -203,17 +203,26 @@ def _svd_randomized(xc: _Centred, k: int, rng) -> tuple[np.ndarray, np.ndarray, 
     return u[:, :k], s[:k], vt[:k]
 
 
-def fit_pca(prepared, k: int, seed: int = 0, method: str = "auto") -> PCAModel:
+def fit_pca(prepared, k: int, seed: int = 0, method: str = "auto", config_weights=None) -> PCAModel:
     """PCA at rank ``k`` of whitened values: a ``Prepared`` or an array (H, W, n_configs, 3).
 
     ``method``: "auto" (exact up to ``EXACT_MAX_SIDE`` on the smaller side),
-    "exact" or "randomized".
+    "exact" or "randomized". ``config_weights`` (n_configs,) > 0 or None (``fit --focus``): the weighted
+    least-squares fit, min sum_c w_c |x_c - mean_c - coeffs basis_c|^2, i.e. the PCA of the columns scaled by
+    sqrt(w_c), its mean and basis scaled back (the coefficients are the same).
     """
     values = prepared.values if hasattr(prepared, "values") else np.asarray(prepared)
     if values.ndim != 4 or values.shape[3] != 3:
         raise UsageError(f"PCA: expected whitened values of shape (H, W, n_configs, 3), got {values.shape}")
     H, W, C, _ = values.shape
     x = values.reshape(H * W, C * 3)
+    scale = None
+    if config_weights is not None:
+        w = np.asarray(config_weights, dtype=np.float64).reshape(-1)
+        if w.size != C or not np.all(np.isfinite(w)) or np.any(w <= 0):
+            raise UsageError(f"PCA: configuration weights must be {C} finite positive numbers")
+        scale = np.repeat(np.sqrt(w), 3).astype(np.float32)    # per column (configuration x RGB)
+        x = x * scale[None, :]
     T, D = x.shape
     try:
         k = int(k)
@@ -248,7 +257,10 @@ def fit_pca(prepared, k: int, seed: int = 0, method: str = "auto") -> PCAModel:
     else:
         coeffs = u * s[None, :]
     coeffs = coeffs.reshape(H, W, k).astype(np.float32)
-    return PCAModel(mean=xc.mean.reshape(C, 3).astype(np.float32),
+    mean = xc.mean
+    if scale is not None:
+        mean, vt = mean / scale, vt / scale[None, :]
+    return PCAModel(mean=mean.reshape(C, 3).astype(np.float32),
                     basis=vt.reshape(k, C, 3).astype(np.float32),
                     coeffs=coeffs, singular_values=s.astype(np.float64), method=method,
                     total_variance=xc.sq_norm())
