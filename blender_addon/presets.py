@@ -34,32 +34,28 @@ panel read it.
 
 from __future__ import annotations
 
-HOLDOUT = 0.05   # trainer.cli_fit.DEFAULT_HOLDOUT (a test keeps them equal)
+from ..trainer.architecture import DEFAULT_HOLDOUT
+from ..trainer.architecture import PRESETS as TRAINER_PRESETS
 
+HOLDOUT = DEFAULT_HOLDOUT   # fit's default validation split, which every preset keeps
+
+# The figures measured with each preset's own budget (see above); None: not measured (the tooltip says so).
+MEASURED: dict[str, dict] = {
+    # bench_presets.py, 2 cores: 1,200 + 600 steps done; 195 s wall under a load average of 4-8
+    "FAST": {"psnr_db": 28.45, "closure_psnr_db": 27.44, "train_s": 195,
+             "closure_x_principled": 2.31, "key_x_principled": 2.86},
+    # bench_presets.py --presets BALANCED, 2 cores, idle (load 0.2): 6,000 + 4,000 steps done in 318 s
+    "BALANCED": {"psnr_db": 31.13, "closure_psnr_db": 27.88, "train_s": 318,
+                 "closure_x_principled": 2.92, "key_x_principled": 4.87},
+    "ACCURATE": {"psnr_db": None, "closure_psnr_db": None, "train_s": None,
+                 "closure_x_principled": None, "key_x_principled": None},
+}
+
+# The panel's presets: the trainer's (architecture and budgets, trainer/architecture.py: `fit --preset NAME`)
+# with their measured figures; ``name`` is what the runner passes to fit.
 PRESETS: dict[str, dict] = {
-    "FAST": {
-        "label": "Fast",
-        "latent": 8, "layers": 2, "width": 32, "max_minutes": 2.0, "max_steps": 1200, "lobe_steps": 600,
-        "holdout": HOLDOUT, "lobe_layers": 2, "lobe_width": 16, "lobe_ramps": 1,
-        # bench_presets.py, 2 cores: 1,200 + 600 steps done; 195 s wall under a load average of 4-8
-        "psnr_db": 28.45, "closure_psnr_db": 27.44, "train_s": 195,
-        "closure_x_principled": 2.31, "key_x_principled": 2.86,
-    },
-    "BALANCED": {
-        "label": "Balanced",
-        "latent": 8, "layers": 3, "width": 64, "max_minutes": 10.0, "max_steps": 6000, "lobe_steps": 4000,
-        "holdout": HOLDOUT, "lobe_layers": 2, "lobe_width": 32, "lobe_ramps": 1,
-        # bench_presets.py --presets BALANCED, 2 cores, idle (load 0.2): 6,000 + 4,000 steps done in 318 s
-        "psnr_db": 31.13, "closure_psnr_db": 27.88, "train_s": 318,
-        "closure_x_principled": 2.92, "key_x_principled": 4.87,
-    },
-    "ACCURATE": {
-        "label": "Accurate",
-        "latent": 8, "layers": 4, "width": 106, "max_minutes": 30.0, "max_steps": 3600, "lobe_steps": 5000,
-        "holdout": HOLDOUT, "lobe_layers": 2, "lobe_width": 64, "lobe_ramps": 3,
-        "psnr_db": None, "closure_psnr_db": None, "train_s": None,
-        "closure_x_principled": None, "key_x_principled": None,
-    },
+    name.upper(): {"name": name, "label": p.label, **p.fit_options(), **MEASURED[name.upper()]}
+    for name, p in TRAINER_PRESETS.items()
 }
 DEFAULT_PRESET = "BALANCED"
 STEREO_INPUTS = 4  # light and view directions, stereographically projected: 2 + 2 decoder inputs

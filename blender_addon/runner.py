@@ -52,44 +52,45 @@ class TrainerStartError(NBTFError):
 
 
 # -- the command line ---------------------------------------------------------------------------
+_FLAGS = {"latent": int, "layers": int, "width": int, "lobe_layers": int, "lobe_width": int, "lobe_ramps": int,
+          "max_steps": int, "lobe_steps": int, "holdout": float, "max_minutes": float}
+_NEURAL_ONLY = ("layers", "width", "lobe_layers", "lobe_width", "lobe_ramps", "max_steps", "lobe_steps")
+
+
 def fit_command(python: str, src: str | os.PathLike, out: str | os.PathLike, preset: dict,
                 options: dict | None = None) -> list[str]:
     """Argument list of ``python -m trainer fit SRC OUT ...`` for a preset and per-material options.
 
-    ``preset`` holds ``latent``, ``layers``, ``width``, ``max_minutes`` (a safety cap with a step budget),
-    the step budgets ``max_steps`` and ``lobe_steps``, ``holdout`` (the validation split) and the
-    closure-mode lobe decoder's ``lobe_layers``, ``lobe_width`` (see presets.py);
-    ``options`` may override any of them and add ``method`` ("neural" | "pca"),
-    ``crop`` (x, y, w, h), ``focus`` (a requirements file: ``--focus``), ``seed``, ``overwrite`` and
-    ``progress`` (default True: ``--progress-jsonl``).
+    ``preset``: one of presets.PRESETS (its ``name`` goes to ``fit --preset NAME``: the trainer holds the
+    architecture and the step budgets, trainer/architecture.py), or a dict of ``latent``, ``layers``,
+    ``width``, ``lobe_layers``, ``lobe_width``, ``lobe_ramps``, ``max_steps``, ``lobe_steps``, ``holdout``,
+    ``max_minutes`` passed one by one. ``options`` may override any of those (passed as options, which
+    override the preset) and add ``method`` ("neural" | "pca"), ``crop`` (x, y, w, h), ``focus`` (a
+    requirements file: ``--focus``), ``seed``, ``overwrite`` and ``progress`` (default True:
+    ``--progress-jsonl``).
     """
     if not python:
         raise TrainerStartError("no trainer interpreter set (Preferences > Add-ons > Neural BTF)")
-    opts = dict(preset)
-    opts.update(options or {})
+    options = dict(options or {})
+    opts = {**preset, **options}
     method = str(opts.get("method", "neural")).lower()
     if method not in ("neural", "pca"):
         raise TrainerStartError(f"unknown training method {method!r}; choose neural or pca")
-    cmd = [str(python), "-m", "trainer", "fit", os.fspath(src), os.fspath(out), "--method", method,
-           "--latent", str(int(opts["latent"]))]
-    if method == "neural":
-        cmd += ["--layers", str(int(opts["layers"])), "--width", str(int(opts["width"]))]
-        if "lobe_layers" in opts:   # closure mode's lobe decoder (fit adds one by default)
-            cmd += ["--lobe-layers", str(int(opts["lobe_layers"])), "--lobe-width", str(int(opts["lobe_width"])),
-                    "--lobe-ramps", str(int(opts.get("lobe_ramps", 1)))]
-        for key in ("max_steps", "lobe_steps"):   # step budgets: the same asset on any machine
-            if opts.get(key) is not None:
-                steps = int(opts[key])
-                if steps < 1:
-                    raise TrainerStartError(f"{key} must be a positive number of steps, got {steps}")
-                cmd += ["--" + key.replace("_", "-"), str(steps)]
-    if opts.get("holdout") is not None:   # the validation split behind the held-out error the panel shows
-        holdout = float(opts["holdout"])
-        if not 0.0 <= holdout < 1.0:
-            raise TrainerStartError(f"holdout must be a fraction in [0, 1), got {holdout:g}")
-        cmd += ["--holdout", f"{holdout:g}"]
-    if opts.get("max_minutes"):
-        cmd += ["--max-minutes", f"{float(opts['max_minutes']):g}"]
+    for key in ("max_steps", "lobe_steps"):   # step budgets: the same asset on any machine
+        if opts.get(key) is not None and int(opts[key]) < 1:
+            raise TrainerStartError(f"{key} must be a positive number of steps, got {int(opts[key])}")
+    if opts.get("holdout") is not None and not 0.0 <= float(opts["holdout"]) < 1.0:
+        raise TrainerStartError(f"holdout must be a fraction in [0, 1), got {float(opts['holdout']):g}")
+    cmd = [str(python), "-m", "trainer", "fit", os.fspath(src), os.fspath(out), "--method", method]
+    name = preset.get("name")
+    if name:
+        cmd += ["--preset", str(name)]
+    given = options if name else opts
+    for key, kind in _FLAGS.items():
+        if given.get(key) is None or (method == "pca" and key in _NEURAL_ONLY):
+            continue
+        value = kind(given[key])
+        cmd += ["--" + key.replace("_", "-"), f"{value:g}" if kind is float else str(value)]
     crop = opts.get("crop")
     if crop:
         x, y, w, h = (int(v) for v in crop)

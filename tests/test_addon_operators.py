@@ -230,10 +230,8 @@ def test_train_success_updates_progress_and_asset(scene, btf_source, neural_asse
     argv = log.read_text().split("\n")
     assert argv[:3] == ["-m", "trainer", "fit"] and argv[3] == str(btf_source)
     assert argv[argv.index("--crop") + 1] == "0,0,4,4" and "--progress-jsonl" in argv
-    # the Balanced preset of the sweep: 8 latents, decoder 3 x 64
-    assert argv[argv.index("--latent") + 1] == "8"
-    assert argv[argv.index("--layers") + 1] == "3" and argv[argv.index("--width") + 1] == "64"
-    assert argv[argv.index("--holdout") + 1] == "0.05" and argv[argv.index("--max-steps") + 1] == "6000"
+    # the Balanced preset, by name: the trainer holds its architecture and budgets (trainer/architecture.py)
+    assert argv[argv.index("--preset") + 1] == "balanced"
 
 
 def test_cancel_training(scene, btf_source, tmp_path):

@@ -173,16 +173,26 @@ def test_non_finite_progress_values_are_ignored(fake, tmp_path):
     assert st.loss is None and st.fraction == 1.0 and st.state == runner.DONE
 
 
+def resolved(cmd):
+    """The FitOptions the trainer makes of a command line (its own parser and preset table)."""
+    cli = pytest.importorskip("trainer.cli")
+    cli_fit = pytest.importorskip("trainer.cli_fit")
+    return cli_fit.options_from_args(cli.build_parser().parse_args(cmd[3:]))
+
+
+PRESET_FIELDS = ("latent", "layers", "width", "lobe_layers", "lobe_width", "lobe_ramps", "max_steps", "lobe_steps",
+                 "max_minutes", "holdout")
+
+
 def test_fit_command_from_preset():
     p = presets.PRESETS["BALANCED"]
     cmd = runner.fit_command("/opt/py/bin/python", "/data/src.btf", "/out/x.nbtf", p,
                              {"crop": (1, 2, 30, 40), "seed": 7})
     assert cmd[:6] == ["/opt/py/bin/python", "-m", "trainer", "fit", "/data/src.btf", "/out/x.nbtf"]
     assert cmd[cmd.index("--method") + 1] == "neural"
-    assert cmd[cmd.index("--latent") + 1] == str(p["latent"])
-    assert cmd[cmd.index("--layers") + 1] == str(p["layers"])
-    assert cmd[cmd.index("--width") + 1] == str(p["width"])
-    assert cmd[cmd.index("--max-minutes") + 1] == f"{p['max_minutes']:g}"
+    assert cmd[cmd.index("--preset") + 1] == "balanced" and "--latent" not in cmd   # the trainer holds the preset
+    o = resolved(cmd)
+    assert {k: getattr(o, k) for k in PRESET_FIELDS} == {k: p[k] for k in PRESET_FIELDS}
     assert cmd[cmd.index("--crop") + 1] == "1,2,30,40"
     assert cmd[cmd.index("--seed") + 1] == "7"
     assert cmd[-1] == "--progress-jsonl"
@@ -204,12 +214,14 @@ def test_fit_command_passes_budgets_and_the_validation_split():
     trainer_cli = pytest.importorskip("trainer.cli_fit")
     assert presets.HOLDOUT == trainer_cli.DEFAULT_HOLDOUT
     for key, p in presets.PRESETS.items():
-        cmd = runner.fit_command("python3", "s.btf", "o.nbtf", p)
-        assert cmd[cmd.index("--max-steps") + 1] == str(p["max_steps"]), key
-        assert cmd[cmd.index("--lobe-steps") + 1] == str(p["lobe_steps"]), key
-        assert cmd[cmd.index("--holdout") + 1] == f"{presets.HOLDOUT:g}", key
+        o = resolved(runner.fit_command("python3", "s.btf", "o.nbtf", p))
+        assert (o.max_steps, o.lobe_steps, o.holdout, o.preset) == (p["max_steps"], p["lobe_steps"], presets.HOLDOUT,
+                                                                   key.lower()), key
         pca = runner.fit_command("python3", "s", "o", p, {"method": "pca"})
-        assert "--max-steps" not in pca and pca[pca.index("--holdout") + 1] == f"{presets.HOLDOUT:g}"
+        assert "--max-steps" not in pca and resolved(pca).holdout == presets.HOLDOUT
+    # an option given besides the preset overrides it
+    over = runner.fit_command("python3", "s", "o", presets.PRESETS["FAST"], {"max_steps": 50, "latent": 4})
+    assert (resolved(over).max_steps, resolved(over).latent, resolved(over).width) == (50, 4, 32)
     with pytest.raises(runner.TrainerStartError, match="max_steps"):
         runner.fit_command("python3", "s", "o", presets.PRESETS["FAST"], {"max_steps": 0})
     with pytest.raises(runner.TrainerStartError, match="holdout"):
@@ -219,12 +231,17 @@ def test_fit_command_passes_budgets_and_the_validation_split():
 
 
 def test_fit_command_passes_the_lobe_decoder_of_the_preset():
-    p = presets.PRESETS["BALANCED"]
+    p = presets.PRESETS["ACCURATE"]
     cmd = runner.fit_command("python3", "s.btf", "o.nbtf", p)
-    assert cmd[cmd.index("--lobe-layers") + 1] == str(p["lobe_layers"])
-    assert cmd[cmd.index("--lobe-width") + 1] == str(p["lobe_width"])
-    assert "--no-lobes" not in cmd   # the add-on's Train writes closure mode's decoder, as fit does
+    o = resolved(cmd)
+    assert (o.lobe_layers, o.lobe_width, o.lobe_ramps) == (p["lobe_layers"], p["lobe_width"], p["lobe_ramps"])
+    assert "--no-lobes" not in cmd and o.lobes   # the add-on's Train writes closure mode's decoder, as fit does
     assert "--lobe-layers" not in runner.fit_command("python3", "s", "o", p, {"method": "pca"})
+    # a dict without a name (not one of the presets) is passed option by option
+    custom = {k: p[k] for k in PRESET_FIELDS}
+    cmd = runner.fit_command("python3", "s.btf", "o.nbtf", custom)
+    assert "--preset" not in cmd and cmd[cmd.index("--lobe-ramps") + 1] == str(p["lobe_ramps"])
+    assert {k: getattr(resolved(cmd), k) for k in PRESET_FIELDS} == custom
 
 
 def test_fit_command_pca_and_errors():

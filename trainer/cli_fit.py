@@ -18,14 +18,12 @@ import time
 
 import numpy as np
 
+from .architecture import DEFAULT, DEFAULT_HOLDOUT, PRESETS
 from .asset import Asset, coefficient_counts, jsonable, read_asset, source_fingerprint, summary_line, write_asset
 from .errors import BTFFormatError, UsageError
 from .prepare import prepare, split_configs
 
 METHODS = ("neural", "pca")
-# Held out by default, so that every asset can state its error on configurations it never saw (the panel,
-# the manifest's summary); 5 % costs little accuracy and, on UBO2014 samplings, gives thousands of samples.
-DEFAULT_HOLDOUT = 0.05
 
 
 def say(msg: str) -> None:
@@ -36,10 +34,10 @@ def say(msg: str) -> None:
 class FitOptions:
     """Everything ``fit`` takes besides the source; saved in the manifest (``training.options``)."""
 
-    latent: int = 8                    # k: latents (neural) or PCA components
-    layers: int = 4                    # hidden layers of the decoder
-    width: int = 106                   # units per hidden layer
-    activation: str = "relu"
+    latent: int = DEFAULT.latent       # k: latents (neural) or PCA components
+    layers: int = DEFAULT.layers       # hidden layers of the decoder
+    width: int = DEFAULT.width         # units per hidden layer
+    activation: str = DEFAULT.activation
     holdout: float = DEFAULT_HOLDOUT   # fraction of configurations held out for validation/evaluation
     max_minutes: float = 10.0          # the time budget; with max_steps a safety cap
     max_steps: int | None = None       # neural: step budget (reproducible: no dependence on the machine's speed)
@@ -57,9 +55,10 @@ class FitOptions:
     # Closure mode: a lobe decoder on the neural fit's latents, fitted after it (neural method only).
     lobes: bool = True
     lobe_share: float = 0.3            # fraction of max_minutes the lobe fit gets (the neural fit the rest)
-    lobe_layers: int = 2
-    lobe_width: int = 32               # 2 x 32: within 1.4 x the paper's decoder, below PCA(8) (bench_closure)
-    lobe_ramps: int = 1
+    lobe_layers: int = DEFAULT.lobe_layers
+    lobe_width: int = DEFAULT.lobe_width
+    lobe_ramps: int = DEFAULT.lobe_ramps
+    preset: str | None = None          # the trainer preset these options came from (architecture.PRESETS), if any
     lobe: dict = dataclasses.field(default_factory=dict)    # extra LobeConfig fields (e.g. max_steps)
     quiet: bool = False
 
@@ -355,16 +354,28 @@ def _open(src):
     return open_btf(src)
 
 
+# The options a preset sets; each is None on the command line unless given, and then overrides the preset.
+PRESET_KEYS = ("latent", "layers", "width", "activation", "lobe_layers", "lobe_width", "lobe_ramps", "max_steps",
+               "lobe_steps", "max_minutes", "holdout")
+
+
 def options_from_args(args) -> FitOptions:
-    return FitOptions(latent=args.latent, layers=args.layers, width=args.width, activation=args.activation,
-                      holdout=args.holdout, max_minutes=args.max_minutes, crop=parse_crop(args.crop),
-                      max_steps=getattr(args, "max_steps", None), lobe_steps=getattr(args, "lobe_steps", None),
-                      seed=args.seed, sanitize=args.sanitize, checkpoint=getattr(args, "checkpoint", None),
-                      lobes=not getattr(args, "no_lobes", False), lobe_share=getattr(args, "lobe_share", 0.3),
-                      lobe_layers=getattr(args, "lobe_layers", 2), lobe_width=getattr(args, "lobe_width", 32),
-                      lobe_ramps=getattr(args, "lobe_ramps", 1), focus=getattr(args, "focus", None),
+    """FitOptions from ``fit``'s arguments: an option given on the command line, else the ``--preset``'s,
+    else FitOptions' default (the DEFAULT architecture, no step budget)."""
+    values = {}
+    name = getattr(args, "preset", None)
+    if name is not None:
+        if name.lower() not in PRESETS:
+            raise UsageError(f"--preset {name!r} unknown; choose one of {', '.join(PRESETS)}")
+        values.update(PRESETS[name.lower()].fit_options())
+    for key in PRESET_KEYS:
+        if getattr(args, key, None) is not None:
+            values[key] = getattr(args, key)
+    return FitOptions(**values, crop=parse_crop(args.crop), seed=args.seed, sanitize=args.sanitize,
+                      checkpoint=getattr(args, "checkpoint", None), lobes=not getattr(args, "no_lobes", False),
+                      lobe_share=getattr(args, "lobe_share", 0.3), focus=getattr(args, "focus", None),
                       focus_floor=getattr(args, "focus_floor", None), focus_level=getattr(args, "focus_level", None),
-                      name=pathlib.Path(args.out).stem)
+                      preset=None if name is None else name.lower(), name=pathlib.Path(args.out).stem)
 
 
 def fit_command(args) -> int:
@@ -590,14 +601,20 @@ def add_subcommands(subparsers) -> None:
     f.add_argument("src")
     f.add_argument("out", help="output asset folder, NAME.nbtf")
     f.add_argument("--method", default="neural", help="neural or pca")
-    f.add_argument("--latent", type=int, default=8, metavar="K", help="latents (neural) or components (pca)")
-    f.add_argument("--layers", type=int, default=4, metavar="N", help="decoder hidden layers")
-    f.add_argument("--width", type=int, default=106, metavar="W", help="decoder units per hidden layer")
-    f.add_argument("--activation", default="relu", help="relu, leaky_relu or tanh")
-    f.add_argument("--holdout", type=float, default=DEFAULT_HOLDOUT, metavar="FRACTION",
+    f.add_argument("--preset", default=None, metavar="NAME", type=str.lower, choices=list(PRESETS),
+                   help="architecture and step budgets of the add-on's preset (fast, balanced, accurate); options "
+                        "given besides it override it")
+    f.add_argument("--latent", type=int, default=None, metavar="K",
+                   help=f"latents (neural) or components (pca) (default {DEFAULT.latent})")
+    f.add_argument("--layers", type=int, default=None, metavar="N",
+                   help=f"decoder hidden layers (default {DEFAULT.layers})")
+    f.add_argument("--width", type=int, default=None, metavar="W",
+                   help=f"decoder units per hidden layer (default {DEFAULT.width})")
+    f.add_argument("--activation", default=None, help=f"relu, leaky_relu or tanh (default {DEFAULT.activation})")
+    f.add_argument("--holdout", type=float, default=None, metavar="FRACTION",
                    help=f"fraction of configurations held out for validation and the held-out error "
                         f"(default {DEFAULT_HOLDOUT})")
-    f.add_argument("--max-minutes", type=float, default=10.0, metavar="M",
+    f.add_argument("--max-minutes", type=float, default=None, metavar="M",
                    help="time budget (default 10); with --max-steps a safety cap")
     f.add_argument("--max-steps", type=int, default=None, metavar="N",
                    help="neural: step budget; the same command gives the same asset on any machine with the same "
@@ -620,9 +637,11 @@ def add_subcommands(subparsers) -> None:
                    help="neural: skip the closure-mode lobe decoder (the asset then renders only as exact key lights)")
     f.add_argument("--lobe-share", type=float, default=0.3, metavar="F",
                    help="fraction of --max-minutes for the closure-mode lobe decoder (default 0.3)")
-    f.add_argument("--lobe-layers", type=int, default=2, metavar="N", help="lobe decoder hidden layers")
-    f.add_argument("--lobe-width", type=int, default=32, metavar="W", help="lobe decoder units per hidden layer")
-    f.add_argument("--lobe-ramps", type=int, default=1, metavar="R",
+    f.add_argument("--lobe-layers", type=int, default=None, metavar="N",
+                   help=f"lobe decoder hidden layers (default {DEFAULT.lobe_layers})")
+    f.add_argument("--lobe-width", type=int, default=None, metavar="W",
+                   help=f"lobe decoder units per hidden layer (default {DEFAULT.lobe_width})")
+    f.add_argument("--lobe-ramps", type=int, default=None, metavar="R",
                    help="diffuse_ramp lobes (0..8; ramp 0 on the normal, the others tilted)")
     f.add_argument("--progress-jsonl", action="store_true",
                    help="machine-readable progress: one JSON object per stderr line (used by the add-on)")
@@ -635,9 +654,9 @@ def add_subcommands(subparsers) -> None:
     lo.add_argument("--max-minutes", type=float, default=3.0, metavar="M",
                     help="time budget (default 3); with --max-steps a safety cap")
     lo.add_argument("--max-steps", type=int, default=None, metavar="N", help="step budget of the lobe fit")
-    lo.add_argument("--lobe-layers", type=int, default=2, metavar="N")
-    lo.add_argument("--lobe-width", type=int, default=32, metavar="W")
-    lo.add_argument("--lobe-ramps", type=int, default=1, metavar="R")
+    lo.add_argument("--lobe-layers", type=int, default=DEFAULT.lobe_layers, metavar="N")
+    lo.add_argument("--lobe-width", type=int, default=DEFAULT.lobe_width, metavar="W")
+    lo.add_argument("--lobe-ramps", type=int, default=DEFAULT.lobe_ramps, metavar="R")
     lo.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
     lo.add_argument("--json", action="store_true")
     lo.add_argument("--progress-jsonl", action="store_true", help="machine-readable progress (the add-on)")

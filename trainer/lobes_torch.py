@@ -35,6 +35,7 @@ import torch
 from torch import nn
 
 from . import closures_torch as ct
+from .architecture import DEFAULT
 from .errors import UsageError
 from .lobes import (
     ALPHA_MAX,
@@ -165,10 +166,10 @@ def whitened_log(f: torch.Tensor, mean: torch.Tensor, std: torch.Tensor) -> torc
 class LobeConfig:
     """Everything that defines a lobe fit; saved in the asset's manifest."""
 
-    latent_dim: int = 8
-    hidden: list[int] = dataclasses.field(default_factory=lambda: [32, 32])
-    activation: str = "relu"
-    ramps: int = 1
+    latent_dim: int = DEFAULT.latent
+    hidden: list[int] = dataclasses.field(default_factory=lambda: list(DEFAULT.lobe_hidden))
+    activation: str = DEFAULT.activation
+    ramps: int = DEFAULT.lobe_ramps
     specular: bool = True
     batch_views: int = 2048          # (texel, view) pairs per step
     lights_per_view: int = 8         # configurations per pair (product samplings)

@@ -42,10 +42,11 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from .architecture import DEFAULT
 from .decoder import ACTIVATIONS, LEAKY_SLOPE, DecoderWeights
 from .sampling import angles_from_directions, wrap_phi
 
-DEFAULT_HIDDEN = (106, 106, 106, 106)
+DEFAULT_HIDDEN = tuple(DEFAULT.hidden)
 DEFAULT_ENCODER_CHANNELS = (16, 32, 64, 64)
 
 

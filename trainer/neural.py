@@ -83,6 +83,7 @@ from collections.abc import Callable
 import numpy as np
 import torch
 
+from .architecture import DEFAULT
 from .decoder import ACTIVATIONS, DecoderWeights
 from .errors import UsageError
 from .models import Decoder, Encoder, abrdf_order, direction_features
@@ -105,9 +106,9 @@ _RESUMABLE_CHANGES = {"max_minutes", "max_steps", "checkpoint", "checkpoint_ever
 class NeuralConfig:
     """Everything that defines a neural fit; saved with checkpoints and assets."""
 
-    latent_dim: int = 8
-    hidden: list[int] = dataclasses.field(default_factory=lambda: [106, 106, 106, 106])
-    activation: str = "relu"
+    latent_dim: int = DEFAULT.latent
+    hidden: list[int] = dataclasses.field(default_factory=lambda: list(DEFAULT.hidden))
+    activation: str = DEFAULT.activation
     mode: str = "autodecoder"
     # 32768: 0.53 of the fp32 GEMM rate on 2 quiet cores (16384: 0.47, 65536: 0.46) at the same held-out
     # RMSE after 36 s (benchmarks/bench_neural.py --batch-size B --minutes 0.6)
