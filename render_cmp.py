@@ -719,9 +719,8 @@ def reference_image(aov, lights: list[tuple[np.ndarray, np.ndarray]], truth, dat
 
 def environment_lights(strength: float, count: int) -> list[tuple[np.ndarray, np.ndarray]]:
     """A constant white world of radiance ``strength`` as ``2 * count`` directions over the whole sphere
-    (``osl.generator.world_directions_constant``, the set the BTF materials use with fewer directions)."""
-    gen = addon_module("osl.generator")
-    dirs, weights = gen.world_directions_constant(2 * count)
+    (``osl.world.world_directions_constant``, the set the BTF materials use with fewer directions)."""
+    dirs, weights = addon_module("osl.world").world_directions_constant(2 * count)
     return [(d, np.full(3, strength * w)) for d, w in zip(dirs, weights)]
 
 

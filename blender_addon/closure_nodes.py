@@ -30,7 +30,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..trainer.closure_tables import ClosureTables
-from .pca_nodes import _Nodes, frame_nodes
+from .node_math import Nodes, frame_nodes
 
 GROUP_SUFFIX = "Closures (nodes)"
 REEXPORT_HINT = ("re-export the asset with this version's trainer: `python -m trainer tables ASSET` adds them "
@@ -129,7 +129,7 @@ def _vfma(nb, a, b, c):
 
 def _fill_group(ng, tables: ClosureTables, mean_imgs, coeff_imgs, atlas, interpolation: str,
                 view_fade: float = 0.0) -> None:
-    nb = _Nodes(ng)
+    nb = Nodes(ng)
     gin = nb.new("NodeGroupInput")
     gout = nb.new("NodeGroupOutput")
     layout = tables.layout

@@ -25,16 +25,16 @@ fallback_asset=None, area_samples=2, world_directions=0, slot=None)``
   ``NBTF Representation``, driven by the material's custom property
   ``nbtf_pca`` (0 = Neural OSL, 1 = PCA fallback; :func:`set_representation`).
 * Area lights (square, rectangle, disk, ellipse) are modeled as
-  ``area_samples**2`` stratified sample points (``osl.generator.area_offsets``),
+  ``area_samples**2`` stratified sample points (``osl.lights.area_offsets``),
   each a point emitter with the area light's cosine falloff and an equal
   share of its power; drivers feed the light's position, its local X / Y
   axes times size_x / size_y, and its -Z axis.
 * ``world_directions=K`` (key_lights only) adds the world as (at most) K
   suns in fixed world directions with irradiance ``radiance x solid angle``
   (:func:`world_suns`), over the whole sphere: a constant world colour uses
-  the Fibonacci sphere of ``osl.generator.world_directions_constant`` (K
+  the Fibonacci sphere of ``osl.world.world_directions_constant`` (K
   rounded up to even); an equirectangular Environment Texture is
-  importance-sampled by luminance (``osl.generator.world_directions_image``);
+  importance-sampled by luminance (``osl.world.world_directions_image``);
   any other world is rendered once by Cycles to a small equirectangular
   image (``world_capture``) and sampled the same way. These are computed at
   build time; ``mat["nbtf_world_fingerprint"]`` lets the panel flag a world
@@ -89,6 +89,8 @@ import bpy
 import numpy as np
 
 from ..osl import closure_shader, generator
+from ..osl import lights as light_model
+from ..osl import world as world_model
 from ..trainer.decoder import fade_limits
 from . import bpy_env
 
@@ -476,7 +478,7 @@ def light_power_driver(light_obj, channel: int) -> tuple[list, str]:
 
 def _drive_light(node, index: int, light_obj) -> None:
     kind = _KIND[light_obj.data.type]
-    socks = generator.light_sockets(index, kind)
+    socks = light_model.light_sockets(index, kind)
     data = light_obj.data
     for role, sock_name in socks.items():
         sock = node.inputs[sock_name]
@@ -604,10 +606,10 @@ def world_suns(scene, count: int) -> list[tuple[np.ndarray, np.ndarray]]:
     colour x irradiance (3,))].
 
     * A Background node with Color and Strength unconnected (constant radiance ``L = colour x strength``):
-      the Fibonacci sphere of ``osl.generator.world_directions_constant`` (suns of irradiance ``L w_j``).
+      the Fibonacci sphere of ``osl.world.world_directions_constant`` (suns of irradiance ``L w_j``).
     * A Background whose Color is an equirectangular Environment Texture (its Vector unconnected) and
       whose Strength is unconnected: the image's luminance is importance-sampled
-      (``osl.generator.world_directions_image``), each chosen pixel a sun of ``radiance x strength x w_j``.
+      (``osl.world.world_directions_image``), each chosen pixel a sun of ``radiance x strength x w_j``.
     * Any other world node tree (Sky Texture, Mapping, mixes, ...): Cycles renders it once to a small
       equirectangular image (``world_capture.capture_world``), which is importance-sampled the same way.
     """
@@ -629,7 +631,7 @@ def world_suns(scene, count: int) -> list[tuple[np.ndarray, np.ndarray]]:
     if bg is not None and not bg.inputs["Color"].is_linked:
         radiance = np.array(tuple(bg.inputs["Color"].default_value)[:3], np.float64) * \
             float(bg.inputs["Strength"].default_value)
-        dirs, weights = generator.world_directions_constant(count)
+        dirs, weights = world_model.world_directions_constant(count)
         return [(d, radiance * w) for d, w in zip(dirs, weights)]
     env = bg.inputs["Color"].links[0].from_node if bg is not None else None
     if env is not None and env.bl_idname == "ShaderNodeTexEnvironment" and env.projection == "EQUIRECTANGULAR" \
@@ -640,7 +642,7 @@ def world_suns(scene, count: int) -> list[tuple[np.ndarray, np.ndarray]]:
         from . import world_capture  # noqa: PLC0415
 
         rgb, strength = world_capture.capture_world(world), 1.0
-    dirs, weights, radiance = generator.world_directions_image(rgb, count)
+    dirs, weights, radiance = world_model.world_directions_image(rgb, count)
     return [(d, r * strength * w) for d, w, r in zip(dirs, weights, radiance)]
 
 
@@ -812,8 +814,8 @@ def build_material(asset, obj, lights=None, mode: str | None = None, representat
         raise MaterialError("key_closure mode has no ambient term: Cycles lights its key closure with the world and "
                             "bounce light itself (an ambient would count the world twice); ambient_strength is for "
                             "mode='key_lights'")
-    if not (isinstance(area_samples, int) and 1 <= area_samples <= generator.MAX_AREA_SAMPLES):
-        raise MaterialError(f"area_samples must be an integer 1..{generator.MAX_AREA_SAMPLES}")
+    if not (isinstance(area_samples, int) and 1 <= area_samples <= light_model.MAX_AREA_SAMPLES):
+        raise MaterialError(f"area_samples must be an integer 1..{light_model.MAX_AREA_SAMPLES}")
     if not (isinstance(world_directions, int) and 0 <= world_directions <= MAX_WORLD_DIRECTIONS):
         raise MaterialError(f"world_directions must be an integer 0..{MAX_WORLD_DIRECTIONS}")
     if world_directions and mode != "key_lights":
@@ -1077,7 +1079,7 @@ def _light_specs(lights, area_samples: int) -> list:
 
 
 def _set_world_sun(node, index: int, direction, color) -> None:
-    socks = generator.light_sockets(index, "sun")
+    socks = light_model.light_sockets(index, "sun")
     node.inputs[socks["direction"]].default_value = tuple(float(v) for v in direction)
     sock = node.inputs[socks["color"]]
     value = tuple(float(v) for v in color)

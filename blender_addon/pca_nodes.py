@@ -50,8 +50,8 @@ shader), the world directions, no shadows) -> emission ``sum f_cos E`` plus the
 ambient diffuse closure of the texel's albedo map (``material.ambient_albedo``);
 ``key_closure`` -> ``min(pi f(wi_key, wo), 1) * diffuse`` plus the emitted rest of
 the key light beyond that cap (unshadowed: SVM has no ``trace``). A spot is a point light times the shader's cone factor
-(``nbtf_spot_attenuation``, Cycles' smoothstep blend; numpy twin
-:func:`spot_attenuation`) in math nodes.
+(``osl.lights.spot_attenuation``, Cycles' smoothstep blend) in math nodes: the light model is
+``osl.lights``' (``blender_addon.node_math.light_entries``), at radius 0 and sun angle 0.
 
 The numpy functions here do not need bpy (it is imported inside the builders).
 """
@@ -62,10 +62,12 @@ import math
 
 import numpy as np
 
-from ..osl import generator
+from ..osl import lights as light_model
+from ..osl.generator import CLOSURE_ALBEDO_CAP, CLOSURE_COS_FLOOR
 from ..trainer.asset import PCA_GRID_N, compute_pca_grid, pca_grid_directions, pca_grid_size
 from ..trainer.decoder import fade_limits, horizon_fade, horizon_mask, stereographic
-from ..trainer.preprocess import LOG_EPS, LOG_MAX, LOG_MIN, Whitening
+from ..trainer.preprocess import Whitening
+from . import node_math
 
 DEFAULT_GRID = PCA_GRID_N  # 9, odd: the grid holds the normal direction exactly
 # Cycles' SVM stack (255 floats) bounds the group: in Blender 5.0.1 every image texture node holds about 3
@@ -188,21 +190,6 @@ def check_lights(lights) -> None:
                                         f"{', '.join(PCA_KINDS)} lights, not {lo.data.type.lower()}")
 
 
-def spot_attenuation(to_surface, spot_direction, spot_size: float, spot_blend: float) -> np.ndarray:
-    """The spot cone factor (...,) of ``osl.generator``'s ``nbtf_spot_attenuation`` (Cycles' smoothstep blend):
-    ``to_surface`` (..., 3) from the light to the shading point, ``spot_direction`` (3,) the way it shines,
-    ``spot_size`` the full cone angle (radians), ``spot_blend`` the edge softness; the node group's twin."""
-    v = np.asarray(to_surface, np.float64)
-    a = np.asarray(spot_direction, np.float64)
-    c = np.sum(v * a, axis=-1) / np.maximum(np.linalg.norm(v, axis=-1) * np.linalg.norm(a), 1e-300)
-    cos_half = math.cos(0.5 * min(max(float(spot_size), 0.0), math.pi))
-    width = (1.0 - cos_half) * max(float(spot_blend), 0.0)
-    if width <= 0.0:
-        return np.where(c > cos_half, 1.0, 0.0)
-    x = np.clip((c - cos_half) / width, 0.0, 1.0)
-    return np.where(c > cos_half, x * x * (3.0 - 2.0 * x), 0.0)
-
-
 def atlas_pixels(grid: np.ndarray, n: int) -> np.ndarray:
     """The atlas as (H, W, 4) float32 in Blender pixel order (row 0 = bottom)."""
     comps = grid.shape[0]
@@ -241,81 +228,6 @@ def grid_reference(asset, grid: np.ndarray, n: int, wi: np.ndarray, wo: np.ndarr
 
 
 # -- bpy side -------------------------------------------------------------------------------
-
-class _Nodes:
-    """Small helper to add and link shader nodes (values or sockets as inputs)."""
-
-    def __init__(self, tree):
-        self.tree = tree
-        self.count = 0
-
-    def new(self, kind: str, **props):
-        node = self.tree.nodes.new(kind)
-        for key, value in props.items():
-            setattr(node, key, value)
-        node.location = (200 * (self.count // 40), -60 * (self.count % 40))
-        self.count += 1
-        return node
-
-    def feed(self, sock, value):
-        import bpy  # noqa: PLC0415
-
-        if isinstance(value, bpy.types.NodeSocket):
-            self.tree.links.new(value, sock)
-        elif value is not None:
-            if isinstance(value, (tuple, list, np.ndarray)) and len(sock.default_value) == 4 and len(value) == 3:
-                value = tuple(value) + (1.0,)
-            sock.default_value = value
-
-    def math(self, op: str, a, b=0.0, c=None):
-        node = self.new("ShaderNodeMath", operation=op)
-        self.feed(node.inputs[0], a)
-        self.feed(node.inputs[1], b)
-        if c is not None:
-            self.feed(node.inputs[2], c)
-        return node.outputs[0]
-
-    def vmath(self, op: str, a, b=None, scale=None):
-        node = self.new("ShaderNodeVectorMath", operation=op)
-        self.feed(node.inputs[0], a)
-        if b is not None:
-            self.feed(node.inputs[1], b)
-        if scale is not None:
-            self.feed(node.inputs[3], scale)
-        return node.outputs[1] if op in ("DOT_PRODUCT", "LENGTH", "DISTANCE") else node.outputs[0]
-
-    def combine(self, x, y, z):
-        node = self.new("ShaderNodeCombineXYZ")
-        for i, v in enumerate((x, y, z)):
-            self.feed(node.inputs[i], v)
-        return node.outputs[0]
-
-    def separate(self, v):
-        node = self.new("ShaderNodeSeparateXYZ")
-        self.feed(node.inputs[0], v)
-        return node.outputs[0], node.outputs[1], node.outputs[2]
-
-    def image(self, img, vector, interpolation="Closest"):
-        node = self.new("ShaderNodeTexImage", image=img, interpolation=interpolation, extension="EXTEND")
-        self.feed(node.inputs["Vector"], vector)
-        return node
-
-
-def frame_nodes(nb, n, tangent, signed_bitangent, backfacing, rotation):
-    """The OSL shaders' tangent frame in nodes (osl.generator, osl.closure_shader): (t, b) with
-    b = h (n x t), h the UV map's handedness (the sign of the signed bitangent, a tangent-space Normal Map of
-    (0, 1, 0), against n x t) flipped seen from behind, both turned by ``rotation`` about n."""
-    nxt = nb.vmath("CROSS_PRODUCT", n, tangent)
-    mirrored = nb.math("LESS_THAN", nb.vmath("DOT_PRODUCT", nxt, signed_bitangent), 0.0)
-    handed = nb.math("MULTIPLY", nb.math("MULTIPLY_ADD", mirrored, -2.0, 1.0),
-                     nb.math("MULTIPLY_ADD", backfacing, -2.0, 1.0))
-    cr = nb.math("COSINE", rotation)
-    sr = nb.math("SINE", rotation)
-    b0 = nb.vmath("SCALE", nxt, scale=handed)
-    t_rot = nb.vmath("SUBTRACT", nb.vmath("SCALE", tangent, scale=cr), nb.vmath("SCALE", b0, scale=sr))
-    return t_rot, nb.vmath("SCALE", nb.vmath("CROSS_PRODUCT", n, t_rot), scale=handed)
-
-
 def _build_group(asset, lights, mode, uv_scale, uv_map, rotation, images, atlas_img, n, name, area_samples=2,
                  n_world=0):
     import bpy  # noqa: PLC0415
@@ -333,7 +245,7 @@ def _build_group(asset, lights, mode, uv_scale, uv_map, rotation, images, atlas_
     kinds = [mat_mod.light_kind(lo) for lo in lights] + ["sun"] * int(n_world)
     shapes = [lo.data.shape.lower() if kind == "area" else None for lo, kind in zip(lights, kinds)]
     for i, kind in enumerate(kinds):
-        for role, sock_name in generator.light_sockets(i, kind).items():
+        for role, sock_name in light_model.light_sockets(i, kind).items():
             stype = {"color": "NodeSocketColor", "spot_size": "NodeSocketFloat", "spot_blend": "NodeSocketFloat",
                      "radius": "NodeSocketFloat", "soft_falloff": "NodeSocketFloat",
                      "angle": "NodeSocketFloat"}.get(role, "NodeSocketVector")
@@ -345,7 +257,7 @@ def _build_group(asset, lights, mode, uv_scale, uv_map, rotation, images, atlas_
     # the Mapping scale comes from the group node, per material: a live tile size, one group for several objects
     scale_sock = ng.interface.new_socket(mat_mod.UV_SCALE_INPUT, in_out="INPUT", socket_type="NodeSocketVector")
     scale_sock.default_value = (float(uv_scale[0]), float(uv_scale[1]), 1.0)
-    nb = _Nodes(ng)
+    nb = node_math.Nodes(ng)
     gin = nb.new("NodeGroupInput")
     gout = nb.new("NodeGroupOutput")
     comps = k + 1
@@ -380,7 +292,7 @@ def _build_group(asset, lights, mode, uv_scale, uv_map, rotation, images, atlas_
     tan = nb.new("ShaderNodeTangent", direction_type="UV_MAP", uv_map=uv_map).outputs["Tangent"]
     signed = nb.new("ShaderNodeNormalMap", space="TANGENT", uv_map=uv_map)
     signed.inputs["Color"].default_value = (0.5, 1.0, 0.5, 1.0)
-    t_rot, b_rot = frame_nodes(nb, nrm, tan, signed.outputs["Normal"], geo.outputs["Backfacing"],
+    t_rot, b_rot = node_math.frame_nodes(nb, nrm, tan, signed.outputs["Normal"], geo.outputs["Backfacing"],
                                gin.outputs["Rotation"])
 
     def local(vec):
@@ -449,12 +361,7 @@ def _build_group(asset, lights, mode, uv_scale, uv_map, rotation, images, atlas_
             term = col if j == 0 else nb.vmath("SCALE", col, scale=coeffs[j - 1])
             acc = term if acc is None else nb.vmath("ADD", acc, term)
         # de-whiten and inverse log, per channel, as trainer.preprocess.inverse_log
-        z = nb.vmath("ADD", nb.vmath("MULTIPLY", acc, stats["std"]), stats["mean"])
-        chans = []
-        for c in nb.separate(z):
-            cl = nb.math("MINIMUM", nb.math("MAXIMUM", c, LOG_MIN), LOG_MAX)
-            chans.append(nb.math("MAXIMUM", nb.math("SUBTRACT", nb.math("EXPONENT", cl), LOG_EPS), 0.0))
-        value = nb.combine(*chans)
+        value = node_math.inverse_log(nb, nb.vmath("ADD", nb.vmath("MULTIPLY", acc, stats["std"]), stats["mean"]))
         mask = nb.math("MULTIPLY", nb.math("GREATER_THAN", wi_z, 0.0), nb.math("GREATER_THAN", wo_z, 0.0))
         # beyond the sampled range, smoothly to 0 at the horizon (trainer.decoder.horizon_fade)
         mask = nb.math("MULTIPLY", mask, nb.math("MULTIPLY", fade(wi_z, fade_cos[0]), view_fade))
@@ -462,56 +369,23 @@ def _build_group(asset, lights, mode, uv_scale, uv_map, rotation, images, atlas_
         f_cos = value if asset.cosine_included else nb.vmath("SCALE", value, scale=nb.math("MAXIMUM", wi_z, 0.0))
         return f_cos, wi_z
 
-    def spot_factor(to_light, socks):
-        """Cycles' spot cone (as the shader's nbtf_spot_attenuation): hard edge for blend 0."""
-        size = nb.math("MINIMUM", nb.math("MAXIMUM", gin.outputs[socks["spot_size"]], 0.0), math.pi)
-        cos_half = nb.math("COSINE", nb.math("MULTIPLY", size, 0.5))
-        to_surface = nb.vmath("NORMALIZE", nb.vmath("SCALE", to_light, scale=-1.0))
-        c = nb.vmath("DOT_PRODUCT", to_surface, nb.vmath("NORMALIZE", gin.outputs[socks["spot_direction"]]))
-        width = nb.math("MULTIPLY", nb.math("SUBTRACT", 1.0, cos_half),
-                        nb.math("MAXIMUM", gin.outputs[socks["spot_blend"]], 0.0))
-        # width 0: the tiny divisor sends any c > cos_half to x = 1 (a hard edge)
-        x = nb.math("DIVIDE", nb.math("SUBTRACT", c, cos_half), nb.math("MAXIMUM", width, 1e-30))
-        x = nb.math("MINIMUM", nb.math("MAXIMUM", x, 0.0), 1.0)
-        smooth = nb.math("MULTIPLY", nb.math("MULTIPLY", x, x), nb.math("SUBTRACT", 3.0, nb.math("MULTIPLY", x, 2.0)))
-        return nb.math("MULTIPLY", nb.math("GREATER_THAN", c, cos_half), smooth)
-
     pos = geo.outputs["Position"]
     radiance = None
     key_albedo = None
     for i, kind in enumerate(kinds):
-        socks = generator.light_sockets(i, kind)
-        color = gin.outputs[socks["color"]]
-        entries = []  # (world direction towards the light, irradiance at normal incidence)
-        if kind == "sun":
-            entries.append((nb.vmath("NORMALIZE", gin.outputs[socks["direction"]]), color))
-        elif kind in ("point", "spot"):
-            to_light = nb.vmath("SUBTRACT", gin.outputs[socks["position"]], pos)
-            d2 = nb.math("MAXIMUM", nb.vmath("DOT_PRODUCT", to_light, to_light), 1e-20)
-            factor = nb.math("DIVIDE", generator.POINT_IRRADIANCE_FACTOR, d2)
-            if kind == "spot":
-                factor = nb.math("MULTIPLY", factor, spot_factor(to_light, socks))
-            entries.append((nb.vmath("NORMALIZE", to_light), nb.vmath("SCALE", color, scale=factor)))
-        else:  # area: sample points (the centre only in the closure mode), as the OSL shader
-            offsets = generator.area_offsets(shapes[i], area_samples) if mode != "key_closure" else np.zeros((1, 2))
-            area_n = nb.vmath("NORMALIZE", gin.outputs[socks["area_normal"]])
-            for a, b in offsets:
-                sp = nb.vmath("ADD", gin.outputs[socks["position"]], nb.vmath(
-                    "ADD", nb.vmath("SCALE", gin.outputs[socks["axis_u"]], scale=float(a)),
-                    nb.vmath("SCALE", gin.outputs[socks["axis_v"]], scale=float(b))))
-                to_light = nb.vmath("SUBTRACT", sp, pos)
-                d2 = nb.math("MAXIMUM", nb.vmath("DOT_PRODUCT", to_light, to_light), 1e-20)
-                l_dir = nb.vmath("NORMALIZE", to_light)
-                cos_e = nb.math("MAXIMUM", nb.math("MULTIPLY", nb.vmath("DOT_PRODUCT", l_dir, area_n), -1.0), 0.0)
-                factor = nb.math("DIVIDE", nb.math("MULTIPLY", cos_e,
-                                                   generator.AREA_IRRADIANCE_FACTOR / len(offsets)), d2)
-                entries.append((l_dir, nb.vmath("SCALE", color, scale=factor)))
+        socks = light_model.light_sockets(i, kind)
+        # (world direction towards the light, irradiance at normal incidence): the light model of osl.lights
+        offsets = None
+        if kind == "area":   # the sample points (the centre only in the closure mode), as the OSL shader
+            offsets = light_model.area_offsets(shapes[i], area_samples) if mode != "key_closure" else np.zeros((1, 2))
+        entries = node_math.light_entries(nb, kind, {role: gin.outputs[name] for role, name in socks.items()}, pos,
+                                          offsets)
         for wi_world, e in entries:
             f_cos, wi_z = light_value(wi_world)
             if mode == "key_closure":   # capped as the OSL shader: the rest of the key light is emitted
                 full = nb.vmath("SCALE", f_cos, scale=nb.math(
-                    "DIVIDE", math.pi, nb.math("MAXIMUM", wi_z, generator.CLOSURE_COS_FLOOR)))
-                key_albedo = nb.vmath("MINIMUM", full, (generator.CLOSURE_ALBEDO_CAP,) * 3)
+                    "DIVIDE", math.pi, nb.math("MAXIMUM", wi_z, CLOSURE_COS_FLOOR)))
+                key_albedo = nb.vmath("MINIMUM", full, (CLOSURE_ALBEDO_CAP,) * 3)
                 radiance = nb.vmath("MULTIPLY", nb.vmath("SCALE", nb.vmath("SUBTRACT", full, key_albedo),
                                                          scale=nb.math("DIVIDE", wi_z, math.pi)), e)
             else:
@@ -526,21 +400,17 @@ def _build_group(asset, lights, mode, uv_scale, uv_map, rotation, images, atlas_
         albedo = nb.vmath("MINIMUM", nb.vmath("MAXIMUM", node.outputs["Color"], (0.0, 0.0, 0.0)), (1.0, 1.0, 1.0))
         ambient = nb.vmath("SCALE", albedo, scale=nb.math("MAXIMUM", gin.outputs["AmbientStrength"], 0.0))
 
-    def finite(vec):
-        return nb.vmath("MINIMUM", nb.vmath("MAXIMUM", vec, (0.0, 0.0, 0.0)),
-                        (generator.MAX_RADIANCE,) * 3)
-
     add = nb.new("ShaderNodeAddShader")
     if mode == "key_closure":   # no ambient: Cycles lights the capped key closure with the world itself
         main = nb.new("ShaderNodeBsdfDiffuse")
-        nb.feed(main.inputs["Color"], finite(key_albedo))
+        nb.feed(main.inputs["Color"], node_math.finite(nb, key_albedo))
         nb.feed(main.inputs["Normal"], nrm)
         amb_node = nb.new("ShaderNodeEmission")
-        nb.feed(amb_node.inputs["Color"], finite(radiance))
+        nb.feed(amb_node.inputs["Color"], node_math.finite(nb, radiance))
         amb_node.inputs["Strength"].default_value = 1.0
     else:
         main = nb.new("ShaderNodeEmission")
-        nb.feed(main.inputs["Color"], finite(radiance))
+        nb.feed(main.inputs["Color"], node_math.finite(nb, radiance))
         main.inputs["Strength"].default_value = 1.0
         amb_node = nb.new("ShaderNodeBsdfDiffuse")
         if ambient is not None:

@@ -2,14 +2,14 @@
 """Any world as an equirectangular image: Cycles renders it once through a panoramic camera at build time.
 
 The Exact Key Lights mode models the world through K suns importance-sampled from an equirectangular
-image (``osl.generator.world_directions_image``). A constant colour and a plain Environment Texture are
+image (``osl.world.world_directions_image``). A constant colour and a plain Environment Texture are
 read directly; anything else (Sky Texture, a Mapping rotation, mixes, gradients) is rendered here, so
 whatever the world's node tree does, Cycles itself evaluates it.
 
 The capture uses a temporary scene holding only a camera, so no object of the artist's scene shows or
 casts anything; it is removed again, whatever happens. The camera is an equirectangular panorama
 rotated (90, 0, -90) degrees: then its image maps like an Environment Texture (measured: pixel
-directions match ``osl.generator.equirect_directions`` to the pixel jitter).
+directions match ``osl.world.equirect_directions`` to the pixel jitter).
 """
 
 from __future__ import annotations

@@ -65,7 +65,7 @@ except ImportError:  # `osl` imported as a top-level package (repository root on
         LobeDecoderWeights,
     )
 
-from .generator import (
+from .osl_source import (
     COMMON_HELPERS,
     _activation_body,
     _array,

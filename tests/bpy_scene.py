@@ -162,6 +162,30 @@ def add_point(scene, location, power: float = 100.0, color=(1.0, 1.0, 1.0), name
     return obj
 
 
+LIGHT_KINDS = {"SUN": "sun", "POINT": "point", "SPOT": "spot", "AREA": "area"}
+
+
+def light_params(obj) -> tuple[str, dict]:
+    """(kind, socket values by role (``osl.lights.light_sockets``)) of a light object, as the material's drivers
+    compute them (``material._drive_light``): colour x energy (no exposure, temperature or hiding), the
+    position, the local Z (a sun's direction towards it; minus: the way a spot or an area light shines), an
+    area light's local X / Y axes times its size; for ``osl.lights.light_entries``."""
+    m = np.array(obj.matrix_world)
+    d = obj.data
+    kind = LIGHT_KINDS[d.type]
+    params = {"color": np.array(tuple(d.color)) * d.energy}
+    if kind == "sun":
+        params.update(direction=m[:3, 2], angle=d.angle)
+    elif kind in ("point", "spot"):
+        params.update(position=m[:3, 3], radius=d.shadow_soft_size, soft_falloff=float(d.use_soft_falloff))
+        if kind == "spot":
+            params.update(spot_direction=-m[:3, 2], spot_size=d.spot_size, spot_blend=d.spot_blend)
+    else:
+        size_y = d.size_y if d.shape in ("RECTANGLE", "ELLIPSE") else d.size
+        params.update(position=m[:3, 3], axis_u=m[:3, 0] * d.size, axis_v=m[:3, 1] * size_y, area_normal=-m[:3, 2])
+    return kind, params
+
+
 def render(scene, path: str) -> dict[str, np.ndarray]:
     """Render to a 32-bit float EXR and read it back: channel -> (H, W) float32, row 0 = top."""
     import bpy  # noqa: PLC0415

@@ -2,7 +2,7 @@
 
 Same scene and tolerances as tests/test_cycles_parity.py (8 x 8 texels on a 2 m plane, orthographic
 camera, 1 sample, 0.01 px filter). The references use the same sample-point model as the shader
-(``osl.generator.area_points``, ``osl.generator.world_directions_constant``); the sanity checks
+(``osl.lights.light_entries``, ``osl.world.world_directions_constant``); the sanity checks
 against Cycles' own area light and world use a diffuse-like asset (zero decoder, cosine not
 included, so ``f = albedo / pi``) and a Diffuse BSDF, and state the approximation error measured.
 """
@@ -25,8 +25,8 @@ WO_TOP = np.array([0.0, 0.0, 1.0])
 
 
 @pytest.fixture
-def generator():
-    return bs.load("osl.generator")
+def world():
+    return bs.load("osl.world")
 
 
 _render = bs.render_rgb
@@ -53,28 +53,11 @@ def _add_area(scene, location, shape="SQUARE", size=0.6, size_y=0.3, power=50.0,
     return obj
 
 
-def _area_geometry(light):
-    """(position, axis_u, axis_v, normal) of an area light object as the drivers compute them."""
-    m = np.array(light.matrix_world)
-    d = light.data
-    sy = d.size_y if d.shape in ("RECTANGLE", "ELLIPSE") else d.size
-    normal = -m[:3, 2] / np.linalg.norm(m[:3, 2])
-    return m[:3, 3], m[:3, 0] * d.size, m[:3, 1] * sy, normal
-
-
-def _area_irradiance(generator, light, samples, texels):
-    """[(to_light (H, W, 3), E (H, W, 3))] per sample point: the numpy twin of the shader's model."""
-    pos, u, v, normal = _area_geometry(light)
-    pts = generator.area_points(pos, u, v, light.data.shape.lower(), samples)
-    power = light.data.energy * np.array(tuple(light.data.color))
-    out = []
-    for p in pts:
-        to_light = p - texels
-        d2 = np.sum(to_light ** 2, axis=-1)
-        cos_e = np.maximum(-(to_light @ normal) / np.sqrt(d2), 0.0)
-        e = generator.AREA_IRRADIANCE_FACTOR / len(pts) * cos_e / d2
-        out.append((to_light, e[..., None] * power))
-    return out
+def _area_irradiance(light, samples, texels):
+    """[(to_light (H, W, 3), E (H, W, 3))] per sample point: the light model of the shader (osl.lights)."""
+    kind, params = bs.light_params(light)
+    return bs.load("osl.lights").light_entries(kind, params, texels, WO_TOP, shape=light.data.shape.lower(),
+                                               samples=samples)
 
 
 def _diffuse_like_asset(albedo=0.6):
@@ -107,7 +90,7 @@ def _diffuse_material(plane, albedo):
 # -- area lights ------------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("shape,samples", [("SQUARE", 2), ("RECTANGLE", 3), ("DISK", 2), ("ELLIPSE", 1)])
-def test_area_light_sample_points_match_numpy(material, generator, tmp_path, shape, samples):
+def test_area_light_sample_points_match_numpy(material, tmp_path, shape, samples):
     asset = bs.random_asset(8, latent_dim=4, hidden=(32, 32), seed=41)
     scene, plane, _ = bs.reset_scene(8)
     light = _add_area(scene, (0.3, -0.2, 0.9), shape=shape, size=0.8, size_y=0.4, power=60.0,
@@ -117,7 +100,7 @@ def test_area_light_sample_points_match_numpy(material, generator, tmp_path, sha
     assert "Light0AxisU" in node.inputs and "Light0AreaNormal" in node.inputs
     img = _render(scene, tmp_path)
     texels = bs.texel_centres(8, 8)
-    ref = sum(bs.reference(asset, tl, WO_TOP, e) for tl, e in _area_irradiance(generator, light, samples, texels))
+    ref = sum(bs.reference(asset, tl, WO_TOP, e) for tl, e in _area_irradiance(light, samples, texels))
     assert np.all(ref[..., 0] > 0)
     _assert_close(img, ref, rel=2e-3, abs_=1e-4)
     # light linking: Cycles does not add the area light a second time
@@ -138,7 +121,8 @@ def test_area_light_drivers_follow_size_and_transform(material, tmp_path):
     light.scale = (2.0, 1.0, 1.0)
     light.data.size_y = 0.4
     bpy.context.view_layer.update()
-    pos, u, v, normal = _area_geometry(light)
+    _, params = bs.light_params(light)
+    pos, u, v, normal = (params[r] for r in ("position", "axis_u", "axis_v", "area_normal"))
     np.testing.assert_allclose(tuple(node.inputs["Light0Position"].default_value), pos, atol=1e-6)
     np.testing.assert_allclose(tuple(node.inputs["Light0AxisU"].default_value), u, atol=1e-6)
     np.testing.assert_allclose(tuple(node.inputs["Light0AxisV"].default_value), v, atol=1e-6)
@@ -146,7 +130,7 @@ def test_area_light_drivers_follow_size_and_transform(material, tmp_path):
     np.testing.assert_allclose(np.abs(u), [0.0, 1.0, 0.0], atol=1e-6)  # local X (scaled x2) now along world Y
 
 
-def test_area_light_pca_fallback_matches_numpy(material, generator, tmp_path):
+def test_area_light_pca_fallback_matches_numpy(material, tmp_path):
     pca_nodes = bs.load("blender_addon.pca_nodes")
     asset = bs.random_pca_asset(8, k=4, seed=43)
     scene, plane, _ = bs.reset_scene(8)
@@ -157,7 +141,7 @@ def test_area_light_pca_fallback_matches_numpy(material, generator, tmp_path):
     grid, n = pca_nodes.basis_grid(asset)
     texels = bs.texel_centres(8, 8)
     ref = sum(pca_nodes.grid_reference(asset, grid, n, tl, WO_TOP) * e
-              for tl, e in _area_irradiance(generator, light, 2, texels))
+              for tl, e in _area_irradiance(light, 2, texels))
     _assert_close(img, ref, rel=2e-3, abs_=1e-4)
 
 
@@ -197,21 +181,21 @@ def _constant_world(scene, color, strength):
     bg.inputs["Strength"].default_value = strength
 
 
-def test_world_directions_constant_world_parity(material, generator, tmp_path):
+def test_world_directions_constant_world_parity(material, world, tmp_path):
     asset = bs.random_asset(8, latent_dim=4, hidden=(32, 32), seed=44)
     scene, plane, _ = bs.reset_scene(8)
     _constant_world(scene, (0.2, 0.3, 0.5), 1.5)
     k = 12
     material.build_material(asset, plane, world_directions=k, mode="key_lights")  # no lights: the world alone
     img = _render(scene, tmp_path)
-    dirs, weights = generator.world_directions_constant(k)
+    dirs, weights = world.world_directions_constant(k)
     radiance = 1.5 * np.array([0.2, 0.3, 0.5])
     ref = sum(bs.reference(asset, d, WO_TOP, radiance * w) for d, w in zip(dirs, weights))
     assert np.all(ref > 0)
     _assert_close(img, ref)
 
 
-def test_world_directions_with_a_sun_and_the_pca_fallback(material, generator, tmp_path):
+def test_world_directions_with_a_sun_and_the_pca_fallback(material, world, tmp_path):
     pca_nodes = bs.load("blender_addon.pca_nodes")
     asset = bs.random_pca_asset(8, k=4, seed=45)
     scene, plane, _ = bs.reset_scene(8)
@@ -222,7 +206,7 @@ def test_world_directions_with_a_sun_and_the_pca_fallback(material, generator, t
     material.build_material(asset, plane, representation="pca", world_directions=4, mode="key_lights")
     img = _render(scene, tmp_path)
     grid, n = pca_nodes.basis_grid(asset)
-    dirs, weights = generator.world_directions_constant(4)
+    dirs, weights = world.world_directions_constant(4)
     ref = pca_nodes.grid_reference(asset, grid, n, wi, WO_TOP) * 2.0 + sum(
         pca_nodes.grid_reference(asset, grid, n, d, WO_TOP) * 0.5 * w for d, w in zip(dirs, weights))
     _assert_close(img, ref, rel=2e-3)
@@ -272,14 +256,14 @@ def _env_pixels(seed=0, h=8, w=16):
     return rgb
 
 
-def test_world_directions_environment_texture_parity(material, generator, tmp_path):
+def test_world_directions_environment_texture_parity(material, world, tmp_path):
     asset = bs.random_asset(8, latent_dim=4, hidden=(32, 32), seed=50)
     scene, plane, _ = bs.reset_scene(8)
     rgb = _env_pixels()
     _env_world(scene, rgb)
     material.build_material(asset, plane, world_directions=8, mode="key_lights")
     img = _render(scene, tmp_path)
-    dirs, weights, radiance = generator.world_directions_image(rgb, 8)
+    dirs, weights, radiance = world.world_directions_image(rgb, 8)
     assert 1 <= len(dirs) <= 8
     ref = sum(bs.reference(asset, d, WO_TOP, r * w) for d, w, r in zip(dirs, weights, radiance))
     assert np.all(ref > 0)

@@ -8,7 +8,7 @@ import bpy_scene as bs
 import numpy as np
 import pytest
 
-from osl import generator
+from osl import generator, lights, osl_source, world
 from osl.generator import GeneratorOptions, LightSpec, generate_osl
 from trainer.decoder import DecoderWeights
 
@@ -65,9 +65,9 @@ def test_every_parameter_has_a_default_help_and_pascal_case_name():
 
 
 def test_latent_sockets_group_four_per_image():
-    assert generator.latent_sockets(5) == [("Latents0", "color", [0, 1, 2]), ("Latents0Alpha", "float", [3]),
+    assert osl_source.latent_sockets(5) == [("Latents0", "color", [0, 1, 2]), ("Latents0Alpha", "float", [3]),
                                            ("Latents1", "color", [4])]
-    assert [s for s, _, _ in generator.latent_sockets(8)] == ["Latents0", "Latents0Alpha", "Latents1",
+    assert [s for s, _, _ in osl_source.latent_sockets(8)] == ["Latents0", "Latents0Alpha", "Latents1",
                                                               "Latents1Alpha"]
 
 
@@ -127,10 +127,10 @@ def test_bad_inputs_raise():
         LightSpec("area", samples=5)
 
 
-@pytest.mark.parametrize("shape", generator.AREA_SHAPES)
+@pytest.mark.parametrize("shape", lights.AREA_SHAPES)
 @pytest.mark.parametrize("samples", [1, 2, 3])
 def test_area_offsets_are_stratified_inside_the_shape(shape, samples):
-    off = generator.area_offsets(shape, samples)
+    off = lights.area_offsets(shape, samples)
     assert off.shape == (samples ** 2, 2)
     np.testing.assert_allclose(off.mean(axis=0), 0.0, atol=1e-12)  # symmetric about the centre
     if shape in ("square", "rectangle"):
@@ -138,7 +138,7 @@ def test_area_offsets_are_stratified_inside_the_shape(shape, samples):
     else:
         assert np.all(np.hypot(off[:, 0], off[:, 1]) < 0.5)
     assert len({tuple(np.round(o, 9)) for o in off}) == samples ** 2
-    pts = generator.area_points([1.0, 2.0, 3.0], [2.0, 0.0, 0.0], [0.0, 0.0, 0.5], shape, samples)
+    pts = lights.area_points([1.0, 2.0, 3.0], [2.0, 0.0, 0.0], [0.0, 0.0, 0.5], shape, samples)
     np.testing.assert_allclose(pts[:, 1], 2.0)
     np.testing.assert_allclose(pts[:, 0], 1.0 + 2.0 * off[:, 0])
     np.testing.assert_allclose(pts[:, 2], 3.0 + 0.5 * off[:, 1])
@@ -146,7 +146,7 @@ def test_area_offsets_are_stratified_inside_the_shape(shape, samples):
 
 @pytest.mark.parametrize("count", [1, 4, 15, 16, 32, 64])
 def test_world_directions_constant_cover_the_sphere(count):
-    dirs, w = generator.world_directions_constant(count)
+    dirs, w = world.world_directions_constant(count)
     n = count + count % 2
     assert dirs.shape == (n, 3) and w.shape == (n,)
     np.testing.assert_allclose(np.linalg.norm(dirs, axis=1), 1.0, rtol=1e-12)
@@ -161,12 +161,12 @@ def test_world_directions_constant_cover_the_sphere(count):
         irradiance = (w[None] * np.maximum(normals @ dirs.T, 0)).sum(axis=1) / np.pi
         assert np.all(np.abs(irradiance - 1) < {16: 0.085, 32: 0.035, 64: 0.017}[count]), irradiance.min()
     with pytest.raises(ValueError):
-        generator.world_directions_constant(0)
+        world.world_directions_constant(0)
 
 
 def test_equirect_directions_follow_cycles_mapping():
     h, w = 8, 16
-    d = generator.equirect_directions(h, w)
+    d = world.equirect_directions(h, w)
     np.testing.assert_allclose(np.linalg.norm(d, axis=-1), 1.0, rtol=1e-12)
     u = (np.arange(w) + 0.5) / w
     v = (np.arange(h) + 0.5) / h
@@ -182,26 +182,26 @@ def test_world_directions_image_importance_sampling():
     h, w = 16, 32
     rgb = np.zeros((h, w, 3))
     rgb[12, 5] = (2.0, 1.0, 0.5)
-    dirs, weights, radiance = generator.world_directions_image(rgb, 16)
+    dirs, weights, radiance = world.world_directions_image(rgb, 16)
     assert dirs.shape == (1, 3)  # one bright pixel: one direction, all 16 strata merged
     theta = np.pi * (1 - (12 + 0.5) / h)
     d_omega = (2 * np.pi / w) * (np.pi / h) * np.sin(theta)
     assert weights[0] == pytest.approx(d_omega)
     np.testing.assert_allclose(radiance[0], (2.0, 1.0, 0.5))
-    np.testing.assert_allclose(dirs[0], generator.equirect_directions(h, w)[12, 5])
+    np.testing.assert_allclose(dirs[0], world.equirect_directions(h, w)[12, 5])
     # a smooth sky: the estimate of the irradiance on +Z converges to the pixel quadrature
     rows = np.linspace(0, 1, h)[:, None, None]
     sky = np.broadcast_to(0.2 + rows * np.array([0.5, 0.7, 1.0]), (h, w, 3)).copy()
-    d = generator.equirect_directions(h, w)
+    d = world.equirect_directions(h, w)
     th = np.pi * (1 - (np.arange(h) + 0.5) / h)
     dom = (2 * np.pi / w) * (np.pi / h) * np.sin(th)
     exact = (sky * np.maximum(d[..., 2], 0)[..., None] * dom[:, None, None]).sum(axis=(0, 1))
-    dirs, weights, radiance = generator.world_directions_image(sky, 64)
+    dirs, weights, radiance = world.world_directions_image(sky, 64)
     est = (radiance * weights[:, None] * np.maximum(dirs[:, 2:3], 0)).sum(axis=0)
     np.testing.assert_allclose(est, exact, rtol=0.05)
-    assert generator.world_directions_image(np.zeros((4, 8, 3)), 8)[0].shape == (0, 3)
+    assert world.world_directions_image(np.zeros((4, 8, 3)), 8)[0].shape == (0, 3)
     with pytest.raises(ValueError):
-        generator.world_directions_image(sky, 0)
+        world.world_directions_image(sky, 0)
 
 
 def test_area_light_code_has_one_entry_per_sample_point():

@@ -3,7 +3,8 @@
 Same scene and tolerances as tests/test_cycles_parity.py (8 x 8 texels on a 2 m plane, orthographic
 camera, 1 sample, 0.01 px filter): the render equals the numpy twin of the node group
 (``pca_nodes.grid_reference`` at the light and view directions) times the point irradiance
-``P / (4 pi d^2)`` times the spot factor of the OSL shader (``nbtf_spot_attenuation``: full cone
+``P / (4 pi d^2)`` times the spot factor of the light model (``osl.lights.spot_attenuation``, the shader's
+``nbtf_spot_attenuation``: full cone
 angle ``spot_size``, smoothstep blend), within REL 5e-3 (the 0.01 px jitter of the shading
 position, as the PCA point-light test) and ABS 1e-4 (the blend ramp).
 """
@@ -55,21 +56,9 @@ def _spot_expectation(pca_nodes, asset, spot, texels):
     pos, axis = m[:3, 3], -m[:3, 2]  # a spot shines along its local -Z
     to_light = pos - texels
     d2 = np.sum(to_light ** 2, axis=-1)
-    atten = pca_nodes.spot_attenuation(-to_light, axis, spot.data.spot_size, spot.data.spot_blend)
+    atten = bs.load("osl.lights").spot_attenuation(-to_light, axis, spot.data.spot_size, spot.data.spot_blend)
     e = spot.data.energy * np.array(tuple(spot.data.color)) * (atten / (4 * math.pi * d2))[..., None]
     return pca_nodes.grid_reference(asset, grid, n, to_light, WO_TOP) * e, atten
-
-
-def test_spot_attenuation_numpy_twin_is_cycles_smoothstep(pca_nodes):
-    axis = np.array([0.0, 0.0, -1.0])
-    cos_half = math.cos(math.radians(25.0))
-    angles = np.radians([0.0, 10.0, 20.0, 24.0, 24.9, 25.1, 60.0, 120.0])
-    v = np.stack([np.sin(angles), np.zeros_like(angles), -np.cos(angles)], axis=-1) * 3.0
-    t = np.clip((np.cos(angles) - cos_half) / ((1 - cos_half) * 0.5), 0.0, 1.0)
-    want = np.where(np.cos(angles) > cos_half, t * t * (3 - 2 * t), 0.0)
-    np.testing.assert_allclose(pca_nodes.spot_attenuation(v, axis, math.radians(50.0), 0.5), want, atol=1e-12)
-    hard = pca_nodes.spot_attenuation(v, axis * 2.0, math.radians(50.0), 0.0)
-    np.testing.assert_array_equal(hard, (np.cos(angles) > cos_half).astype(float))
 
 
 def test_spot_is_accepted_by_the_fallback(material, pca_nodes):

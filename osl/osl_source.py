@@ -1,0 +1,207 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""What every generated OSL shader is written with (pure Python, no bpy): safe names and text, float
+literals and constant arrays, the latent sockets, the MLP loops and the helper functions both shaders
+(``osl.generator``, ``osl.closure_shader``) hold. The light model's helpers are ``osl.lights``'."""
+
+from __future__ import annotations
+
+import math
+import re
+import textwrap
+
+import numpy as np
+
+try:  # inside the extension package (Blender) or the test alias package
+    from ..trainer.decoder import ACTIVATIONS, LEAKY_SLOPE
+    from ..trainer.preprocess import LOG_EPS, LOG_MAX, LOG_MIN
+except ImportError:  # `osl` imported as a top-level package (repository root on sys.path)
+    from trainer.decoder import ACTIVATIONS, LEAKY_SLOPE
+    from trainer.preprocess import LOG_EPS, LOG_MAX, LOG_MIN
+
+
+def sanitize_identifier(name: str, prefix: str = "nbtf") -> str:
+    """An OSL-safe identifier from any string: [A-Za-z0-9_], not starting with a digit, not empty."""
+    s = re.sub(r"[^A-Za-z0-9_]", "_", str(name))
+    s = re.sub(r"_+", "_", s).strip("_")
+    if not s:
+        s = prefix
+    if s[0].isdigit():
+        s = f"{prefix}_{s}"
+    return s[:63]
+
+
+def sanitize_text(text: str, limit: int = 80) -> str:
+    """Text safe inside an OSL string literal or comment: only [A-Za-z0-9 _.,:()+=^/-], others become '_'."""
+    s = re.sub(r"[^A-Za-z0-9 _.,:()+=^/-]", "_", str(text))
+    return s[:limit]
+
+
+def latent_sockets(latent_dim: int) -> list[tuple[str, str, list[int]]]:
+    """[(socket name, 'color' | 'float', latent indices)] in group order."""
+    out = []
+    for g in range((latent_dim + 3) // 4):
+        idx = list(range(4 * g, min(4 * g + 4, latent_dim)))
+        out.append((f"Latents{g}", "color", idx[:3]))
+        if len(idx) == 4:
+            out.append((f"Latents{g}Alpha", "float", idx[3:]))
+    return out
+
+
+def latent_params(latent_dim: int) -> list[str]:
+    """The shader parameter declarations of the latent sockets (both shaders read the same images)."""
+    params = []
+    for sock, typ, idx in latent_sockets(latent_dim):
+        which = ", ".join(str(i) for i in idx)
+        if typ == "color":
+            params.append(_param(f"color {sock} = color(0.0)",
+                                 f"Latents {which} (Image Texture Color; Non-Color float image)"))
+        else:
+            params.append(_param(f"float {sock} = 0.0", f"Latent {which} (Image Texture Alpha; Channel Packed)"))
+    return params
+
+
+def latent_reads(latent_dim: int, array: str) -> list[str]:
+    """OSL lines copying the latent sockets into ``array[0 .. latent_dim - 1]``."""
+    lines = []
+    for sock, typ, idx in latent_sockets(latent_dim):
+        if typ == "color":
+            lines += [f"    {array}[{j}] = {sock}[{c}];" for c, j in enumerate(idx)]
+        else:
+            lines.append(f"    {array}[{idx[0]}] = {sock};")
+    return lines
+
+
+def _f(x: float) -> str:
+    v = float(np.float32(x))
+    if not math.isfinite(v):
+        raise ValueError("non-finite constant")
+    s = f"{v:.9g}"
+    if not any(c in s for c in ".e"):
+        s += ".0"
+    return s
+
+
+def _array(name: str, values: np.ndarray, per_line: int = 8) -> str:
+    flat = np.asarray(values, dtype=np.float32).ravel()
+    lines = []
+    for i in range(0, flat.size, per_line):
+        lines.append("        " + ", ".join(_f(v) for v in flat[i:i + per_line]))
+    return f"    float {name}[{flat.size}] = {{\n" + ",\n".join(lines) + "\n    };"
+
+
+def _activation_body(name: str) -> str:
+    if name == "relu":
+        return "return max(x, 0.0);"
+    if name == "leaky_relu":
+        return f"return x > 0.0 ? x : {_f(LEAKY_SLOPE)} * x;"
+    if name == "tanh":
+        return "return tanh(x);"
+    raise ValueError(f"unknown activation {name!r}; known: {', '.join(ACTIVATIONS)}")
+
+
+# Helpers every generated shader holds (the closure shader too): the activation, a guarded normalize, a
+# finite clamp. %(act)s is the activation body.
+COMMON_HELPERS = """\
+float nbtf_activation(float x)
+{
+    %(act)s
+}
+
+/* d / max(|d|, 1e-12): a zero (or tiny) vector stays (close to) zero, never NaN. */
+vector nbtf_normalize(vector d)
+{
+    float len = length(d);
+    if (!(len > 1e-12))
+        return vector(0.0);
+    return d / len;
+}
+
+float nbtf_finite(float x, float hi)
+{
+    if (isnan(x))
+        return 0.0;
+    return clamp(x, 0.0, hi);
+}
+
+/* trainer.decoder.smooth_fade: 1 at and above the cosine lim, smoothstep to 0 at the horizon. */
+float nbtf_fade(float c, float lim)
+{
+    float t = clamp(c / lim, 0.0, 1.0);
+    return t * t * (3.0 - 2.0 * t);
+}
+
+/* Stereographic projection of a tangent-space direction, z clamped to >= 0 first. */
+void nbtf_stereographic(vector d, output float s0, output float s1)
+{
+    vector u = nbtf_normalize(d);
+    float z = max(u[2], 0.0);
+    s0 = u[0] / (1.0 + z);
+    s1 = u[1] / (1.0 + z);
+}
+
+/* The frame's x axis: the UV tangent made orthogonal to n, else dPdu, else any perpendicular. */
+vector nbtf_tangent(vector n, vector tangent, vector dpdu)
+{
+    vector t = nbtf_normalize(tangent - n * dot(n, tangent));
+    if (length(t) == 0.0)
+        t = nbtf_normalize(dpdu - n * dot(n, dpdu));
+    if (length(t) == 0.0) {
+        vector a = fabs(n[0]) < 0.9 ? vector(1.0, 0.0, 0.0) : vector(0.0, 1.0, 0.0);
+        t = nbtf_normalize(a - n * dot(n, a));
+    }
+    return t;
+}
+"""
+
+
+
+def decoder_helpers() -> str:
+    """The key-light shader's own helpers: ``trainer.preprocess.inverse_log`` of one de-whitened channel,
+    written with its constants, and a finite colour clamp (after :data:`COMMON_HELPERS`)."""
+    return DECODER_HELPERS % {"log_min": _f(LOG_MIN), "log_max": _f(LOG_MAX), "log_eps": _f(LOG_EPS)}
+
+
+DECODER_HELPERS = """
+/* trainer.preprocess.inverse_log of one de-whitened channel: NaN -> LOG_MIN, clamp, exp, minus LOG_EPS, >= 0. */
+float nbtf_inverse_log(float z)
+{
+    float v = isnan(z) ? %(log_min)s : z;
+    v = clamp(v, %(log_min)s, %(log_max)s);
+    return max(exp(v) - %(log_eps)s, 0.0);
+}
+
+color nbtf_finite_color(color c, float hi)
+{
+    return color(nbtf_finite(c[0], hi), nbtf_finite(c[1], hi), nbtf_finite(c[2], hi));
+}
+"""
+
+def mlp_loops(weights, n_in: int, last_value: str, indent: str) -> tuple[list[str], str]:
+    """OSL loops of an MLP over the constant arrays W{i}, b{i} (torch Linear layout, row-major), ping-ponging
+    between the arrays ``x`` (input) and ``y``: (lines, name of the array holding the output).
+
+    ``last_value`` wraps the last layer's ``acc`` (e.g. ``"acc"``); the others get ``nbtf_activation``. Loops
+    over constant arrays compile fast and run as fast as unrolled code (docs/rendering.md).
+    """
+    widths = [n_in] + [w.shape[0] for w in weights]
+    lines, src, dst = [], "x", "y"
+    for i in range(len(weights)):
+        nin, nout = widths[i], widths[i + 1]
+        value = "nbtf_activation(acc)" if i < len(weights) - 1 else last_value
+        block = f"""for (int o = 0; o < {nout}; ++o) {{ /* layer {i}: {nin} -> {nout} */
+    float acc = b{i}[o];
+    int row = o * {nin};
+    for (int i = 0; i < {nin}; ++i)
+        acc += W{i}[row + i] * {src}[i];
+    {dst}[o] = {value};
+}}"""
+        lines.append(textwrap.indent(block, indent))
+        src, dst = dst, src
+    return lines, src
+
+
+def _param(decl: str, help_text: str, extra: str = "") -> str:
+    meta = f'string help = "{sanitize_text(help_text, 200)}"'
+    if extra:
+        meta += ", " + extra
+    return f"    {decl} [[ {meta} ]]"
