@@ -64,81 +64,27 @@ import numpy as np
 
 from ..osl import lights as light_model
 from ..osl.generator import CLOSURE_ALBEDO_CAP, CLOSURE_COS_FLOOR
-from ..trainer.asset import PCA_GRID_N, compute_pca_grid, pca_grid_directions, pca_grid_size
-from ..trainer.decoder import fade_limits, horizon_fade, horizon_mask, stereographic
-from ..trainer.preprocess import Whitening
+from ..trainer.asset import compute_pca_grid, pca_grid_size
+from ..trainer.decoder import fade_limits
 from . import node_math
+from .pca_grid import (  # noqa: F401 (the numpy twin, also pca_nodes' interface)
+    DEFAULT_GRID,
+    SVM_STACK_BUDGET,
+    atlas_pixels,
+    bilinear_corners,
+    grid_coords,
+    grid_directions,
+    grid_index,
+    grid_reference,
+    grid_stereo,
+    texture_count,
+    view_bilinear_fits,
+)
 
-DEFAULT_GRID = PCA_GRID_N  # 9, odd: the grid holds the normal direction exactly
-# Cycles' SVM stack (255 floats) bounds the group: in Blender 5.0.1 every image texture node holds about 3
-# slots for the whole shader, however the reads are ordered or chained, and each light direction a few more.
-# Measured with the bilinear view (4 atlas reads per component and light direction), with T texture nodes
-# and E light directions: k = 1: E = 7 renders, 8 does not; k = 2: 5 / 6; k = 4: 3 / 4; k = 7: 2 renders,
-# k = 8 with 2 does not; E = 1: k = 16 renders, 17 does not; all fit ``3 T + 4 E + 25 <= 255``.
-# Past SVM_STACK_BUDGET (that bound less about 10 slots) the group reads the nearest view grid point
-# instead (1 atlas read per component and light direction; the light lookup stays bilinear), otherwise
-# Cycles would render the material black ("out of SVM stack space").
-SVM_STACK_BUDGET = 220
 PCA_KINDS = ("sun", "point", "spot", "area")
 REEXPORT_HINT = ("re-export the asset with the trainer of this version (python -m trainer fit ..., or "
                  "trainer.asset.write_asset, which stores the PCA grid atlas in pca_basis.npz) to render the "
                  "PCA fallback in Blender")
-
-
-# -- numpy side -------------------------------------------------------------------------------
-
-def grid_stereo(n: int) -> np.ndarray:
-    return np.linspace(-1.0, 1.0, int(n))
-
-
-def grid_directions(n: int) -> np.ndarray:
-    """(n * n, 3) unit directions of the grid points, index ``iy * n + ix`` (x fastest)."""
-    return pca_grid_directions(n)
-
-
-def grid_coords(dirs: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """Continuous grid index (ix, iy) in ``[0, n - 1]`` of tangent-space directions (..., 3), float64."""
-    s = stereographic(dirs)
-    i = np.clip((s + 1.0) * (n - 1) / 2.0, 0.0, n - 1)
-    return i[..., 0], i[..., 1]
-
-
-def grid_index(dirs: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """Nearest grid point (ix, iy) of tangent-space directions (..., 3)."""
-    ix, iy = grid_coords(dirs, n)
-    return (np.clip(np.floor(ix + 0.5), 0, n - 1).astype(np.int64),
-            np.clip(np.floor(iy + 0.5), 0, n - 1).astype(np.int64))
-
-
-def bilinear_corners(dirs: np.ndarray, n: int) -> list[tuple[np.ndarray, np.ndarray]]:
-    """The four grid points around each direction (..., 3): [(flat index iy * n + ix, weight)], weights sum to 1.
-
-    ``floor`` and ``floor + 1`` (clamped to ``n - 1``) of :func:`grid_coords` per axis, bilinear weights.
-    """
-    corners = []
-    axes = []
-    for c in grid_coords(dirs, n):
-        i0 = np.floor(c)
-        f = c - i0
-        i0 = i0.astype(np.int64)
-        axes.append(((i0, 1.0 - f), (np.minimum(i0 + 1, n - 1), f)))
-    for iy, wy in axes[1]:
-        for ix, wx in axes[0]:
-            corners.append((iy * n + ix, wx * wy))
-    return corners
-
-
-def texture_count(k: int, n_entries: int, view_bilinear: bool = True) -> int:
-    """Image texture nodes of the node group: the atlas reads (4, or 1 with the nearest view, per component
-    and light direction), the ``ceil(k / 4)`` coefficient maps and the two whitening statistics."""
-    return (4 if view_bilinear else 1) * (k + 1) * n_entries + (k + 3) // 4 + 2
-
-
-def view_bilinear_fits(k: int, n_entries: int) -> bool:
-    """Whether the node group affords the bilinear view lookup within :data:`SVM_STACK_BUDGET` (the
-    measured SVM stack cost ``3 T + 4 E``, T texture nodes, E light directions); ``n_entries``: the light
-    directions (an area light counts its sample points, a world direction counts 1)."""
-    return 3 * texture_count(k, n_entries, True) + 4 * n_entries <= SVM_STACK_BUDGET
 
 
 def resample_basis(asset, n: int = DEFAULT_GRID) -> np.ndarray:
@@ -188,43 +134,6 @@ def check_lights(lights) -> None:
         if mat_mod.light_kind(lo) not in PCA_KINDS:
             raise mat_mod.MaterialError(f"light {lo.name!r}: the PCA fallback supports "
                                         f"{', '.join(PCA_KINDS)} lights, not {lo.data.type.lower()}")
-
-
-def atlas_pixels(grid: np.ndarray, n: int) -> np.ndarray:
-    """The atlas as (H, W, 4) float32 in Blender pixel order (row 0 = bottom)."""
-    comps = grid.shape[0]
-    t = n * n
-    g = grid.reshape(comps, n, n, n, n, 3)  # (j, ly, lx, vy, vx, c)
-    # row y = ly + n * vy, column x = lx + n * vx
-    tile = g.transpose(0, 3, 1, 4, 2, 5).reshape(comps, t, t, 3)  # (j, vy, ly, vx, lx, c)
-    out = np.ones((comps * t, t, 4), np.float32)
-    out[..., :3] = tile.reshape(comps * t, t, 3)
-    return out
-
-
-def grid_reference(asset, grid: np.ndarray, n: int, wi: np.ndarray, wo: np.ndarray,
-                   view_bilinear: bool = True) -> np.ndarray:
-    """Linear RGB (H, W, 3) the node group computes (before E and the cosine), directions (3,) or (H, W, 3):
-    the grid bilinear over light and view (:func:`bilinear_corners`) in whitened log space, then inverted;
-    ``view_bilinear=False``: the nearest view grid point (a group past :data:`SVM_STACK_BUDGET`)."""
-    H, W, k = asset.pca_coeffs.shape
-    wi = np.broadcast_to(np.asarray(wi, np.float64), (H, W, 3)).reshape(-1, 3)
-    wo = np.broadcast_to(np.asarray(wo, np.float64), (H, W, 3)).reshape(-1, 3)
-    if view_bilinear:
-        view_corners = bilinear_corners(wo, n)
-    else:
-        vx, vy = grid_index(wo, n)
-        view_corners = [(vy * n + vx, np.ones(vx.shape))]
-    comps = 0.0
-    for li, wl in bilinear_corners(wi, n):  # the atlas' Linear interpolation in the node group
-        for vi, wv in view_corners:  # the manual four view reads (or the nearest one)
-            comps = comps + grid[:, li, vi].astype(np.float64) * (wl * wv)[None, :, None]  # (k+1, N, 3)
-    c = asset.pca_coeffs.reshape(-1, k).astype(np.float64)
-    y = comps[0] + np.einsum("nk,knc->nc", c, comps[1:])
-    wh = Whitening(asset.whitening.mean.reshape(-1, 3), asset.whitening.std.reshape(-1, 3))
-    lin = wh.inverse(y[:, None, :])[:, 0, :].astype(np.float64)
-    fade = horizon_mask(wi, wo) * horizon_fade(wi, wo, fade_limits(asset.sampling))
-    return (lin * fade[:, None]).reshape(H, W, 3)
 
 
 # -- bpy side -------------------------------------------------------------------------------

@@ -23,7 +23,7 @@ Sockets (PascalCase; every parameter has a default and ``help`` metadata):
   mirrored UV island or a negative object scale mirrors the BTF, a back face
   shows it mirrored like its texels. ``Rotation`` (radians) turns it about ``n``:
   ``t' = cos(r) t - sin(r) b``, which matches a UV mapping rotated by ``r``.
-* Per light ``i`` (:func:`light_sockets`): sun ``Light{i}Direction`` (world,
+* Per light ``i`` (``osl.lights.light_sockets``): sun ``Light{i}Direction`` (world,
   towards the light); point and spot ``Light{i}Position``; spot also
   ``Light{i}SpotDirection`` (world, the way the spot shines), ``Light{i}SpotSize``
   (full cone angle, radians), ``Light{i}SpotBlend``; all ``Light{i}Color`` =
@@ -38,12 +38,14 @@ Sockets (PascalCase; every parameter has a default and ``help`` metadata):
   local X / Y axes with the object scale, times size_x / size_y),
   ``Light{i}AreaNormal`` (world, the way it shines), ``Light{i}Color`` =
   colour x power (W). The area light is ``samples**2`` point emitters at
-  ``Position + a_j AxisU + b_j AxisV`` (:func:`area_offsets`), each with
+  ``Position + a_j AxisU + b_j AxisV`` (``osl.lights.area_offsets``), each with
   ``1 / samples**2`` of the power and the falloff of a small Lambertian
   emitter, irradiance ``P / (pi N) * max(cos theta_e, 0) / d^2`` (measured in
   Cycles); the closure mode uses the centre only.
-* World directions (:func:`world_directions_constant`,
-  :func:`world_directions_image`) are given to the generator as suns.
+* World directions (``osl.world.world_directions_constant``,
+  ``osl.world.world_directions_image``) are given to the generator as suns.
+* The light model (the irradiances above, the spot cone, the horizon-clipped cone of a radius, the
+  distance rule) is ``osl.lights``': its OSL helpers (``osl.lights.osl_helpers``) are inlined here.
 * ``Shadows`` (checkbox) and ``ShadowOffset``: a ``trace()`` shadow test from
   ``P + ShadowOffset * Ng`` (CPU only; in key_closure mode for the emitted part
   of the key light beyond the albedo cap only).
@@ -131,7 +133,7 @@ class LightSpec:
     """One light the shader models. ``kind``: sun | point | spot | area; ``name`` is informational.
 
     Area lights: ``shape`` (square | rectangle | disk | ellipse) and ``samples`` (per side): the light is
-    modeled as ``samples**2`` stratified points (:func:`area_offsets`), each a point emitter with the
+    modeled as ``samples**2`` stratified points (``osl.lights.area_offsets``), each a point emitter with the
     area light's cosine falloff and ``1 / samples**2`` of its power.
     """
 
