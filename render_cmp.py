@@ -128,15 +128,10 @@ def parse_resolution(text: str) -> tuple[int, int]:
 
 # -- package access (the add-on modules use relative imports) ----------------------------------------
 def addon_package():
-    """The repository root imported as a package, so blender_addon's relative imports resolve."""
-    if PACKAGE_ALIAS in sys.modules:
-        return sys.modules[PACKAGE_ALIAS]
-    spec = importlib.util.spec_from_file_location(PACKAGE_ALIAS, ROOT / "__init__.py",
-                                                  submodule_search_locations=[str(ROOT)])
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[PACKAGE_ALIAS] = mod
-    spec.loader.exec_module(mod)
-    return mod
+    """The repository root imported as a package, so blender_addon's relative imports resolve; its trainer and
+    osl are the top-level packages this script imports (trainer/identity.py: one identity per module)."""
+    from trainer.identity import extension_package  # noqa: PLC0415
+    return extension_package(PACKAGE_ALIAS, ROOT)
 
 
 def addon_module(name: str):

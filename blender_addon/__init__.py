@@ -13,6 +13,7 @@ Import scheme (one, used everywhere):
   repository root on ``sys.path``.
 * Tests that need ``blender_addon`` register the repository root as the package
   ``neural_btf`` (``tests/bpy_scene.py: package()/load()``, same as
-  ``tests/addon_env.py``) and import ``neural_btf.blender_addon.material``; objects
-  passed in (Asset, DecoderWeights, Whitening) then come from ``neural_btf.trainer``.
+  ``tests/addon_env.py``, render_cmp.py) through ``trainer.identity.extension_package``,
+  which aliases ``neural_btf.trainer`` / ``neural_btf.osl`` to the top-level packages: one
+  module, one ``Asset`` class, whichever way it was imported.
 """

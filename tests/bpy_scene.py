@@ -4,9 +4,9 @@ Import scheme: the add-on's modules use relative imports (``from .. import
 trainer``), so they must be imported as sub-modules of the extension package.
 :func:`package` registers the repository root as a package named
 ``neural_btf`` (its ``id`` in blender_manifest.toml) and tests import
-``neural_btf.blender_addon.material`` etc. Everything a test hands to those
-modules (DecoderWeights, Whitening, Asset) must come from the same package
-(``nb.trainer...``), not from the top-level ``trainer`` import.
+``neural_btf.blender_addon.material`` etc. ``neural_btf.trainer`` and
+``neural_btf.osl`` are the top-level ``trainer`` and ``osl`` packages themselves
+(trainer/identity.py), so objects from either import are the same classes.
 
 The scene: a 2 x 2 m plane at the origin (UV 0..1), an orthographic camera
 straight above it whose frame is exactly the plane, so an N x N texel map
@@ -20,7 +20,6 @@ import importlib
 import importlib.util
 import math
 import os
-import sys
 
 import numpy as np
 
@@ -29,15 +28,10 @@ PACKAGE = "neural_btf"
 
 
 def package():
-    """The repository root as the package ``neural_btf`` (idempotent)."""
-    if PACKAGE in sys.modules:
-        return sys.modules[PACKAGE]
-    spec = importlib.util.spec_from_file_location(PACKAGE, os.path.join(ROOT, "__init__.py"),
-                                                  submodule_search_locations=[ROOT])
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[PACKAGE] = mod
-    spec.loader.exec_module(mod)
-    return mod
+    """The repository root as the package ``neural_btf`` (idempotent), its ``trainer`` and ``osl`` the
+    top-level packages themselves (trainer/identity.py: one Asset class, not two)."""
+    from trainer.identity import extension_package  # noqa: PLC0415
+    return extension_package(PACKAGE, ROOT)
 
 
 def load(name: str):
