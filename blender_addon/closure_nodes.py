@@ -27,9 +27,11 @@ in the grid, continuous over the disc.
 
 from __future__ import annotations
 
+import bpy
 import numpy as np
 
 from ..trainer.closure_tables import ClosureTables
+from . import material_common as common
 from .node_math import Nodes, frame_nodes
 
 GROUP_SUFFIX = "Closures (nodes)"
@@ -42,7 +44,7 @@ def tile_size(tables: ClosureTables) -> int:
 
 
 def atlas_pixels(tables: ClosureTables) -> np.ndarray:
-    """(H, W, 4) float32, row 0 = top (as ``material._ensure_image`` takes it): the tables' atlas."""
+    """(H, W, 4) float32, row 0 = top (as ``material.ensure_image`` takes it): the tables' atlas."""
     k, v, q = tables.rank, tables.views, tables.layout.n_quads
     p = v + 2
     b = np.asarray(tables.basis, np.float32).reshape(k, v, v, q, 4)          # [k, iy, ix, quad, lane]
@@ -68,21 +70,17 @@ def texel_maps(tables: ClosureTables) -> dict[str, list[np.ndarray]]:
 
 
 def group_name(asset) -> str:
-    from . import material as mat_mod  # noqa: PLC0415
-
-    return f"{mat_mod.PREFIX} {asset.name} {GROUP_SUFFIX}"
+    return f"{common.PREFIX} {asset.name} {GROUP_SUFFIX}"
 
 
 def check_tables(asset):
     """The asset's closure tables, or ``MaterialError`` saying how to re-export the asset."""
-    from . import material as mat_mod  # noqa: PLC0415
-
     tables = getattr(asset, "closure_tables", None)
     if tables is None:
-        raise mat_mod.MaterialError(f"asset {asset.name!r} holds no closure tables, which the closure node group "
+        raise common.MaterialError(f"asset {asset.name!r} holds no closure tables, which the closure node group "
                                     f"(GPU, EEVEE, Cycles without OSL) needs: {REEXPORT_HINT}")
     if asset.lobe_decoder is not None and tables.layout.ramps != asset.lobe_decoder.layout.ramps:
-        raise mat_mod.MaterialError(f"asset {asset.name!r}: its closure tables do not match its lobe decoder: "
+        raise common.MaterialError(f"asset {asset.name!r}: its closure tables do not match its lobe decoder: "
                                     f"{REEXPORT_HINT}")
     return tables
 
@@ -90,18 +88,14 @@ def check_tables(asset):
 def build_group(asset, interpolation: str, created: list, image_dir=None):
     """The images and the node group (reused and overwritten when they exist). Inputs: ``Vector`` (texel
     coordinates), ``Tangent``, ``Bitangent``, ``Rotation``; output ``BSDF``."""
-    import bpy  # noqa: PLC0415
-
-    from . import material as mat_mod  # noqa: PLC0415
-
     tables = check_tables(asset)
-    base = f"{mat_mod.PREFIX} {asset.name}"
+    base = f"{common.PREFIX} {asset.name}"
     maps = texel_maps(tables)
-    mean_imgs = [mat_mod._ensure_image(f"{base} closure_mean{q}", m, created, image_dir)
+    mean_imgs = [common.ensure_image(f"{base} closure_mean{q}", m, created, image_dir)
                  for q, m in enumerate(maps["mean"])]
-    coeff_imgs = [mat_mod._ensure_image(f"{base} closure_coeffs{g}", m, created, image_dir)
+    coeff_imgs = [common.ensure_image(f"{base} closure_coeffs{g}", m, created, image_dir)
                   for g, m in enumerate(maps["coeffs"])]
-    atlas = mat_mod._ensure_image(f"{base} closure_atlas", atlas_pixels(tables), created, image_dir)
+    atlas = common.ensure_image(f"{base} closure_atlas", atlas_pixels(tables), created, image_dir)
     name = group_name(asset)
     ng = bpy.data.node_groups.get(name)
     if ng is None:

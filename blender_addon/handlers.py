@@ -8,19 +8,20 @@ swap; it only looks at objects that carry our link record (``material.LINK_RECOR
 nothing in scenes without such objects.
 
 The same handler fits a library material just dropped from the Asset Browser to its object
-(``library.adapt_pending``: only materials marked pending are looked at).
+(``workflow.adapt_pending``: only materials marked pending are looked at).
 """
 
 from __future__ import annotations
 
 import bpy
 
+from . import workflow
+from .material_common import LINK_RECORD, needs_light_exclusion, release_light_linking
+
 _busy = False   # our own edits trigger another depsgraph update: do not re-enter
 
 
 def objects_to_release() -> list:
-    from .material import LINK_RECORD, needs_light_exclusion  # noqa: PLC0415
-
     return [o for o in bpy.data.objects if LINK_RECORD in o and not needs_light_exclusion(o)]
 
 
@@ -29,10 +30,7 @@ def sync_light_linking(_scene=None, _depsgraph=None) -> None:
     global _busy
     if _busy:
         return
-    from . import library  # noqa: PLC0415
-    from .material import release_light_linking  # noqa: PLC0415
-
-    library.adapt_pending(_scene)   # a library material just dropped from the Asset Browser: fit it (library.py)
+    workflow.adapt_pending(_scene)   # a library material just dropped from the Asset Browser: fit it
 
     stale = objects_to_release()
     if not stale:

@@ -11,7 +11,7 @@ The folder (set in the add-on preferences) is registered as an Asset Browser lib
 * tags and a catalog (``blender_assets.cats.txt`` in the library folder) from the lighting mode and the
   artist's tags; a rendered shader-ball preview (:func:`render_preview`);
 * the mark ``PENDING_PROP``: the first time the appended copy sits on an object (Apply from Library, or an
-  Asset Browser drop seen by the depsgraph handler, :func:`adapt_pending`), ``operators.adapt_material``
+  Asset Browser drop seen by the depsgraph handler, ``workflow.adapt_pending``), ``workflow.adapt_material``
   fits it to that object (tile size) and scene (exact key-light modes rebuild for this scene's lights).
 
 A file of the same name is never replaced silently: ``if_exists`` is ``"ASK"`` (refuse), ``"RENAME"``
@@ -20,34 +20,35 @@ A file of the same name is never replaced silently: ``if_exists`` is ``"ASK"`` (
 
 from __future__ import annotations
 
-import hashlib
-import io
 import os
 import pathlib
-import re
 import tempfile
-import uuid
-import zipfile
 
 import bpy
 import numpy as np
 
-from ..trainer.errors import NBTFError
+from . import bpy_env, tile_mapping
+from .library_files import (  # noqa: F401 (also library's interface)
+    ASSET_TAG,
+    CATALOG_FILE,
+    EMBED_PROPS,
+    LIBRARY_NAME,
+    MAX_EMBEDDED_BYTES,
+    MODE_TAGS,
+    LibraryError,
+    catalog_path,
+    catalog_update,
+    embed_assets,
+    embedded_asset,
+    material_tags,
+    parse_tags,
+    read_catalogs,
+)
 
-LIBRARY_NAME = "Neural BTF"
 PREVIEW_SIZE = 128
-ASSET_TAG = "Neural BTF"
 PREVIEW_SAMPLES = 8
-CATALOG_FILE = "blender_assets.cats.txt"
-EMBED_PROPS = {False: "nbtf_embedded_asset", True: "nbtf_embedded_fallback"}
 PENDING_PROP = "nbtf_library_pending"      # set on the library copy; cleared once adapted to an object
-MAX_EMBEDDED_BYTES = 4 << 30               # what an embedded asset may unpack to
 IF_EXISTS = ("ASK", "RENAME", "REPLACE")
-MODE_TAGS = {"closure": "Closures", "key_lights": "Exact Key Lights", "key_closure": "Key Light Closure"}
-
-
-class LibraryError(NBTFError):
-    """The library folder or one of its files cannot be used."""
 
 
 # -- the Asset Browser library ------------------------------------------------------------------
@@ -179,15 +180,12 @@ def render_preview(material, size: int = PREVIEW_SIZE, samples: int = PREVIEW_SA
 
     The ball's radius is 1.2 tiles (a few repeats of the texture show across it), lit by a sun and a dark
     world, in a scene of its own that is removed again; the material's mapping is restored."""
-    from . import bpy_env  # noqa: PLC0415
-    from . import material as material_mod  # noqa: PLC0415
-
     settings = getattr(material, "nbtf", None)
     tile = float(settings.tile_size) if settings is not None else 0.0
-    tile = tile or float(material.get(material_mod.AUTO_TILE_PROP, 0.0))
+    tile = tile or float(material.get(tile_mapping.AUTO_TILE_PROP, 0.0))
     radius = 1.2 * tile if tile > 0 else 1.0
-    saved_scales = material_mod.mapping_scales(material)
-    saved_length = material.get(material_mod.UV_LENGTH_PROP)
+    saved_scales = tile_mapping.mapping_scales(material)
+    saved_length = material.get(tile_mapping.UV_LENGTH_PROP)
     made: list = []
     scene = bpy.data.scenes.new("NBTF Preview")
     tmp = tempfile.mkdtemp(prefix="nbtf_preview_")
@@ -240,7 +238,7 @@ def render_preview(material, size: int = PREVIEW_SIZE, samples: int = PREVIEW_SA
         scene.collection.objects.link(cam)
         scene.camera = cam
         scene.view_layers[0].update()   # the ball's matrix_world, for its UV density
-        material_mod.apply_tile_size(material, tile or None, ball)
+        tile_mapping.apply_tile_size(material, tile or None, ball)
         bpy.ops.render.render(write_still=True, scene=scene.name)
         image = bpy.data.images.load(out)
         try:
@@ -256,9 +254,9 @@ def render_preview(material, size: int = PREVIEW_SIZE, samples: int = PREVIEW_SA
         return px
     finally:
         if saved_scales:
-            material_mod.set_mapping_scale(material, *saved_scales[0])
+            tile_mapping.set_mapping_scale(material, *saved_scales[0])
         if saved_length is not None:
-            material[material_mod.UV_LENGTH_PROP] = saved_length
+            material[tile_mapping.UV_LENGTH_PROP] = saved_length
         bpy.data.scenes.remove(scene)
         for block in reversed(made):
             _remove_block(block)
@@ -279,172 +277,6 @@ def _remove_block(block) -> None:
             return
 
 
-# -- tags and catalogs --------------------------------------------------------------------------
-def parse_tags(text: str) -> list[str]:
-    """Comma-separated tags, stripped, without empties or repeats."""
-    out = []
-    for tag in (text or "").split(","):
-        tag = " ".join(tag.split())
-        if tag and tag not in out:
-            out.append(tag)
-    return out
-
-
-def material_tags(material, user_tags=()) -> list[str]:
-    """The asset's tags: ``ASSET_TAG``, the lighting mode (e.g. "Closures"), then the artist's."""
-    tags = [ASSET_TAG]
-    mode = MODE_TAGS.get(str(material.get("nbtf_mode", "")))
-    if mode:
-        tags.append(mode)
-    return tags + [t for t in user_tags if t not in tags]
-
-
-def catalog_path(material, user_tags=(), catalog: str = "") -> str:
-    """The catalog of the asset: ``catalog`` if given, else ``Neural BTF/<first tag of the artist's>``, else
-    ``Neural BTF/<lighting mode>``. Components are cleaned (no ':', no empty parts)."""
-    if not catalog:
-        tags = list(user_tags) or [t for t in material_tags(material) if t != ASSET_TAG]
-        catalog = f"{LIBRARY_NAME}/{tags[0]}" if tags else LIBRARY_NAME
-    parts = [" ".join(part.replace(":", "-").replace("\\", "-").split()) for part in catalog.split("/")]
-    parts = [part for part in parts if part]
-    if not parts:
-        raise LibraryError(f"catalog {catalog!r} has no name")
-    return "/".join(parts)
-
-
-_UUID = re.compile(r"^[0-9a-fA-F]{8}-[0-9a-fA-F]{4}-[0-9a-fA-F]{4}-[0-9a-fA-F]{4}-[0-9a-fA-F]{12}$")
-
-
-def read_catalogs(folder) -> tuple[list[str], dict[str, str]]:
-    """(the file's lines, {catalog path: UUID}) of ``folder``'s catalog file; raises LibraryError on a bad one."""
-    path = pathlib.Path(folder) / CATALOG_FILE
-    if not path.exists():
-        return ["# This is an Asset Catalog Definition file for Blender.", "#",
-                "# Empty lines and lines starting with `#` will be ignored.",
-                "# The first non-ignored line should be the version indicator.",
-                '# Other lines are of the format "UUID:catalog/path/for/assets:simple catalog name"',
-                "", "VERSION 1", ""], {}
-    try:
-        lines = path.read_text(encoding="utf-8").splitlines()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise LibraryError(f"{path}: cannot read the catalog file: {exc}") from None
-    catalogs, version = {}, False
-    for i, line in enumerate(lines, 1):
-        text = line.strip()
-        if not text or text.startswith("#"):
-            continue
-        if not version:
-            if not text.startswith("VERSION "):
-                raise LibraryError(f"{path}: line {i}: expected 'VERSION 1' before the catalogs, got {text[:60]!r}")
-            version = True
-            continue
-        fields = text.split(":", 2)
-        if len(fields) < 2 or not _UUID.match(fields[0]) or not fields[1]:
-            raise LibraryError(f"{path}: line {i} is not 'UUID:catalog/path:simple name': {text[:60]!r}")
-        catalogs.setdefault(fields[1], fields[0])
-    if not version:
-        raise LibraryError(f"{path}: no 'VERSION 1' line: not a Blender asset catalog file")
-    return lines, catalogs
-
-
-def _catalog_update(folder, cat_path: str) -> tuple[str, list[str] | None]:
-    """(UUID of ``cat_path``, the catalog file's new lines or None if it already holds it)."""
-    lines, catalogs = read_catalogs(folder)
-    if cat_path in catalogs:
-        return catalogs[cat_path], None
-    cat_id = str(uuid.uuid4())
-    parts = cat_path.split("/")
-    new = list(lines)
-    for depth in range(1, len(parts) + 1):   # the parents too, so the Asset Browser shows the tree
-        sub = "/".join(parts[:depth])
-        if sub not in catalogs:
-            sub_id = cat_id if depth == len(parts) else str(uuid.uuid4())
-            new.append(f"{sub_id}:{sub}:{sub.replace('/', '-')}")
-            catalogs[sub] = sub_id
-    return cat_id, new
-
-
-# -- the embedded asset -------------------------------------------------------------------------
-def _asset_dir(path: str) -> pathlib.Path:
-    p = pathlib.Path(bpy.path.abspath(path))
-    return p.parent if p.is_file() else p
-
-
-def embed_assets(target, settings) -> list[str]:
-    """Zip the settings' asset folder (and PCA fallback folder) into ``target``'s ``EMBED_PROPS``; return what
-    was embedded. A folder that is gone is fine if ``target`` already carries its copy (a library material)."""
-    from ..trainer.asset import asset_files  # noqa: PLC0415
-
-    done = []
-    for fallback, key in EMBED_PROPS.items():
-        path = settings.fallback_asset_path if fallback else settings.asset_path
-        if not path:
-            target.pop(key, None)
-            continue
-        folder = _asset_dir(path)
-        if not folder.is_dir():
-            if key in target:
-                continue
-            raise LibraryError(f"{folder}: asset folder not found, and the material carries no copy of it: "
-                               "load the asset again (Load Asset) before saving")
-        buf = io.BytesIO()
-        try:
-            with zipfile.ZipFile(buf, "w", zipfile.ZIP_STORED) as z:
-                for f in asset_files(folder):
-                    z.write(f, arcname=f.name)
-        except OSError as exc:
-            raise LibraryError(f"{folder}: cannot read the asset folder: {exc}") from None
-        target.pop(key, None)   # Blender 5.0 keeps an existing bytes property's old length on assignment
-        target[key] = buf.getvalue()
-        done.append(str(folder))
-    return done
-
-
-_embedded_cache: dict[str, object] = {}
-
-
-def embedded_asset(material, fallback: bool = False):
-    """The asset (or PCA fallback) ``material`` carries (Save to Library embeds it), or None if it carries none.
-
-    Raises LibraryError naming the material if the copy is not a readable asset."""
-    from ..trainer.asset import read_asset  # noqa: PLC0415
-
-    data = material.get(EMBED_PROPS[fallback]) if material is not None else None
-    if data is None:
-        return None
-    if not isinstance(data, bytes):
-        raise LibraryError(f"material {material.name!r}: {EMBED_PROPS[fallback]} is not an embedded asset")
-    digest = hashlib.sha256(data).hexdigest()
-    if digest in _embedded_cache:
-        return _embedded_cache[digest]
-    settings = getattr(material, "nbtf", None)
-    path = (settings.fallback_asset_path if fallback else settings.asset_path) if settings is not None else ""
-    stem = bpy.path.clean_name(_asset_dir(path).name) if path else "embedded.nbtf"
-    where = f"material {material.name!r} (its embedded {'fallback ' if fallback else ''}asset)"
-    with tempfile.TemporaryDirectory(prefix="nbtf_embedded_") as tmp:
-        root = pathlib.Path(tmp) / (stem or "embedded.nbtf")
-        root.mkdir()
-        try:
-            with zipfile.ZipFile(io.BytesIO(data)) as z:
-                total = 0
-                for info in z.infolist():
-                    name = info.filename
-                    if not name or "/" in name or "\\" in name or name in (".", "..") or info.is_dir():
-                        raise LibraryError(f"{where}: entry {name!r} is not a plain file name")
-                    total += info.file_size
-                    if total > MAX_EMBEDDED_BYTES:
-                        raise LibraryError(f"{where}: unpacks to more than {MAX_EMBEDDED_BYTES >> 30} GiB")
-                    (root / name).write_bytes(z.read(info))
-        except (zipfile.BadZipFile, OSError, EOFError) as exc:
-            raise LibraryError(f"{where}: not a readable zip of an asset folder: {exc}") from None
-        try:
-            asset = read_asset(root)
-        except NBTFError as exc:
-            raise LibraryError(f"{where}: {exc}") from None
-    if len(_embedded_cache) >= 4:
-        _embedded_cache.pop(next(iter(_embedded_cache)))
-    _embedded_cache[digest] = asset
-    return asset
 
 
 # -- save and append ----------------------------------------------------------------------------
@@ -495,7 +327,7 @@ def save_material(material, folder: str, *, name: str = "", tags=(), catalog: st
             path = library_file(folder, name)
     user_tags = [t for t in tags if t]
     cat_path = catalog_path(material, user_tags, catalog)
-    cat_id, cat_lines = _catalog_update(folder, cat_path)   # a bad catalog file fails before anything is written
+    cat_id, cat_lines = catalog_update(folder, cat_path)   # a bad catalog file fails before anything is written
     for image in _material_images(material):
         if image.packed_file is None and image.source in {"FILE", "GENERATED", "TILED"}:
             try:
@@ -613,10 +445,6 @@ def append_material(path: str, name: str | None = None):
     return material
 
 
-# -- adapting an appended copy ------------------------------------------------------------------
-_adapting = False   # adapting edits data, which triggers another depsgraph update: do not re-enter
-
-
 def _is_library_file(path: str) -> bool:
     """Whether ``path`` (a .blend) lies in a registered asset library folder: the library's own file."""
     if not path:
@@ -633,32 +461,3 @@ def pending_materials() -> list:
     own = _is_library_file(bpy.data.filepath)
     return [m for m in bpy.data.materials if m.library is None and PENDING_PROP in m
             and not (own and m.asset_data is not None)]
-
-
-def adapt_pending(scene=None) -> list[str]:
-    """Fit every pending library copy that sits on a mesh of ``scene`` to that object and scene
-    (``operators.adapt_material``); return the status lines. The depsgraph handler calls this: an Asset
-    Browser drop (Append) assigns the material, and the next update adapts it."""
-    global _adapting
-    if _adapting:
-        return []
-    pending = pending_materials()
-    if not pending:
-        return []
-    scene = scene or bpy.context.scene
-    from . import operators  # noqa: PLC0415
-
-    lines = []
-    _adapting = True
-    try:
-        for mat in pending:
-            obj = next((o for o in scene.objects if o.type == "MESH"
-                        and any(slot.material == mat for slot in o.material_slots)), None)
-            if obj is None:
-                continue
-            text, _level = operators.adapt_material(bpy.context, obj, mat, scene)
-            print(f"Neural BTF: {text}")
-            lines.append(text)
-    finally:
-        _adapting = False
-    return lines

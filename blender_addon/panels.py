@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import bpy
 
+from . import material as material_mod
 from . import operators, preferences, presets, properties, setup_operators, timers
 
 STATUS_ICONS = {"INFO": "INFO", "WARNING": "ERROR", "ERROR": "CANCEL"}
@@ -175,15 +176,11 @@ def other_slot_materials(obj, material) -> list[str]:
 
 
 def world_changed(material, scene) -> bool:
-    from .material import world_changed as changed  # noqa: PLC0415
-
-    return changed(material, scene)
+    return material_mod.world_changed(material, scene)
 
 
 def backend_line(scene) -> str:
     """Which back end of the closure material renders ``scene``, in one line (and what it lacks)."""
-    from . import material as material_mod  # noqa: PLC0415
-
     if scene.render.engine == "CYCLES":
         if scene.cycles.shading_system and material_mod.osl_runs_on(scene):
             return "Cycles OSL: the lobe decoder's closures"

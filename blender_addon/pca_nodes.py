@@ -53,19 +53,21 @@ the key light beyond that cap (unshadowed: SVM has no ``trace``). A spot is a po
 (``osl.lights.spot_attenuation``, Cycles' smoothstep blend) in math nodes: the light model is
 ``osl.lights``' (``blender_addon.node_math.light_entries``), at radius 0 and sun angle 0.
 
-The numpy functions here do not need bpy (it is imported inside the builders).
+The numpy side (grid, atlas, bilinear fits) is ``pca_grid``, which needs no bpy; it is re-exported here.
 """
 
 from __future__ import annotations
 
 import math
 
+import bpy
 import numpy as np
 
 from ..osl import lights as light_model
 from ..osl.generator import CLOSURE_ALBEDO_CAP, CLOSURE_COS_FLOOR
 from ..trainer.asset import compute_pca_grid, pca_grid_size
 from ..trainer.decoder import fade_limits
+from . import material_common as common
 from . import node_math
 from .pca_grid import (  # noqa: F401 (the numpy twin, also pca_nodes' interface)
     DEFAULT_GRID,
@@ -92,12 +94,6 @@ def resample_basis(asset, n: int = DEFAULT_GRID) -> np.ndarray:
     return compute_pca_grid(asset, n)
 
 
-def _material_error(message: str) -> Exception:
-    from . import material  # noqa: PLC0415 (material imports bpy: only where an error is raised)
-
-    return material.MaterialError(message)
-
-
 def basis_grid(asset, n: int | None = None) -> tuple[np.ndarray, int]:
     """(grid, n): the asset's stored grid atlas (``asset.pca_grid``) if it has one (of size ``n`` if given),
     else resampled now with scipy; raises ``MaterialError`` if neither is possible (bpy is needed
@@ -108,41 +104,35 @@ def basis_grid(asset, n: int | None = None) -> tuple[np.ndarray, int]:
     else:
         n = DEFAULT_GRID if n is None else int(n)
         if n < 2 or n > 33:
-            raise _material_error("PCA grid size must be between 2 and 33")
+            raise common.MaterialError("PCA grid size must be between 2 and 33")
         try:
             grid = resample_basis(asset, n)
         except ImportError as exc:
-            raise _material_error(
+            raise common.MaterialError(
                 f"asset {asset.name!r} holds no PCA grid atlas and resampling the basis here needs "
                 f"{exc.name or 'scipy'}, which this Python lacks: {REEXPORT_HINT}") from exc
         except Exception as exc:  # noqa: BLE001 (interpolation needs a valid sampling)
-            raise _material_error(f"cannot resample the PCA basis: {exc}") from exc
+            raise common.MaterialError(f"cannot resample the PCA basis: {exc}") from exc
     k = asset.pca_coeffs.shape[2]
     if grid.shape != (k + 1, n * n, n * n, 3):
-        raise _material_error(f"the PCA grid atlas has shape {grid.shape}, expected ({k + 1}, {n * n}, "
+        raise common.MaterialError(f"the PCA grid atlas has shape {grid.shape}, expected ({k + 1}, {n * n}, "
                               f"{n * n}, 3): {REEXPORT_HINT}")
     if not np.all(np.isfinite(grid)):
-        raise _material_error("the PCA grid atlas holds NaN or Inf")
+        raise common.MaterialError("the PCA grid atlas holds NaN or Inf")
     return grid, n
 
 
 def check_lights(lights) -> None:
     """Raise ``MaterialError`` for a light the fallback cannot model."""
-    from . import material as mat_mod  # noqa: PLC0415
-
     for lo in lights:
-        if mat_mod.light_kind(lo) not in PCA_KINDS:
-            raise mat_mod.MaterialError(f"light {lo.name!r}: the PCA fallback supports "
+        if common.light_kind(lo) not in PCA_KINDS:
+            raise common.MaterialError(f"light {lo.name!r}: the PCA fallback supports "
                                         f"{', '.join(PCA_KINDS)} lights, not {lo.data.type.lower()}")
 
 
 # -- bpy side -------------------------------------------------------------------------------
 def _build_group(asset, lights, mode, uv_scale, uv_map, rotation, images, atlas_img, n, name, area_samples=2,
                  n_world=0):
-    import bpy  # noqa: PLC0415
-
-    from . import material as mat_mod  # noqa: PLC0415
-
     ng = bpy.data.node_groups.get(name)
     if ng is None:
         ng = bpy.data.node_groups.new(name, "ShaderNodeTree")
@@ -151,7 +141,7 @@ def _build_group(asset, lights, mode, uv_scale, uv_map, rotation, images, atlas_
     ng.interface.new_socket("BSDF", in_out="OUTPUT", socket_type="NodeSocketShader")
     ng.interface.new_socket("Rotation", in_out="INPUT", socket_type="NodeSocketFloat")
     ng.interface.new_socket("AmbientStrength", in_out="INPUT", socket_type="NodeSocketFloat")
-    kinds = [mat_mod.light_kind(lo) for lo in lights] + ["sun"] * int(n_world)
+    kinds = [common.light_kind(lo) for lo in lights] + ["sun"] * int(n_world)
     shapes = [lo.data.shape.lower() if kind == "area" else None for lo, kind in zip(lights, kinds)]
     for i, kind in enumerate(kinds):
         for role, sock_name in light_model.light_sockets(i, kind).items():
@@ -164,7 +154,7 @@ def _build_group(asset, lights, mode, uv_scale, uv_map, rotation, images, atlas_
     view_bilinear = view_bilinear_fits(k, n_entries)
     ng["nbtf_view_bilinear"] = view_bilinear
     # the Mapping scale comes from the group node, per material: a live tile size, one group for several objects
-    scale_sock = ng.interface.new_socket(mat_mod.UV_SCALE_INPUT, in_out="INPUT", socket_type="NodeSocketVector")
+    scale_sock = ng.interface.new_socket(common.UV_SCALE_INPUT, in_out="INPUT", socket_type="NodeSocketVector")
     scale_sock.default_value = (float(uv_scale[0]), float(uv_scale[1]), 1.0)
     nb = node_math.Nodes(ng)
     gin = nb.new("NodeGroupInput")
@@ -176,7 +166,7 @@ def _build_group(asset, lights, mode, uv_scale, uv_map, rotation, images, atlas_
     uv = nb.new("ShaderNodeUVMap", uv_map=uv_map).outputs["UV"]
     mapping = nb.new("ShaderNodeMapping", vector_type="POINT")
     nb.feed(mapping.inputs["Vector"], uv)
-    nb.feed(mapping.inputs["Scale"], gin.outputs[mat_mod.UV_SCALE_INPUT])
+    nb.feed(mapping.inputs["Scale"], gin.outputs[common.UV_SCALE_INPUT])
     nb.feed(mapping.inputs["Rotation"], nb.combine(0.0, 0.0, gin.outputs["Rotation"]))
     tex_uv = mapping.outputs["Vector"]
     coeffs = []
@@ -334,9 +324,7 @@ def _build_group(asset, lights, mode, uv_scale, uv_map, rotation, images, atlas_
 
 
 def group_name(asset) -> str:
-    from . import material as mat_mod  # noqa: PLC0415
-
-    return f"{mat_mod.PREFIX} {asset.name} PCA"
+    return f"{common.PREFIX} {asset.name} PCA"
 
 
 def build_pca_group(asset, lights, mode, uv_scale, uv_map, rotation, grid, n, created: list, area_samples=2,
@@ -344,24 +332,20 @@ def build_pca_group(asset, lights, mode, uv_scale, uv_map, rotation, grid, n, cr
     """The PCA images (packed) and node group of ``asset`` (reused and overwritten when they exist).
 
     ``albedo``: the texel albedo map of the ambient term (``material.ambient_albedo``), or None (no ambient)."""
-    import bpy  # noqa: PLC0415
-
-    from . import material as mat_mod  # noqa: PLC0415
-
     k = asset.pca_coeffs.shape[2]
-    base = f"{mat_mod.PREFIX} {asset.name}"
-    images = {"coeffs": [mat_mod._ensure_image(f"{base} pca_coeffs{g}",
-                                               mat_mod._rgba(asset.pca_coeffs[..., 4 * g:4 * g + 4], 0.0), created)
+    base = f"{common.PREFIX} {asset.name}"
+    images = {"coeffs": [common.ensure_image(f"{base} pca_coeffs{g}",
+                                               common.rgba(asset.pca_coeffs[..., 4 * g:4 * g + 4], 0.0), created)
                          for g in range((k + 3) // 4)],
               # "pca_" names: a neural asset of the same name (representation "both") keeps its own statistics
-              "mean": mat_mod._ensure_image(f"{base} pca_stats_mean", mat_mod._rgba(asset.whitening.mean), created),
-              "std": mat_mod._ensure_image(f"{base} pca_stats_std", mat_mod._rgba(asset.whitening.std), created)}
+              "mean": common.ensure_image(f"{base} pca_stats_mean", common.rgba(asset.whitening.mean), created),
+              "std": common.ensure_image(f"{base} pca_stats_std", common.rgba(asset.whitening.std), created)}
     if albedo is not None:
-        images["albedo"] = mat_mod._ensure_image(mat_mod.albedo_image_name(asset, pca=True), mat_mod._rgba(albedo),
+        images["albedo"] = common.ensure_image(common.albedo_image_name(asset, pca=True), common.rgba(albedo),
                                                  created)
     atlas = atlas_pixels(grid, n)
-    # the atlas is already in Blender row order: flip so _ensure_image's flip restores it
-    atlas_img = mat_mod._ensure_image(f"{base} pca_atlas", np.flipud(atlas), created)
+    # the atlas is already in Blender row order: flip so ensure_image's flip restores it
+    atlas_img = common.ensure_image(f"{base} pca_atlas", np.flipud(atlas), created)
     name = group_name(asset)
     if bpy.data.node_groups.get(name) is None:
         created.append(bpy.data.node_groups.new(name, "ShaderNodeTree"))
@@ -372,8 +356,6 @@ def build_pca_group(asset, lights, mode, uv_scale, uv_map, rotation, grid, n, cr
 def add_group_node(nt, group, lights, rotation: float, ambient_strength: float, location=(400, 0), uv_scale=None):
     """A group node of ``group`` in the material tree ``nt``, its light inputs driven by the lights, its texture
     coordinates scaled by ``uv_scale`` (its ``UV Scale`` input: set live by the material's tile size)."""
-    from . import material as mat_mod  # noqa: PLC0415
-
     node = nt.nodes.new("ShaderNodeGroup")
     node.node_tree = group
     node.name = "NBTF PCA"
@@ -382,9 +364,9 @@ def add_group_node(nt, group, lights, rotation: float, ambient_strength: float, 
     node.inputs["Rotation"].default_value = float(rotation)
     node.inputs["AmbientStrength"].default_value = float(ambient_strength)
     if uv_scale is not None:
-        node.inputs[mat_mod.UV_SCALE_INPUT].default_value = (float(uv_scale[0]), float(uv_scale[1]), 1.0)
+        node.inputs[common.UV_SCALE_INPUT].default_value = (float(uv_scale[0]), float(uv_scale[1]), 1.0)
     for i, lo in enumerate(lights):
-        mat_mod._drive_light(node, i, lo)
+        common.drive_light(node, i, lo)
     return node
 
 
@@ -397,32 +379,28 @@ def build_pca_material(asset, obj, lights, mode="key_lights", scene=None, uv_sca
     ``(grid array, n)`` pair already obtained from :func:`basis_grid`; ``world``: the world suns
     [(direction, colour x irradiance)] of ``material.world_suns``.
     """
-    import bpy  # noqa: PLC0415
-
-    from . import material as mat_mod  # noqa: PLC0415
-
     check_lights(lights)
     basis_arr, n = basis if basis is not None else basis_grid(asset, grid)
     created = [] if created is None else created
     group = build_pca_group(asset, lights, mode, uv_scale, uv_map, rotation, basis_arr, n, created,
                             area_samples=area_samples, n_world=len(world),
-                            albedo=mat_mod.ambient_albedo(asset, ambient_strength) if mode == "key_lights" else None)
+                            albedo=common.ambient_albedo(asset, ambient_strength) if mode == "key_lights" else None)
 
-    mat, nt = mat_mod.fresh_material(asset, created)
+    mat, nt = common.fresh_material(asset, created)
     out = nt.nodes.new("ShaderNodeOutputMaterial")
     out.location = (700, 0)
     node = add_group_node(nt, group, lights, rotation, ambient_strength, uv_scale=uv_scale)
     for j, (direction, color) in enumerate(world):
-        mat_mod._set_world_sun(node, len(lights) + j, direction, color)
+        common.set_world_sun(node, len(lights) + j, direction, color)
     nt.links.new(node.outputs["BSDF"], out.inputs["Surface"])
-    mat_mod._clear_switch(mat)
+    common.clear_switch(mat)
     mat["nbtf_asset"] = asset.name
     mat["nbtf_mode"] = mode
     mat["nbtf_representation"] = "pca"
     mat["nbtf_lights"] = [lo.name for lo in lights]
     mat["nbtf_pca_grid"] = int(n)
     mat["nbtf_world_directions"] = len(world)
-    mat["nbtf_world_fingerprint"] = mat_mod.world_fingerprint((scene or bpy.context.scene).world) if world else ""
-    mat_mod._assign_slot(obj, mat, slot)
-    mat_mod._update_light_linking(scene or bpy.context.scene, obj, lights, mode, created)
+    mat["nbtf_world_fingerprint"] = common.world_fingerprint((scene or bpy.context.scene).world) if world else ""
+    common.assign_slot(obj, mat, slot)
+    common.update_light_linking(scene or bpy.context.scene, obj, lights, mode, created)
     return mat

@@ -10,7 +10,8 @@ from __future__ import annotations
 
 import bpy
 
-from . import presets
+from . import material as material_mod
+from . import presets, tile_mapping
 
 REPRESENTATIONS = [
     ("NEURAL", "Neural OSL", "Decoder network in an OSL script node (Cycles, CPU; OptiX with limits)"),
@@ -48,14 +49,12 @@ def _representation_changed(self, _context) -> None:
 
 def _tile_size_changed(self, _context) -> None:
     """The live real-world size: the material's Mapping scales follow at once, without a rebuild."""
-    from . import material as material_mod  # noqa: PLC0415
-    if not material_mod._recording:
-        material_mod.apply_tile_size(self.id_data, self.tile_size)
+    if not tile_mapping.is_recording():
+        tile_mapping.apply_tile_size(self.id_data, self.tile_size)
 
 
 def apply_representation(material, representation: str) -> bool:
     """Set the material's Neural/PCA switch to ``representation``; False if it holds one representation only."""
-    from . import material as material_mod  # noqa: PLC0415
     if material is None or material_mod.SWITCH_PROP not in material.keys() or material.node_tree is None \
             or material_mod.SWITCH_NODE not in material.node_tree.nodes:
         return False
@@ -65,7 +64,6 @@ def apply_representation(material, representation: str) -> bool:
 
 def has_switch(material) -> bool:
     """Whether ``material`` was built with both representations (the live Neural/PCA switch)."""
-    from . import material as material_mod  # noqa: PLC0415
     return material is not None and material_mod.SWITCH_PROP in material.keys()
 
 

@@ -17,7 +17,8 @@ import threading
 
 import bpy
 
-from . import preferences, trainer_setup
+from . import addon_prefs as preferences
+from . import trainer_setup
 
 INTERVAL_S = 0.25
 FIRST_CHECK_DELAY_S = 1.0   # on enable: after Blender has drawn its first frame

@@ -14,6 +14,7 @@ import os
 import bpy
 
 from . import runner as runner_mod
+from . import workflow
 
 INTERVAL_S = 0.25
 LOG_LINES = 6  # trainer output lines kept for the panel
@@ -85,13 +86,12 @@ def apply_state(settings, st: runner_mod.RunnerState, role: str = "main") -> Non
     if st.state == runner_mod.RUNNING:
         settings.set_status(f"Training: {st.message or 'starting'}", "INFO")
     elif st.state == runner_mod.DONE and role == "fallback":
-        from . import operators  # noqa: PLC0415 (operators imports this module)
         try:
-            operators.describe_fallback_into(settings, st.asset or "")
+            workflow.describe_fallback_into(settings, st.asset or "")
             settings.set_status(f"Trained the neural asset and its PCA fallback "
                                 f"{os.path.basename(os.path.normpath(settings.fallback_asset_path))}; Build Material "
                                 "to hold both", "INFO")
-        except Exception as exc:  # noqa: BLE001 (a bad asset is reported, never raised out of a timer)
+        except workflow.USER_ERRORS as exc:   # a bad asset is reported; a bug propagates
             settings.set_status(f"Trained, but the PCA fallback cannot be read: {exc}", "ERROR")
     elif st.state == runner_mod.DONE:
         settings.asset_path = st.asset or settings.asset_path
@@ -108,10 +108,9 @@ def apply_state(settings, st: runner_mod.RunnerState, role: str = "main") -> Non
 
 
 def _load_summary(settings) -> None:
-    from . import operators  # noqa: PLC0415 (operators imports this module)
     try:
-        operators.describe_asset_into(settings, settings.asset_path)
-    except Exception as exc:  # noqa: BLE001 (a bad asset is reported, never raised out of a timer)
+        workflow.describe_asset_into(settings, settings.asset_path)
+    except workflow.USER_ERRORS as exc:   # a bad asset is reported; a bug propagates
         settings.set_status(f"Trained, but the asset cannot be read: {exc}", "ERROR")
 
 
@@ -134,7 +133,7 @@ def tick() -> float | None:
             if start is not None and st.state == runner_mod.DONE:
                 try:
                     start(material)
-                except Exception as exc:  # noqa: BLE001 (never raised out of a timer)
+                except workflow.USER_ERRORS as exc:   # a user error is reported; a bug propagates
                     material.nbtf.set_status(f"Trained; the PCA fallback could not start: {exc}", "ERROR")
             if st.state != runner_mod.DONE:
                 print(f"Neural BTF: training of {material.name!r} {st.state}: {st.error or st.message}")

@@ -167,7 +167,7 @@ LIGHT_KINDS = {"SUN": "sun", "POINT": "point", "SPOT": "spot", "AREA": "area"}
 
 def light_params(obj) -> tuple[str, dict]:
     """(kind, socket values by role (``osl.lights.light_sockets``)) of a light object, as the material's drivers
-    compute them (``material._drive_light``): colour x energy (no exposure, temperature or hiding), the
+    compute them (``material.drive_light``): colour x energy (no exposure, temperature or hiding), the
     position, the local Z (a sun's direction towards it; minus: the way a spot or an area light shines), an
     area light's local X / Y axes times its size; for ``osl.lights.light_entries``."""
     m = np.array(obj.matrix_world)

@@ -50,7 +50,7 @@ Both map the albedo through the same chain as the add-on's BTF material
 (``blender_addon/material.py``): UV Map -> Mapping (POINT, Scale
 ``(sx, sy, 1)``) -> Image Texture (Closest, REPEAT). Pass the same
 ``uv_scale`` to ``build_material(..., uv_scale=...)`` and to these.
-Texel orientation, as ``material._ensure_image`` writes the latent maps: the
+Texel orientation, as ``material.ensure_image`` writes the latent maps: the
 albedo array's row 0 is the top of the texture (high v), so it is flipped
 into the Blender image (whose row 0 is the bottom); texel (row r, column c)
 of an H x W albedo covers u in [c/W, (c+1)/W], v in [1 - (r+1)/H, 1 - r/H]
@@ -313,11 +313,11 @@ def capture_principled(out_dir, albedo: np.ndarray, sampling, *, roughness: floa
 
 def albedo_image(albedo: np.ndarray, name: str = "NBTF albedo"):
     """A float, Non-Color, packed Blender image holding ``albedo`` (H, W, 3), row 0 = top: written by the
-    add-on's own image writer (``material._ensure_image``), so texels land where the BTF material's do."""
+    add-on's own image writer (``material.ensure_image``), so texels land where the BTF material's do."""
     a = _check_albedo(albedo).astype(np.float32)
     rgba = np.ones(a.shape[:2] + (4,), np.float32)
     rgba[..., :3] = a
-    return bs.load("blender_addon.material")._ensure_image(name, rgba, [])
+    return bs.load("blender_addon.material").ensure_image(name, rgba, [])
 
 
 def _albedo_chain(nt, image, uv_scale, uv_map: str = ""):

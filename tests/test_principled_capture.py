@@ -133,7 +133,7 @@ def test_reference_texel_orientation_and_scale(pb, tmp_path):
     scene, plane, _ = bs.reset_scene(8)
     ours = pb.albedo_image(albedo, "ours")
     rgba = np.concatenate([albedo, np.ones((4, 4, 1))], axis=-1)
-    theirs = material._ensure_image("theirs", rgba, [])
+    theirs = material.ensure_image("theirs", rgba, [])
     np.testing.assert_array_equal(np.array(ours.pixels[:]), np.array(theirs.pixels[:]))
     # top view of the 2 m plane (UV 0..1), uv_scale 2: pixel (r, c) shows texel (r mod 4, c mod 4)
     rows, cols = np.meshgrid(np.arange(8), np.arange(8), indexing="ij")

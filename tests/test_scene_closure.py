@@ -12,7 +12,7 @@ same albedo texture in the scenes ``sun``, ``sun_sky``, ``hdr`` and ``bounce``.
 
 Texel mapping: the capture records ``texel_size_mm`` and the add-on's default
 mapping (``mapping_scale`` 1) derives the Mapping node's scale from it and the
-sphere's world area per UV area (``material._uv_scale``). The test reads that
+sphere's world area per UV area (``tile_mapping.uv_scale_of``). The test reads that
 scale back from the built material's Mapping node and gives the same
 ``uv_scale`` to the reference materials, whose chain (UV Map -> Mapping ->
 Image Texture, Closest) is the add-on's, so texel (r, c) lands on the same
