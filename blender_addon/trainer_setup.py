@@ -3,8 +3,7 @@
 
 ``check_interpreter(python)`` runs a small probe script in ``python`` (a subprocess with a timeout; call it
 from a thread in Blender) that imports every module of the trainer's requirements and answers one JSON
-line; ``CheckResult.one_line()`` says in one line what is missing, e.g. "Trainer Python /usr/bin/python3
-lacks torch, OpenEXR".
+line; ``CheckResult.one_line()`` says in one line what is missing ("Trainer Python /usr/bin/python3 lacks torch").
 
 ``plan_setup(folder)`` lists the commands that make a complete interpreter: ``BASE -m venv FOLDER`` (Blender's
 own Python may serve as BASE), optionally ``pip install --upgrade pip``, then ``pip install`` of the pinned
@@ -18,6 +17,7 @@ virtual environment it created but did not finish, so a half-made one is never c
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import pathlib
@@ -410,10 +410,8 @@ class SetupRunner:
         self._cancelled.set()
         proc = self._proc
         if proc is not None and proc.poll() is None:
-            try:
+            with contextlib.suppress(OSError):   # already gone
                 proc.terminate()
-            except OSError:
-                pass
 
     # the worker thread
     def _set(self, **kw) -> None:
