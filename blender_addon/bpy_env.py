@@ -20,8 +20,10 @@ import tempfile
 
 import bpy
 
+from ..trainer.errors import NBTFError
 
-class OSLCompileError(RuntimeError):
+
+class OSLCompileError(NBTFError):
     """The generated OSL source did not compile; ``messages`` holds the compiler output."""
 
     def __init__(self, message: str, messages: str = ""):

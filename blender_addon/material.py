@@ -89,6 +89,7 @@ import bpy
 from ..osl import closure_shader, generator
 from ..osl import lights as light_model
 from ..trainer.decoder import fade_limits
+from ..trainer.errors import NBTFError
 from . import bpy_env, closure_nodes, pca_nodes
 from .material_common import (  # noqa: F401 (also material's interface: the add-on, tests and benchmarks use them)
     BACKEND_NODE,
@@ -151,7 +152,7 @@ def _validate_asset(asset, representation: str) -> None:
         raise MaterialError("no asset given")
     try:
         asset.validate()
-    except Exception as exc:  # AssetError or a plain ValueError from a test double
+    except (NBTFError, ValueError) as exc:  # AssetError, or a plain ValueError from a test double's validate
         raise MaterialError(f"asset {getattr(asset, 'name', '?')!r} is invalid: {exc}") from exc
     if representation in ("neural", "both") and asset.method != "neural":
         raise MaterialError(f"asset {asset.name!r} is a {asset.method} asset; the neural representation "

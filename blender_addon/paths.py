@@ -13,11 +13,13 @@ from __future__ import annotations
 
 import os
 
+from ..trainer.errors import NBTFError
+
 WORK_SUBFOLDER = "neural_btf"      # next to the .blend
 HOME_FOLDER = "Neural BTF"         # in the home folder, for an unsaved file
 
 
-class PathError(ValueError):
+class PathError(NBTFError):
     """A path that cannot be resolved (its message names it and says what to do)."""
 
 

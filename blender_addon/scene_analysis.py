@@ -41,6 +41,7 @@ import bpy
 import numpy as np
 
 from ..trainer import focus
+from ..trainer.errors import NBTFError
 from . import material as material_mod
 
 DEFAULT_RAYS = 64
@@ -49,7 +50,7 @@ _LUMA = np.array([0.2126, 0.7152, 0.0722])
 _SHADOW_EPS = 1e-4
 
 
-class AnalysisError(RuntimeError):
+class AnalysisError(NBTFError):
     """The scene cannot be analyzed as asked (the message says why and what to do)."""
 
 

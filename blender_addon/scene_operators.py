@@ -19,7 +19,6 @@ import pathlib
 import bpy
 
 from ..trainer import focus
-from ..trainer.errors import NBTFError
 from . import operators, paths, preferences, presets, properties, runner, scene_analysis, timers
 
 
@@ -61,7 +60,7 @@ def analyze_into(context, mat, use_frame_range: bool = False, frames: int = scen
     return req, path
 
 
-ANALYSIS_ERRORS = (scene_analysis.AnalysisError, NBTFError, OSError, ValueError)
+ANALYSIS_ERRORS = operators.USER_ERRORS   # AnalysisError, PathError, ... are NBTFErrors
 
 
 class NBTF_OT_analyze_scene(bpy.types.Operator):
@@ -148,7 +147,7 @@ class NBTF_OT_train_for_scene(bpy.types.Operator):
                 pca_out = operators.training_output(s, context, method="pca", preset=key, suffix=suffix)
                 pca_cmd = runner.fit_command(python, src, pca_out, presets.PRESETS[key], {**options, "method": "pca"})
                 fallback = (pca_cmd, pca_out)
-        except (paths.PathError, *operators.USER_ERRORS) as exc:
+        except operators.USER_ERRORS as exc:
             return _fail(self, f"Cannot start the trainer: {exc}")
         what = f"Training for this scene ({label}: {req.summary()})"
         try:
