@@ -68,7 +68,7 @@ from ..osl.generator import CLOSURE_ALBEDO_CAP, CLOSURE_COS_FLOOR
 from ..trainer.asset import compute_pca_grid, pca_grid_size
 from ..trainer.decoder import fade_limits
 from . import material_common as common
-from . import node_math
+from . import node_math, world_capture
 from .pca_grid import (  # noqa: F401 (the numpy twin, also pca_nodes' interface)
     DEFAULT_GRID,
     SVM_STACK_BUDGET,
@@ -400,7 +400,7 @@ def build_pca_material(asset, obj, lights, mode="key_lights", scene=None, uv_sca
     mat["nbtf_lights"] = [lo.name for lo in lights]
     mat["nbtf_pca_grid"] = int(n)
     mat["nbtf_world_directions"] = len(world)
-    mat["nbtf_world_fingerprint"] = common.world_fingerprint((scene or bpy.context.scene).world) if world else ""
+    mat["nbtf_world_fingerprint"] = world_capture.world_fingerprint((scene or bpy.context.scene).world) if world else ""
     common.assign_slot(obj, mat, slot)
     common.update_light_linking(scene or bpy.context.scene, obj, lights, mode, created)
     return mat
