@@ -52,14 +52,21 @@ from trainer.neural import NeuralConfig, fit_neural  # noqa: E402
 from trainer.threads import configure_torch_threads  # noqa: E402
 
 
-def gemm_gflops(n: int = 2048, repeats: int = 4) -> float:
+def gemm_gflops(n: int = 2048, repeats: int = 4, precision: str = "fp32") -> float:
+    """torch.mm rate (GFLOP/s) in the precision training uses: fp32, or bf16 under CPU autocast (fp32 inputs,
+    bf16 matmuls, as the fit's autocast runs them), so that the training/GEMM ratio compares like with like."""
     a = torch.randn(n, n)
     b = torch.randn(n, n)
-    torch.mm(a, b)
+
+    def mm():
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16"):
+            return torch.mm(a, b)
+
+    mm()
     best = math.inf
     for _ in range(repeats):
         t = time.perf_counter()
-        torch.mm(a, b)
+        mm()
         best = min(best, time.perf_counter() - t)
     return 2.0 * n ** 3 / best / 1e9
 
@@ -281,6 +288,7 @@ def main(argv=None) -> int:
     threads = configure_torch_threads(args.threads)
     report: dict = {"threads": threads, "torch": torch.__version__, "minutes": args.minutes}
     report["gemm_gflops_before"] = gemm_gflops()
+    report["gemm_bf16_gflops_before"] = gemm_gflops(precision="bf16")
     data = Data(args)
     report["data"] = {"kind": data.kind, "description": data.description, "train_shape": list(data.train.shape),
                       "holdout_shape": list(data.hold.shape), "dataset_float32_bytes": data.dataset_bytes,
@@ -315,6 +323,7 @@ def main(argv=None) -> int:
         report["runs"][mode] = run
         report["memory"][f"after_{mode}"] = (rss_bytes(), peak_rss_bytes())
     report["gemm_gflops_after"] = gemm_gflops()
+    report["gemm_bf16_gflops_after"] = gemm_gflops(precision="bf16")
     report["peak_rss_bytes"] = peak_rss_bytes()
     print_table(report)
     if args.json:
@@ -324,13 +333,16 @@ def main(argv=None) -> int:
 
 def print_table(r: dict) -> None:
     out = sys.stderr if "--json" in sys.argv else sys.stdout
-    gemm = max(r["gemm_gflops_before"], r["gemm_gflops_after"])
+    gemm_rate = {"fp32": max(r["gemm_gflops_before"], r["gemm_gflops_after"]),
+                 "bf16": max(r.get("gemm_bf16_gflops_before", 0.0), r.get("gemm_bf16_gflops_after", 0.0))}
+    gemm = gemm_rate["fp32"]
     d = r["data"]
     w = lambda s="": print(s, file=out)  # noqa: E731
     w(f"# bench_neural: {d['description']} ({d['kind']}), train {d['train_shape']}, held out {d['holdout_shape']}")
     w(f"torch {r['torch']}, {r['threads']} threads, budget {r['minutes']:g} min per run, prepare {d['prepare_s']} s")
     w(f"fp32 GEMM (torch.mm 2048^2): {r['gemm_gflops_before']:.1f} GFLOP/s before, "
-      f"{r['gemm_gflops_after']:.1f} after")
+      f"{r['gemm_gflops_after']:.1f} after; bf16 (autocast): {r.get('gemm_bf16_gflops_before', 0):.1f} before, "
+      f"{r.get('gemm_bf16_gflops_after', 0):.1f} after. '/ GEMM' divides by the GEMM rate of the run's own precision")
     w()
     pca = r.get("pca", {})
     w("| method | steps | samples/s | train GFLOP/s | / GEMM | held-out RMSE (whitened) | RMSE (linear) "
@@ -346,7 +358,8 @@ def print_table(r: dict) -> None:
         lin = run.get("rmse_linear", float("nan"))
         w(f"| Neural(8) {mode} {run['precision']} | {run['steps']:,} | {run['samples_per_s']:,.0f} | "
           f"{run['train_gflops']:.1f} | "
-          f"{run['train_gflops'] / gemm:.2f} | {run['rmse_whitened']:.4f} | {lin:.5f} | "
+          f"{run['train_gflops'] / (gemm_rate.get(run['precision']) or gemm):.2f} | {run['rmse_whitened']:.4f} | "
+          f"{lin:.5f} | "
           f"{run['coefficients']:,} | {run['input'] / run['coefficients']:.1f} | "
           f"{f'{reach[0]:.0f} s' if reach else 'no'} | {f'{reach8[0]:.0f} s' if reach8 else 'no'} |")
     for row in r.get("batch_sweep", []):
