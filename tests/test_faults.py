@@ -240,16 +240,33 @@ print("written", flush=True)
 '''
 
 
+def _seed_of(a) -> int:
+    """The driver's seed, read back from an asset it wrote (latents = seed + N(0, 1))."""
+    return int(round(float(np.median(a.latents))))
+
+
+def _leftovers(tmp: pathlib.Path, kind: str) -> list[pathlib.Path]:
+    return sorted(tmp.glob(f".big.nbtf.{kind}-*"))
+
+
 def kill_during_write(tmp: pathlib.Path, n: int, size: int, rng, overwrite: bool = False, log=None) -> dict:
-    """Kill a process writing a large asset at random times after it starts writing; after each kill the
-    destination must be absent (or the previous asset) or read back fully."""
-    from trainer.asset import read_asset
+    """Kill a process writing a large asset at random times after it starts writing, and check the
+    contract of docs/asset-format.md ("Atomic writing") after every kill:
+
+    * ``NAME`` is absent or reads back completely: the new asset, or (overwrite) the previous one;
+    * with ``overwrite=True`` the previous asset is never lost: either ``NAME`` reads back (old or new)
+      or ``NAME`` is absent and ``.NAME.old-*`` holds the previous asset, which ``recover_leftovers``
+      (run by the next write) puts back -- checked here by calling it;
+    * a kill leaves at most one new ``.NAME.tmp-*`` folder, a write that finished leaves none, and
+      nothing else appears beside the destination.
+    """
+    from trainer.asset import read_asset, recover_leftovers
     from trainer.errors import AssetError
     driver = tmp / "write_driver.py"
     driver.write_text(WRITE_DRIVER)
     dest = tmp / "big.nbtf"
     stats = {"kills": 0, "absent": 0, "complete_new": 0, "complete_old": 0, "finished": 0, "leftover_tmp": 0,
-             "absent_after_overwrite": 0}
+             "absent_after_overwrite": 0, "recovered_old": 0}
     # time one complete write first, to spread the kills over it
     proc = subprocess.Popen([sys.executable, str(driver), str(tmp / "timing.nbtf"), str(size), "0", "0"],
                             stdout=subprocess.PIPE, text=True, env=env(), cwd=ROOT)
@@ -258,12 +275,22 @@ def kill_during_write(tmp: pathlib.Path, n: int, size: int, rng, overwrite: bool
     assert proc.stdout.readline().strip() == "written"
     total = time.perf_counter() - t0          # write_asset alone
     proc.wait()
+    expected_names = {driver.name, "timing.nbtf", dest.name}
+    if overwrite:   # one overwrite that is not killed: the new asset in, nothing left beside it
+        for s_, flag in ((99, "0"), (98, "1")):
+            r = subprocess.run([sys.executable, str(driver), str(dest), str(size), str(s_), flag],
+                               capture_output=True, text=True, env=env(), cwd=ROOT, timeout=300)
+            assert r.returncode == 0, r.stderr
+        assert _seed_of(read_asset(dest)) == 98
+        assert not _leftovers(tmp, "tmp") and not _leftovers(tmp, "old"), "a finished overwrite left folders"
     for i in range(n):
         seed = i + 1
         if overwrite and not dest.exists():   # a complete previous asset to overwrite
             r = subprocess.run([sys.executable, str(driver), str(dest), str(size), str(100 + i), "0"],
                                capture_output=True, text=True, env=env(), cwd=ROOT, timeout=300)
             assert r.returncode == 0, r.stderr
+        previous = _seed_of(read_asset(dest)) if overwrite else None
+        tmps_before = set(_leftovers(tmp, "tmp"))
         proc = subprocess.Popen([sys.executable, str(driver), str(dest), str(size), str(seed),
                                  "1" if overwrite else "0"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                 text=True, env=env(), cwd=ROOT)
@@ -274,45 +301,82 @@ def kill_during_write(tmp: pathlib.Path, n: int, size: int, rng, overwrite: bool
         if not finished:
             os.kill(proc.pid, signal.SIGKILL)
         proc.wait()
+        err = proc.stderr.read()
         proc.stdout.close()
         proc.stderr.close()
         elapsed = time.perf_counter() - t_start
+        what = f"kill {i + 1} after {elapsed:.3f} s" if not finished else f"write {i + 1} (finished)"
         stats["finished" if finished else "kills"] += 1
+        if finished:
+            assert proc.returncode == 0, err[-2000:]
+        # nothing but the destination and the writer's hidden folders beside it
+        stray = [p.name for p in tmp.iterdir() if p.name not in expected_names
+                 and not p.name.startswith((".big.nbtf.tmp-", ".big.nbtf.old-"))]
+        assert not stray, f"{what} left {stray}"
+        new_tmps = set(_leftovers(tmp, "tmp")) - tmps_before
+        assert len(new_tmps) <= (0 if finished else 1), f"{what} left temp folders {sorted(new_tmps)}"
+        olds = _leftovers(tmp, "old")
+        assert not (finished and olds), f"{what} left the moved-aside asset {olds}"
+        assert len(olds) <= 1, f"{what}: {olds}"
         if not dest.exists():
             stats["absent"] += 1
-            # documented: with overwrite, between moving the old asset aside and the new one in, none is there
-            stats["absent_after_overwrite"] += int(overwrite)
-        else:
+            if overwrite:
+                # documented: between moving the old asset aside and the new one in, NAME is absent and
+                # .NAME.old-* holds the previous asset; the next write puts it back
+                stats["absent_after_overwrite"] += 1
+                assert olds, f"{what}: the previous asset is gone (no {dest.name}, no .{dest.name}.old-*)"
+                recover_leftovers(dest)
+                assert dest.exists(), f"{what}: recover_leftovers did not put the previous asset back"
+                stats["recovered_old"] += 1
+        if dest.exists():
             try:
                 a = read_asset(dest)
             except AssetError as exc:
-                raise AssertionError(f"kill after {elapsed:.3f} s left a half asset: {exc}") from None
-            got = int(round(float(np.median(a.latents))))
+                raise AssertionError(f"{what} left a half asset: {exc}") from None
+            got = _seed_of(a)
             assert a.latents.shape == (size, size, 12)
             if got == seed:
                 stats["complete_new"] += 1
             else:
+                assert overwrite, f"{what}: a new destination holds another write's asset ({got})"
+                assert got == previous, f"{what}: holds asset {got}, neither the new {seed} nor the old {previous}"
                 stats["complete_old"] += 1
-                assert overwrite, "a new destination holds another write's asset"
             if not overwrite:
                 import shutil
                 shutil.rmtree(dest)
-        stats["leftover_tmp"] = len(list(tmp.glob(".big.nbtf.*")))
+        stats["leftover_tmp"] = len(_leftovers(tmp, "tmp"))
         if log:
-            log(f"write kill {i + 1} after {elapsed:.3f} s: {'present' if dest.exists() else 'absent'}")
+            log(f"write {what}: {'present' if dest.exists() else 'absent'}")
     stats["write_seconds"] = total
     return stats
 
 
-def test_kill_during_write_asset_never_leaves_a_half_asset(tmp_path):
+def _check_cleanup(tmp: pathlib.Path, monkeypatch, overwrite: bool) -> None:
+    """What the kills left, the next write's ``recover_leftovers`` removes once it is stale; the asset stays."""
+    import trainer.asset as asset_mod
+    monkeypatch.setattr(asset_mod, "STALE_TMP_SECONDS", -1.0)   # every temp folder counts as stale now
+    asset_mod.recover_leftovers(tmp / "big.nbtf")
+    assert not _leftovers(tmp, "tmp") and not _leftovers(tmp, "old")
+    if overwrite:
+        asset_mod.read_asset(tmp / "big.nbtf")
+
+
+def test_kill_during_write_asset_never_leaves_a_half_asset(tmp_path, monkeypatch):
     stats = kill_during_write(tmp_path, n=6, size=256, rng=np.random.default_rng(0))
     assert stats["kills"] + stats["finished"] == 6
     assert stats["kills"] >= 3
+    assert stats["complete_old"] == 0 and stats["leftover_tmp"] <= stats["kills"]
+    _check_cleanup(tmp_path, monkeypatch, overwrite=False)
 
 
-def test_kill_during_overwrite_keeps_old_or_new(tmp_path):
+def test_kill_during_overwrite_keeps_old_or_new(tmp_path, monkeypatch):
+    """With ``overwrite=True`` every kill leaves the old or the new asset readable (after the recovery the
+    next write does); a writer that deletes the old asset before the new one is in fails here."""
     stats = kill_during_write(tmp_path, n=4, size=256, rng=np.random.default_rng(1), overwrite=True)
     assert stats["kills"] >= 2
+    assert stats["complete_new"] + stats["complete_old"] == 4    # after recovery: always one of the two
+    assert stats["leftover_tmp"] <= stats["kills"]
+    _check_cleanup(tmp_path, monkeypatch, overwrite=True)
 
 
 # -- the add-on's runner against a real trainer ------------------------------------------------------------
