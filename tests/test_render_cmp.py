@@ -26,13 +26,15 @@ def run(cmd, **kw):
 
 @pytest.fixture(scope="module")
 def small(tmp_path_factory):
-    """A tiny synthetic fabric with a PCA and a neural asset."""
+    """A tiny synthetic fabric with a PCA and a neural asset. The neural fit has a step budget (500 steps, 100
+    lobe steps; about 10 s here), not a time budget, so its error, and the ordering
+    ``test_render_cmp_writes_images_errors_sheet_and_report`` asserts, is the same on every machine."""
     d = tmp_path_factory.mktemp("cmp")
     src = d / "src"
     assert run([PY, "-m", "trainer", "synth", str(src), "--size", "8", "--sampling", "ubo2014:every=8"]).returncode == 0
     for name, extra in (("pca4", ["--method", "pca", "--latent", "4"]),
                         ("n4", ["--method", "neural", "--latent", "4", "--layers", "2", "--width", "16",
-                                "--max-minutes", "0.05"])):
+                                "--max-steps", "500", "--lobe-steps", "100", "--max-minutes", "3"])):
         r = run([PY, "-m", "trainer", "fit", str(src), str(d / f"{name}.nbtf"), *extra, "--holdout", "0.2"])
         assert r.returncode == 0, r.stderr
     return d
@@ -43,7 +45,15 @@ def cmp_cmd(small, out, *extra):
             "--asset", str(small / "n4.nbtf"), "--samples", "2", "--resolution", "48x36", "--out", str(out), *extra]
 
 
+def _mean_luminance(path: pathlib.Path, mask) -> float:
+    rgb = render_cmp_module().read_rgba(path)[..., :3]
+    return float((rgb @ [0.2126, 0.7152, 0.0722])[mask].mean())
+
+
 def test_render_cmp_writes_images_errors_sheet_and_report(small, tmp_path):
+    """The README's ordering (neural below PCA below Lambert in RMSE, at equal latents) on the tiny fabric, with
+    no render black: measured RMSE neural 0.177, PCA 0.180, Lambert 0.202; mean luminance of each render within
+    a factor 2 of the reference's."""
     out = tmp_path / "out"
     r = run(cmp_cmd(small, out))
     assert r.returncode == 0, r.stderr[-2000:]
@@ -63,6 +73,14 @@ def test_render_cmp_writes_images_errors_sheet_and_report(small, tmp_path):
             assert 0.0 <= x["rmse"] < 10.0
             assert x["seconds"] > 0 and x["seconds_per_sample"] > 0
     assert rep["reference_pixels"] > 0.3 * 48 * 36
+    assert by["neural"]["rmse"] < by["pca"]["rmse"] < by["lambert"]["rmse"], {m: by[m]["rmse"] for m in by
+                                                                              if m != "reference"}
+    mask = render_cmp_module().read_rgba(out / by["reference"]["exr"])[..., 3] > 0.5   # render_cmp's mask
+    ref = _mean_luminance(out / by["reference"]["exr"], mask)
+    assert ref > 0.05
+    for x in rep["renders"]:
+        lum = _mean_luminance(out / x["exr"], mask)
+        assert 0.5 * ref < lum < 2.0 * ref, f"{x['method']}: mean luminance {lum:.4f}, reference {ref:.4f}"
     for f in ("contact_sheet.png", "pareto.png", "report.md"):
         assert (out / f).stat().st_size > 0
     md = (out / "report.md").read_text()
