@@ -1,7 +1,8 @@
 """Security: no unsafe deserialization or shells in the code, asset files confined, manifests validated,
 hostile names never reach generated OSL or Blender data raw.
 
-The code scans parse every ``.py`` file of the repository (not .venv) with ``ast`` and look at calls,
+The code scan parses every ``.py`` file of the repository (not .venv) with ``ast``, resolves import aliases,
+from-imports and ``getattr`` with constant names, and looks at references and calls (docs/reliability.md, 5),
 so text inside strings and comments (like this docstring) does not count.
 """
 
@@ -39,16 +40,6 @@ def _sources() -> list[pathlib.Path]:
     return sorted(out)
 
 
-def _dotted(node) -> str:
-    parts = []
-    while isinstance(node, ast.Attribute):
-        parts.append(node.attr)
-        node = node.value
-    if isinstance(node, ast.Name):
-        parts.append(node.id)
-    return ".".join(reversed(parts))
-
-
 def _kw(call: ast.Call, name: str):
     for k in call.keywords:
         if k.arg == name:
@@ -60,45 +51,171 @@ def _is_true(node) -> bool:
     return isinstance(node, ast.Constant) and node.value is True
 
 
+# Modules whose loaders run code from the data they read: importing them at all is a violation.
+PICKLE_MODULES = {"pickle", "cPickle", "_pickle", "dill", "shelve", "marshal", "cloudpickle", "joblib"}
+# Functions that are unsafe whatever their arguments: any reference to them (called or not) is a violation.
+ALWAYS_UNSAFE = {"os.system": "runs a shell", "os.popen": "runs a shell", "subprocess.getoutput": "runs a shell",
+                 "subprocess.getstatusoutput": "runs a shell", "pty.spawn": "replaces the process",
+                 "os.posix_spawn": "replaces the process", "os.posix_spawnp": "replaces the process",
+                 "builtins.eval": "builtin eval", "builtins.exec": "builtin exec"}
+ALWAYS_UNSAFE_PREFIXES = {"os.exec": "replaces the process", "os.spawn": "replaces the process"}
+# Functions safe only with the right arguments: checked where called; a reference to them that is not a
+# direct call (``f = torch.load``, ``getattr(torch, "load")``) hides the arguments and is a violation.
+CHECKED_CALLS = {"torch.load", "torch.serialization.load", "numpy.load", "yaml.load"}
 SUBPROCESS_CALLS = {"run", "Popen", "call", "check_call", "check_output"}
 
 
-def _violations(path: pathlib.Path) -> list[str]:
-    tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
-    found = []
-    rel = path.relative_to(ROOT) if path.is_relative_to(ROOT) else path
-    for node in ast.walk(tree):
-        if isinstance(node, (ast.Import, ast.ImportFrom)):
-            names = [a.name for a in node.names] + ([node.module] if isinstance(node, ast.ImportFrom) else [])
-            for n in names:
-                if n and n.split(".")[0] in ("pickle", "cPickle", "dill", "shelve", "marshal", "cloudpickle"):
-                    found.append(f"{rel}:{node.lineno}: imports {n}")
-        if not isinstance(node, ast.Call):
-            continue
-        name = _dotted(node.func)
-        last = name.rsplit(".", 1)[-1]
-        where = f"{rel}:{node.lineno}: {name}("
-        if isinstance(node.func, ast.Name) and node.func.id in ("eval", "exec"):
-            found.append(where + " builtin")
-        if name in ("os.system", "os.popen", "subprocess.getoutput", "subprocess.getstatusoutput", "pty.spawn") \
-                or name.startswith("os.exec") or name.startswith("os.spawn"):
-            found.append(where + " runs a shell / replaces the process")
-        if _is_true(_kw(node, "shell")):
-            found.append(where + " shell=True")
-        if last == "load" and name.split(".")[0] == "torch":
-            if not _is_true(_kw(node, "weights_only")):
-                found.append(where + " without weights_only=True")
-        if last in ("load", "loads") and name.split(".")[0] in ("pickle", "dill", "marshal"):
-            found.append(where + " unpickles")
+def _unsafe(qualified: str) -> str | None:
+    """Why the fully qualified name ``qualified`` may never be referenced, or None."""
+    if qualified.split(".")[0] in PICKLE_MODULES:
+        return "unpickles"
+    if qualified in ALWAYS_UNSAFE:
+        return ALWAYS_UNSAFE[qualified]
+    for prefix, why in ALWAYS_UNSAFE_PREFIXES.items():
+        if qualified.startswith(prefix):
+            return why
+    return None
+
+
+class _Scanner(ast.NodeVisitor):
+    """Resolves every name to what it was imported as, then checks references and calls.
+
+    Resolution: ``import torch as T`` binds ``T`` -> ``torch``; ``import os.path`` binds ``os`` -> ``os``;
+    ``from torch import load as L`` binds ``L`` -> ``torch.load``; the builtins ``eval``/``exec``/
+    ``getattr``/``__import__`` resolve to ``builtins.*`` unless the module rebinds them. An expression
+    resolves when it is such a name followed by attributes (``T.serialization.load``), ``getattr(X, "a")``
+    with a constant string (-> ``X.a``), or ``__import__("m")`` / ``importlib.import_module("m")`` with a
+    constant string (-> ``m``). Bindings are per module, not per scope (an over-approximation).
+    """
+
+    BUILTINS = {"eval", "exec", "getattr", "__import__"}
+
+    def __init__(self, rel):
+        self.rel = rel
+        self.aliases: dict[str, str] = {}
+        self.found: list[str] = []
+
+    def report(self, node, what: str) -> None:
+        self.found.append(f"{self.rel}:{getattr(node, 'lineno', 0)}: {what}")
+
+    # -- bindings ---------------------------------------------------------------------------------
+    def collect(self, tree) -> None:
+        rebound = set()
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Import):
+                for a in node.names:
+                    if a.asname:
+                        self.aliases[a.asname] = a.name
+                    else:
+                        top = a.name.split(".")[0]
+                        self.aliases[top] = top
+            elif isinstance(node, ast.ImportFrom) and node.module and not node.level:
+                for a in node.names:
+                    if a.name != "*":
+                        self.aliases[a.asname or a.name] = f"{node.module}.{a.name}"
+            elif isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+                rebound.add(node.name)
+            elif isinstance(node, ast.Name) and isinstance(node.ctx, ast.Store):
+                rebound.add(node.id)
+        for b in self.BUILTINS - rebound - set(self.aliases):
+            self.aliases[b] = f"builtins.{b}"
+
+    def resolve(self, node) -> str | None:
+        """The fully qualified name ``node`` refers to, or None."""
+        if isinstance(node, ast.Name):   # a name never imported stands for itself (``torch`` -> ``torch``)
+            return self.aliases.get(node.id, node.id)
+        if isinstance(node, ast.Attribute):
+            base = self.resolve(node.value)
+            return f"{base}.{node.attr}" if base else None
+        if isinstance(node, ast.Call):
+            f = self.resolve(node.func)
+            const = (node.args[1] if f == "builtins.getattr" and len(node.args) >= 2 else
+                     node.args[0] if f in ("builtins.__import__", "importlib.import_module") and node.args else None)
+            if not (isinstance(const, ast.Constant) and isinstance(const.value, str)):
+                return None
+            if f == "builtins.getattr":
+                base = self.resolve(node.args[0])
+                return f"{base}.{const.value}" if base else None
+            return const.value
+        return None
+
+    # -- checks -----------------------------------------------------------------------------------
+    def visit_Import(self, node):
+        for a in node.names:
+            if a.name.split(".")[0] in PICKLE_MODULES:
+                self.report(node, f"imports {a.name}")
+
+    def visit_ImportFrom(self, node):
+        mod = node.module or ""
+        if not node.level and mod.split(".")[0] in PICKLE_MODULES:
+            self.report(node, f"imports from {mod}")
+        for a in node.names:
+            q = f"{mod}.{a.name}"
+            if not node.level and a.name == "*" and mod.split(".")[0] in {"os", "subprocess", "pty", "torch",
+                                                                          "numpy", "yaml", "builtins"}:
+                self.report(node, f"from {mod} import * (hides what is called)")
+            elif not node.level and _unsafe(q):
+                self.report(node, f"imports {q} ({_unsafe(q)})")
+
+    def _reference(self, node, qualified: str, called: bool) -> None:
+        why = _unsafe(qualified)
+        if why:
+            self.report(node, f"{qualified} ({why})")
+        elif qualified in CHECKED_CALLS and not called:
+            self.report(node, f"{qualified} referenced, not called: its arguments cannot be checked")
+
+    def visit_Name(self, node):
+        q = self.resolve(node)
+        if q and isinstance(node.ctx, ast.Load):
+            self._reference(node, q, called=False)
+
+    def visit_Attribute(self, node):
+        q = self.resolve(node)
+        if q and isinstance(node.ctx, ast.Load):
+            self._reference(node, q, called=False)
+        else:
+            self.generic_visit(node)
+
+    def visit_Call(self, node):
+        q = self.resolve(node.func)
+        where = f"{q or ast.unparse(node.func)}("
+        if q:
+            self._reference(node, q, called=True)
+            if isinstance(node.func, ast.Call):          # getattr(os, "system")(...): look inside too
+                self.visit(node.func)
+        else:
+            self.visit(node.func)
+        if q in ("builtins.getattr", "builtins.__import__", "importlib.import_module"):
+            target = self.resolve(node)
+            if target:
+                self._reference(node, target, called=False)
+        if q in ("torch.load", "torch.serialization.load") and not _is_true(_kw(node, "weights_only")):
+            self.report(node, where + " without weights_only=True")
+        if q == "yaml.load" and _kw(node, "Loader") is None:
+            self.report(node, where + " yaml.load without a Loader")
         if _is_true(_kw(node, "allow_pickle")):
-            found.append(where + " allow_pickle=True")
-        if last == "load" and name.split(".")[0] == "yaml" and _kw(node, "Loader") is None:
-            found.append(where + " yaml.load without a Loader")
-        if name.startswith("subprocess.") and last in SUBPROCESS_CALLS and node.args:
-            first = node.args[0]
-            if isinstance(first, (ast.Constant, ast.JoinedStr, ast.BinOp)):
-                found.append(where + " command given as a string, not an argument list")
-    return found
+            self.report(node, where + " allow_pickle=True")
+        if _is_true(_kw(node, "shell")):
+            self.report(node, where + " shell=True")
+        if q and q.startswith("subprocess.") and q.rsplit(".", 1)[-1] in SUBPROCESS_CALLS and node.args:
+            if isinstance(node.args[0], (ast.Constant, ast.JoinedStr, ast.BinOp)):
+                self.report(node, where + " command given as a string, not an argument list")
+        for a in [*node.args, *node.keywords]:
+            self.visit(a)
+
+
+def scan_source(text: str, rel="<source>") -> list[str]:
+    """The violations in Python source ``text`` (see docs/reliability.md, section 5)."""
+    tree = ast.parse(text, filename=str(rel))
+    sc = _Scanner(rel)
+    sc.collect(tree)
+    sc.visit(tree)
+    return list(dict.fromkeys(sc.found))
+
+
+def _violations(path: pathlib.Path) -> list[str]:
+    rel = path.relative_to(ROOT) if path.is_relative_to(ROOT) else path
+    return scan_source(path.read_text(encoding="utf-8"), rel)
 
 
 def test_scan_covers_the_project():
@@ -127,6 +244,56 @@ def test_scanner_catches_what_it_looks_for(tmp_path):
     ok.write_text("torch.load('x', weights_only=True)\nmodel.eval()\nsubprocess.run(['ls'])\n"
                   "np.load('x', allow_pickle=False)\n")
     assert _violations(ok) == []
+
+
+ALIASED = {
+    # import aliases and from-imports
+    "import torch as T\nT.load('x')": "torch.load( without weights_only=True",
+    "from torch import load\nload('x')": "torch.load( without weights_only=True",
+    "from torch import load as L\nL('x', weights_only=False)": "torch.load( without weights_only=True",
+    "import torch.serialization as ts\nts.load('x')": "torch.serialization.load( without",
+    "import os as o\no.system('ls')": "os.system (runs a shell)",
+    "from os import system\nsystem('ls')": "imports os.system (runs a shell)",
+    "from os import popen as p\np('ls')": "os.popen (runs a shell)",
+    "from os import execv\nexecv('/bin/sh', ['sh'])": "os.execv (replaces the process)",
+    "import subprocess as sp\nsp.run('ls')": "subprocess.run( command given as a string",
+    "from subprocess import check_output as co\nco(f'ls {x}')": "subprocess.check_output( command given",
+    "from subprocess import getoutput\ngetoutput('ls')": "subprocess.getoutput (runs a shell)",
+    "import pickle as pk": "imports pickle",
+    "from pickle import loads": "imports from pickle",
+    "import numpy as n\nn.load('x', allow_pickle=True)": "allow_pickle=True",
+    "import yaml as y\ny.load(s)": "yaml.load without a Loader",
+    "import builtins\nbuiltins.eval('1')": "builtins.eval (builtin eval)",
+    "from builtins import exec as run_it\nrun_it('1')": "builtins.exec (builtin exec)",
+    # getattr with a constant name, __import__ / import_module with a constant module
+    "import os\ngetattr(os, 'system')('ls')": "os.system (runs a shell)",
+    "import os as o\nf = getattr(o, 'popen')": "os.popen (runs a shell)",
+    "import torch\ngetattr(torch, 'load')('x', weights_only=True)": "torch.load referenced, not called",
+    "getattr(__import__('os'), 'system')('ls')": "os.system (runs a shell)",
+    "import importlib\nimportlib.import_module('pickle').loads(b'')": "pickle.loads (unpickles)",
+    "__import__('marshal')": "marshal (unpickles)",
+    "import builtins\ngetattr(builtins, 'eval')('1')": "builtins.eval (builtin eval)",
+    # references that hide the arguments, star imports
+    "import torch\nf = torch.load": "torch.load referenced, not called",
+    "f = eval": "builtins.eval (builtin eval)",
+    "from os import *": "from os import * (hides what is called)",
+}
+
+
+@pytest.mark.parametrize("code", list(ALIASED), ids=lambda c: c.replace("\n", "; ")[:40])
+def test_scanner_resolves_aliases_from_imports_and_getattr(code):
+    found = scan_source(code)
+    assert any(ALIASED[code] in f for f in found), found
+
+
+def test_scanner_leaves_safe_code_alone():
+    safe = ("import torch as T\nT.load('x', weights_only=True)\n"
+            "from torch import load\nload('x', weights_only=True)\n"
+            "import os\nos.path.join('a', 'b')\ngetattr(os, 'getcwd')()\ngetattr(os, name)\n"
+            "import subprocess as sp\nsp.run(['ls'], check=True)\nrun = sp.run\n"
+            "import numpy as np\nnp.load('x.npz', allow_pickle=False)\nmodel.eval()\nx.system('ls')\n"
+            "def eval(x):\n    return x\neval(1)\nfrom . import pickle_free\nimport json\njson.load(f)\n")
+    assert scan_source(safe) == []
 
 
 # -- asset folders ---------------------------------------------------------------------------------
@@ -272,12 +439,6 @@ json_values = st.recursive(
     max_leaves=8)
 
 
-def KNOWN_BUG_CHANNELS(path, value) -> bool:  # noqa: N802
-    in_channels = "channels" in path
-    return in_channels and (isinstance(value, (list, dict)) or (isinstance(value, list)
-                                                              and any(isinstance(v, (list, dict)) for v in value)))
-
-
 def test_non_string_channel_name_is_an_asset_error(written, tmp_path):
     p = _copy_with_manifest(written["neural"], tmp_path / "c.nbtf",
                             lambda m: m["files"]["latents"][0].__setitem__("channels", [[], "G", "B", "A"]))
@@ -296,9 +457,12 @@ def test_any_manifest_value_gives_an_asset_or_an_asset_error(written, tmp_path, 
     man = json.loads((src / MANIFEST).read_text())
     path = data.draw(st.sampled_from(_paths(man)))
     value = data.draw(json_values)
-    if KNOWN_BUG_CHANNELS(path, value):
-        return   # see test_non_string_channel_name_is_an_asset_error
-    dst = tmp_path / "h.nbtf"
+    _read_edited(src, man, path, value, tmp_path / "h.nbtf")
+
+
+def _read_edited(src, man, path, value, dst) -> None:
+    """The asset ``src`` with the manifest value at ``path`` replaced by ``value``: it reads and validates,
+    or raises AssetError, never another exception."""
     edited = copy.deepcopy(man)
     _set(path)(edited, value)
     _copy_with_manifest(src, dst, lambda m: (m.clear(), m.update(edited)))
@@ -308,6 +472,21 @@ def test_any_manifest_value_gives_an_asset_or_an_asset_error(written, tmp_path, 
         return
     asset.validate()
     assert asset.method in ("neural", "pca")
+
+
+@settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture,
+                                                                 HealthCheck.too_slow])
+@given(data=st.data())
+def test_any_channels_value_gives_an_asset_or_an_asset_error(written, tmp_path, data):
+    """The shapes an exclusion once skipped (lists and objects, nested, as a map group's ``channels`` or one of
+    its names), drawn on purpose: only ``channels`` paths, values mostly lists and objects."""
+    method = data.draw(st.sampled_from(["neural", "pca"]))
+    src = written[method]
+    man = json.loads((src / MANIFEST).read_text())
+    path = data.draw(st.sampled_from([p for p in _paths(man) if "channels" in p]))
+    value = data.draw(st.lists(json_values, max_size=5) | st.dictionaries(st.text(max_size=4), json_values,
+                                                                           max_size=3) | json_values)
+    _read_edited(src, man, path, value, tmp_path / "h.nbtf")
 
 
 # -- names that reach OSL and Blender data -----------------------------------------------------------
