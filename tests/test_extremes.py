@@ -148,8 +148,37 @@ def test_extreme_directions_numpy_and_torch(hidden, act):
     check_values(x, wi, wo, f"numpy {hidden}")
     above = (wi[:, 2] > 1e-3) & (wo[:, 2] > 1e-3)
     assert np.all(x[above] > 0.0)   # not vacuous: above the horizon the values are positive
-    # exactly at 90 degrees (z = 6e-17) and at 89.99: finite and continuous with the grazing values
     assert_torch_agrees(asset, ty, tx, wi, wo, f"torch {hidden}")
+    # exactly at 90 degrees (z = 6e-17) and at 89.99: finite and continuous with the grazing values
+    assert_continuous_to_the_horizon(asset, f"{hidden}")
+
+
+GRAZING = (89.0, 89.9, 89.99, 89.999, 90.0)
+# Continuity bound: between two grazing angles the value may change by at most SLOPE per degree of their
+# difference, relative to its value at 89 degrees, plus FLOOR (float32 rounding). Measured with the decoders
+# above: at most 5.1e-3 per degree, shrinking linearly (89.999 -> 90: 5e-6 of the value).
+CONTINUITY_SLOPE = 0.02
+CONTINUITY_FLOOR = {"numpy": 1e-6, "torch": 1e-5}
+
+
+def assert_continuous_to_the_horizon(asset: Asset, what: str) -> None:
+    """Light, view or both tilted through 89, 89.9, 89.99, 89.999 and 90 degrees (cos(pi/2) = 6e-17 > 0, on the
+    horizon, not below it): the value stays positive and changes by at most CONTINUITY_SLOPE per degree, so
+    nothing is cut off or jumps at the horizon, in the numpy and the torch path."""
+    th = np.array(GRAZING)
+    n = len(th)
+    for which in ("light", "view", "both"):
+        wi = np.array([direction(t if which != "view" else 45.0, 30.0) for t in th])
+        wo = np.array([direction(t if which != "light" else 45.0, -120.0) for t in th])
+        for texel in ((0, 0), (1, 2), (3, 3)):
+            ty, tx = np.full(n, texel[0]), np.full(n, texel[1])
+            for path, x in (("numpy", reconstruct(asset, ty, tx, wi, wo).astype(np.float64)),
+                            ("torch", torch_path(asset, ty, tx, wi, wo)[1])):
+                tag = f"{what} {path} {which} grazing, texel {texel}"
+                assert np.all(np.isfinite(x)) and np.all(x > 0), f"{tag}: {x.tolist()}"
+                step = np.abs(np.diff(x, axis=0))                           # (n - 1, 3)
+                bound = (CONTINUITY_SLOPE * np.diff(th)[:, None] + CONTINUITY_FLOOR[path]) * x[0]
+                assert np.all(step <= bound), f"{tag}: steps {step.max(axis=1).tolist()} > {bound.min(axis=1)}"
 
 
 def test_extreme_directions_pca():
@@ -185,14 +214,27 @@ def test_half_float_latents_numpy_and_torch(hidden, act):
 
 
 def test_half_float_latents_survive_the_asset_round_trip(tmp_path):
+    """Every half-limit value (+-65504, the smallest subnormal 2^-24, the smallest normal 2^-14, 0, -0) is
+    exactly representable in half float, so the round trip is exact, sign of zero included, whether the
+    writer picks half or float. Values that are not representable come back within half's own rounding
+    (2^-11 relative, 2^-25 absolute for subnormals), not merely within the map tolerance the manifest states
+    (1e-3 of the value range: 131 here)."""
     lat = half_limit_latents(5)
     asset = neural_asset(lat, random_decoder(5, (8,), seed=4))
     back = read_asset(write_asset(asset, tmp_path / "h.nbtf"))
-    # +-65504 are exactly representable in half; subnormals need float: the writer must keep them exactly
-    # or within its stated map tolerance (1e-3 of the value range)
-    tol = 1e-3 * 2 * HALF_MAX
-    assert np.all(np.isfinite(back.latents)) and np.max(np.abs(back.latents - lat)) <= tol
-    assert np.array_equal(back.latents[:2], lat[:2])
+    assert back.latents.dtype == np.float32
+    assert np.array_equal(back.latents, lat) and np.array_equal(np.signbit(back.latents), np.signbit(lat))
+    # the same range with values between: half (its error is within the stated tolerance), to half's rounding
+    rng = np.random.default_rng(8)
+    mixed = lat.copy()
+    mixed[2] = (rng.choice([-1.0, 1.0], mixed[2].shape) * 10.0 ** rng.uniform(-7, 4.8, mixed[2].shape))
+    mixed[3, :, 1:] = rng.uniform(-3.0, 3.0, mixed[3, :, 1:].shape)
+    mixed = mixed.astype(np.float32)
+    path = write_asset(neural_asset(mixed, random_decoder(5, (8,), seed=4)), tmp_path / "m.nbtf")
+    got = read_asset(path).latents.astype(np.float64)
+    err = np.abs(got - mixed)
+    assert np.all(err <= np.abs(mixed.astype(np.float64)) * 2.0 ** -11 + 2.0 ** -25), float(err.max())
+    assert np.any(err > 0)   # not vacuous: these went through half float
 
 
 # -- degenerate texels through preprocess -> fit -> reconstruction ------------------------------------
