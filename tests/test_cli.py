@@ -57,22 +57,60 @@ def test_convert_round_trip_with_crop(synth_folder, tmp_path, fmt, rtol):
     np.testing.assert_allclose(values, src, rtol=rtol, atol=rtol * float(src.max()))
 
 
-def test_errors_are_one_line_without_traceback(tmp_path):
+def _one_error_line(stderr: str) -> str:
+    """``stderr`` is exactly one line, ``error: ...``: returns it."""
+    lines = stderr.splitlines()
+    assert len(lines) == 1 and stderr.endswith("\n") and stderr.count("\n") == 1, stderr
+    assert lines[0].startswith("error: ") and "Traceback" not in stderr, stderr
+    return lines[0]
+
+
+def test_errors_are_one_line_without_traceback(tmp_path, capsys):
     bad = tmp_path / "broken.btf"
     bad.write_bytes(b"!DFMF08FCR" + b"\x01\x02")
     r = subprocess.run([sys.executable, "-m", "trainer", "info", str(bad)], capture_output=True, text=True,
                        timeout=60)
     assert r.returncode == 2
-    assert "Traceback" not in r.stderr
-    assert "broken.btf" in r.stderr and r.stderr.startswith("error: ")
+    assert "broken.btf" in _one_error_line(r.stderr)
+    capsys.readouterr()
     (tmp_path / "empty.btf").write_bytes(b"")
     assert run(["info", str(tmp_path / "empty.btf")]) == 2
+    assert "empty.btf" in _one_error_line(capsys.readouterr().err)
     assert run(["info", str(tmp_path / "missing")]) == 2
+    assert "missing" in _one_error_line(capsys.readouterr().err)
 
 
-def test_bad_options_are_user_errors(synth_folder, tmp_path):
-    assert run(["convert", str(synth_folder), str(tmp_path / "x"), "--crop", "0,0,99,1"]) == 2
-    assert run(["convert", str(synth_folder), str(tmp_path / "x"), "--crop", "a,b"]) == 2
-    assert run(["synth", str(tmp_path / "y"), "--material", "velvet", "--size", "4"]) == 2
-    assert run(["synth", str(tmp_path / "y"), "--sampling", "dome9", "--size", "4"]) == 2
+@pytest.mark.parametrize("argv,needle", [
+    (["fit"], "required: src, out"),
+    (["fit", "a", "b", "--latent", "x"], "--latent: invalid int value"),
+    (["synth", "o", "--size"], "--size: expected one argument"),
+    (["synth", "o", "--format", "tiff"], "--format: invalid choice"),
+    (["nosuch"], "invalid choice: 'nosuch'"),
+    ([], "required: COMMAND"),
+    (["info", "x", "--bogus"], "unrecognized arguments: --bogus"),
+])
+def test_option_errors_are_one_line_not_the_usage(argv, needle, capsys):
+    """argparse's own errors (unknown option, bad value, missing argument) are one line ``error: ...`` and
+    exit status 2, like every other user error, not the usage text."""
+    assert run(argv) == 2
+    out = capsys.readouterr()
+    line = _one_error_line(out.err)
+    assert needle in line and "usage:" not in out.err and out.out == ""
+
+
+def test_option_error_from_the_command_line(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "trainer", "fit", str(tmp_path), "out.nbtf", "--max-steps", "many"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and r.stdout == ""
+    assert "--max-steps: invalid int value: 'many'" in _one_error_line(r.stderr)
+
+
+def test_bad_options_are_user_errors(synth_folder, tmp_path, capsys):
+    for argv in (["convert", str(synth_folder), str(tmp_path / "x"), "--crop", "0,0,99,1"],
+                 ["convert", str(synth_folder), str(tmp_path / "x"), "--crop", "a,b"],
+                 ["synth", str(tmp_path / "y"), "--material", "velvet", "--size", "4"],
+                 ["synth", str(tmp_path / "y"), "--sampling", "dome9", "--size", "4"]):
+        capsys.readouterr()
+        assert run(argv) == 2, argv
+        _one_error_line(capsys.readouterr().err)
     assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()

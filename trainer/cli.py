@@ -1,7 +1,8 @@
 """``python -m trainer``: synthesize, inspect, convert, fit, evaluate, export.
 
 Human progress goes to stderr; ``--json`` prints one JSON document on stdout.
-Every user error is an ``NBTFError``: printed as one line, exit status 2, no traceback.
+Every user error is an ``NBTFError``: printed as one line, exit status 2, no traceback; so is an option
+error from argparse (``error: python -m trainer fit: argument --latent: invalid int value: 'x' ...``).
 """
 
 from __future__ import annotations
@@ -100,8 +101,22 @@ def cmd_convert(args) -> int:
     return 0
 
 
+class OptionError(Exception):
+    """A command-line option error (unknown option, bad value, missing argument) from argparse."""
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse, except that an option error is one line ``error: ...`` (exit status 2), not the usage text.
+
+    The sub-command parsers (``add_parser``) are of this class too: argparse makes them ``type(parent)``.
+    """
+
+    def error(self, message: str):
+        raise OptionError(f"{self.prog}: {' '.join(str(message).split())} (see {self.prog} --help)")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m trainer",
+    p = Parser(prog="python -m trainer",
                                 description="Neural BTF trainer: synthesize, inspect, convert, fit, evaluate, export.")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
@@ -142,7 +157,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 def run(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except OptionError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_USER_ERROR
     try:
         return int(args.func(args) or 0)
     except NBTFError as exc:
