@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup demo test lint bench clean
+.PHONY: setup demo test lint bench extension clean
 
 setup: $(STAMP)
 
@@ -30,6 +30,15 @@ bench: setup
 	$(PY) benchmarks/bench_neural.py
 	$(PY) benchmarks/bench_render.py --resolution 64 --samples 4 36 --repeats 2
 	$(PY) benchmarks/sweep.py --minutes 1.0
+
+# The installable extension zip, dist/neural_btf-VERSION.zip, built with Blender's own tool (the bpy module's
+# copy of blender_ext.py); dist/ is created first, which the tool does not do.
+BLENDER_EXT = $(PY) -c "import os, bpy; print(os.path.join(bpy.utils.resource_path('LOCAL'), 'scripts', \
+	'addons_core', 'bl_pkg', 'cli', 'blender_ext.py'))"
+
+extension: setup
+	mkdir -p dist
+	$(PY) "$$($(BLENDER_EXT))" build --source-dir . --output-dir dist
 
 clean:
 	rm -rf demo_out build dist *.egg-info

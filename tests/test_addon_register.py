@@ -278,6 +278,30 @@ def test_extension_zip_builds_with_blenders_tool(tmp_path):
         assert not any(n.startswith(forbidden) or f"/{forbidden}" in n for n in names), forbidden
 
 
+def test_make_extension_builds_on_a_fresh_copy(tmp_path):
+    """``make extension`` (the README's command) on a copy of the tracked files, which has no dist/ (Blender's
+    tool does not create it); the venv's setup step is skipped (``-o``), the interpreter is this one."""
+    import shutil
+    if shutil.which("make") is None or shutil.which("git") is None:
+        pytest.skip("needs make and git")
+    files = subprocess.run(["git", "ls-files", "-z"], cwd=ROOT, capture_output=True, check=True).stdout
+    copy = tmp_path / "clone"
+    for rel in filter(None, files.decode().split("\0")):
+        if (ROOT / rel).is_file():
+            (copy / rel).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(ROOT / rel, copy / rel)
+    (copy / "render_cmp_cache" / "x").mkdir(parents=True)      # a comparison run's cache: not packaged
+    (copy / "render_cmp_cache" / "x" / "big.exr").write_bytes(b"0" * 1000)
+    assert not (copy / "dist").exists()
+    r = subprocess.run(["make", "-o", ".venv/.installed", "extension", f"PY={sys.executable}"], cwd=copy,
+                       capture_output=True, text=True, timeout=180)
+    assert r.returncode == 0, r.stdout + r.stderr
+    zips = list((copy / "dist").glob("neural_btf-*.zip"))
+    assert len(zips) == 1, zips
+    names = zipfile.ZipFile(zips[0]).namelist()
+    assert "blender_manifest.toml" in names and not any(n.startswith("render_cmp_cache/") for n in names)
+
+
 INSTALL_SCRIPT = r'''
 import importlib, sys, bpy, addon_utils
 r = bpy.ops.extensions.package_install_files(filepath=sys.argv[1], repo="user_default", enable_on_install=True)
