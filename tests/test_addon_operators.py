@@ -268,6 +268,60 @@ def test_train_with_the_real_trainer(scene, btf_source):
     assert "pca" in s.asset_summary
 
 
+# the Fast preset with a budget of seconds: the command, the flags and the events are the real ones
+TINY_PRESET = {"label": "Fast", "latent": 4, "layers": 1, "width": 8, "max_minutes": 2.0, "max_steps": 12,
+               "lobe_steps": 2, "holdout": 0.05, "lobe_layers": 1, "lobe_width": 8, "lobe_ramps": 1}
+
+
+def test_neural_training_with_the_real_trainer(scene, btf_source, monkeypatch):
+    """Train (neural, then its PCA fallback) through the operator with the real trainer (this interpreter,
+    ``python -m trainer fit ... --progress-jsonl``) and a preset of 12 + 2 lobe steps, the timer pumped by
+    hand: the add-on parses the real progress events, reads the real asset and the fallback (about 15 s)."""
+    import time
+    presets = addon_env.submodule("blender_addon.presets")
+    monkeypatch.setitem(presets.PRESETS, "FAST", TINY_PRESET)
+    mat = _imported(scene, btf_source)
+    mat.nbtf.preset = "FAST"
+    mat.nbtf.representation = "NEURAL"
+    mat.nbtf.train_fallback = True
+    addon_env.enable_preferences(trainer_python=sys.executable)
+    timers = addon_env.submodule("blender_addon.timers")
+    t0 = time.monotonic()
+    assert bpy.ops.nbtf.train() == {"FINISHED"}
+    assert mat.nbtf.training_state == "RUNNING"
+    seen = {"progress": [], "psnr": [], "roles": set()}
+    deadline = time.monotonic() + 90.0
+    while timers.is_training(mat) and time.monotonic() < deadline:
+        trainer = timers.runner_for(mat)
+        seen["roles"].add(getattr(trainer, "role", None))
+        timers.tick()
+        if mat.nbtf.training_state == "RUNNING" and getattr(trainer, "role", None) == "main":
+            seen["progress"].append(mat.nbtf.training_progress)
+            seen["psnr"].append(mat.nbtf.training_psnr_db)
+        time.sleep(0.05)
+    s = mat.nbtf
+    assert not timers.is_training(mat), f"still training after 90 s: {s.status}"
+    assert s.training_state == "DONE", s.status + "\n" + s.training_log
+    assert seen["roles"] == {"main", "fallback"}             # the neural run, then the PCA fallback
+    # the real progress events reached the panel: fractions (per stage: decoder, then lobes) and, from the
+    # validation checks, dB
+    assert any(0.0 < f < 1.0 for f in seen["progress"]), seen["progress"]
+    assert s.training_progress == 1.0
+    assert any(v > 0 for v in seen["psnr"]), seen["psnr"]
+    # the neural asset, with the preset's budget, and its fallback beside it
+    assert s.asset_path.endswith("fabric_neural_fast.nbtf") and os.path.isdir(s.asset_path), s.asset_path
+    man = json.loads((pathlib.Path(s.asset_path) / "manifest.json").read_text())
+    assert man["method"] == "neural" and man["k"] == 4
+    fit = man["training"]["fit"]
+    assert fit["steps"] == 12 and fit["config"]["hidden"] == [8], fit
+    assert fit["lobes"]["steps"] == 2 and {"lobe_decoder", "closure_tables"} <= set(man["files"])
+    assert man["training"]["options"]["seed"] == s.seed and man["training"]["options"]["holdout"] == 0.05
+    assert "neural, k = 4" in s.asset_summary and "held-out" in s.asset_numbers
+    assert s.fallback_asset_path.endswith("fabric_pca_fast.nbtf") and os.path.isdir(s.fallback_asset_path)
+    assert json.loads((pathlib.Path(s.fallback_asset_path) / "manifest.json").read_text())["method"] == "pca"
+    print(f"real neural training through the operator: {time.monotonic() - t0:.1f} s")
+
+
 # -- load_asset, build_material, update_lights --------------------------------------------------
 def test_load_asset(scene, neural_asset):
     assert bpy.ops.nbtf.load_asset(filepath=str(neural_asset / "manifest.json")) == {"FINISHED"}
