@@ -376,6 +376,7 @@ def test_fit_closures_adds_the_lobe_decoder_then_builds_closures(scene, btf_sour
     trainer_cli("fit", str(btf_source), str(old), "--latent", "4", "--layers", "1", "--width", "8",
                 "--max-minutes", "0.02", "--no-lobes")
     mat = _imported(scene, btf_source)
+    addon_env.enable_preferences(trainer_python=sys.executable)   # not whatever python3 is on PATH
     assert bpy.ops.nbtf.load_asset(filepath=str(old)) == {"FINISHED"}
     s = mat.nbtf
     assert s.asset_summary.endswith("no closures") and s.lighting_mode == "KEY_LIGHTS"
