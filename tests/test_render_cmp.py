@@ -26,15 +26,19 @@ def run(cmd, **kw):
 
 @pytest.fixture(scope="module")
 def small(tmp_path_factory):
-    """A tiny synthetic fabric with a PCA and a neural asset. The neural fit has a step budget (500 steps, 100
-    lobe steps; about 10 s here), not a time budget, so its error, and the ordering
-    ``test_render_cmp_writes_images_errors_sheet_and_report`` asserts, is the same on every machine."""
+    """A tiny synthetic fabric with a PCA and a neural asset. The neural fit has a step budget (500 steps, then
+    100 steps of a 1 x 8 lobe decoder: about 10 s on 2 idle cores, minutes under a load average of 6-9), not
+    a time budget, so its error, and the ordering ``test_render_cmp_writes_images_errors_sheet_and_report``
+    asserts, is the same on every machine. Fewer steps are not enough: with 300 neural steps neural and PCA
+    differ by 0.1 %; with 10 lobe steps (inside the lobe fit's 100-step warm-up) closure mode renders at an
+    eighth of the reference's brightness."""
     d = tmp_path_factory.mktemp("cmp")
     src = d / "src"
     assert run([PY, "-m", "trainer", "synth", str(src), "--size", "8", "--sampling", "ubo2014:every=8"]).returncode == 0
     for name, extra in (("pca4", ["--method", "pca", "--latent", "4"]),
                         ("n4", ["--method", "neural", "--latent", "4", "--layers", "2", "--width", "16",
-                                "--max-steps", "500", "--lobe-steps", "100", "--max-minutes", "3"])):
+                                "--max-steps", "500", "--lobe-steps", "100", "--lobe-layers", "1", "--lobe-width", "8",
+                                "--max-minutes", "10"])):
         r = run([PY, "-m", "trainer", "fit", str(src), str(d / f"{name}.nbtf"), *extra, "--holdout", "0.2"])
         assert r.returncode == 0, r.stderr
     return d
@@ -52,8 +56,8 @@ def _mean_luminance(path: pathlib.Path, mask) -> float:
 
 def test_render_cmp_writes_images_errors_sheet_and_report(small, tmp_path):
     """The README's ordering (neural below PCA below Lambert in RMSE, at equal latents) on the tiny fabric, with
-    no render black: measured RMSE neural 0.177, PCA 0.180, Lambert 0.202; mean luminance of each render within
-    a factor 2 of the reference's."""
+    no render black: measured RMSE neural 0.177, PCA 0.180, Lambert 0.202 (closure 0.189); mean luminance of
+    each render within a factor 2 of the reference's (measured 0.066-0.074 against 0.088)."""
     out = tmp_path / "out"
     r = run(cmp_cmd(small, out))
     assert r.returncode == 0, r.stderr[-2000:]
