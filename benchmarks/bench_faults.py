@@ -3,7 +3,7 @@
 
     python benchmarks/bench_faults.py [--kills 12] [--steps 4000] [--seed 7] [--write-kills 30] [--size 512]
 
-1. Trainer: the fit of tests/test_faults.py (``run_fit``: the CLI's ``fit_asset`` + ``write_asset``
+1. Trainer: the fit of tests/robustness/test_faults.py (``run_fit``: the CLI's ``fit_asset`` + ``write_asset``
    with ``--method neural --checkpoint CK --seed S``, a step budget ``max_steps`` and a checkpoint every
    0.25 s, one torch thread) on a tiny image-folder BTF. A reference runs uninterrupted; then the same fit
    is killed with SIGKILL ``--kills`` times at random points (most a random 0..2 s after the new process
@@ -29,6 +29,7 @@ import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(ROOT, "tests"))
+sys.path.insert(0, os.path.join(ROOT, "tests", "robustness"))
 sys.path.insert(0, ROOT)
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 

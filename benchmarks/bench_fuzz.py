@@ -3,7 +3,7 @@
 
     python benchmarks/bench_fuzz.py [--cases 10000] [--seed 0] [--formats dfmf bdi ...] [--json out.json]
 
-The corpus, the mutators and the per-case contract are in tests/test_fuzz_readers.py (the tests run a
+The corpus, the mutators and the per-case contract are in tests/robustness/test_fuzz_readers.py (the tests run a
 200-case subset of the same generator): only BTFFormatError may escape ``open_btf`` + reading,
 within 2 s per case and a tracemalloc peak below 64 MB (MERL: 4 x its 35 MB file size). Each format runs
 in its own child process, so a crash in a native decoder (OpenEXR, zlib, Pillow) is reported as such
@@ -22,6 +22,7 @@ import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(ROOT, "tests"))
+sys.path.insert(0, os.path.join(ROOT, "tests", "robustness"))
 sys.path.insert(0, ROOT)
 
 

@@ -10,7 +10,7 @@ then rebuilds all of them ``--rebuilds`` times (rendering every ``--render-every
 build and rebuild times, the bpy.data counts (images, texts, node groups, materials, collections, lights,
 objects, meshes, drivers, orphans) after every rebuild, and the RSS after each rebuild with its
 least-squares slope (bytes per rebuild, from the first rebuild on; ~0 means bounded). Uses
-tests/test_load.py (``run_load``).
+tests/robustness/test_load.py (``run_load``).
 """
 
 from __future__ import annotations
@@ -23,6 +23,7 @@ import tempfile
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(ROOT, "tests"))
+sys.path.insert(0, os.path.join(ROOT, "tests", "robustness"))
 sys.path.insert(0, ROOT)
 
 

@@ -4,7 +4,7 @@
     python benchmarks/bench_scene_closure.py [--size 16] [--sampling ubo2014:every=3] [--minutes 10]
         [--texel-mm 100] [--resolution 64] [--workdir DIR] [--markdown OUT.md] [--json OUT.json]
 
-The benchmark twin of tests/test_scene_closure.py (read its docstring for the
+The benchmark twin of tests/blender/test_scene_closure.py (read its docstring for the
 method): a BTF captured from a Cycles Principled BSDF (roughness 0.4, sheen
 0.5, an ``--size`` x ``--size`` base-colour texture of distinct colours) over
 ``--sampling``, fitted by ``trainer.cli_fit.fit_asset`` with the ``fit``
@@ -35,7 +35,7 @@ import tempfile
 import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-for _p in (ROOT, os.path.join(ROOT, "tests")):
+for _p in (ROOT, os.path.join(ROOT, "tests"), os.path.join(ROOT, "tests", "blender")):
     if _p not in sys.path:
         sys.path.insert(0, _p)
 

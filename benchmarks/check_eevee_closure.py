@@ -5,7 +5,7 @@
         [--texel-mm 100] [--samples 16] [--tolerance 0.15]
 
 ASSET: a closure-mode asset fitted from the Principled capture of
-tests/test_scene_closure.py (``fit_principled_asset``; its albedo is
+tests/blender/test_scene_closure.py (``fit_principled_asset``; its albedo is
 ``distinct_albedo(size, seed)`` and its Principled parameters ``PRINCIPLED``).
 Builds the scene harness's ``sun`` scene (tests/scene_harness.py), applies the
 material through the add-on's operators (Load Asset, Build Material, default
@@ -15,7 +15,7 @@ Principled material with the same texture mapping in EEVEE, and prints the
 relative RMSE over the sphere. Exits 1 above ``--tolerance`` or on a
 non-finite or black render.
 
-A check script run by tests/test_scene_closure.py in a subprocess: EEVEE
+A check script run by tests/blender/test_scene_closure.py in a subprocess: EEVEE
 makes its own GPU context (here a software one, slow), kept out of the test
 process.
 """
@@ -31,6 +31,7 @@ import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(ROOT, "tests"))
+sys.path.insert(0, os.path.join(ROOT, "tests", "blender"))
 sys.path.insert(0, ROOT)
 
 

@@ -11,7 +11,7 @@ setting an artist meets: EEVEE (as the file opens), Cycles with OSL off (GPU
 Cycles renders the same way), Cycles with OSL on. Prints the cube's mean
 value in each and exits 1 if any render is black or not finite.
 
-A check script run by tests/test_first_render.py in a subprocess (EEVEE
+A check script run by tests/blender/test_first_render.py in a subprocess (EEVEE
 makes its own GPU context; here a software one).
 """
 

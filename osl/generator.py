@@ -58,7 +58,7 @@ Sockets (PascalCase; every parameter has a default and ``help`` metadata):
 
 The view direction is ``wo = normalize(I)``: Cycles sets ``I`` to the
 direction towards the viewer (``sd->wi``), not along the ray as the OSL
-specification has it (measured: tests/test_cycles_parity.py).
+specification has it (measured: tests/blender/test_cycles_parity.py).
 
 Modes:
 
@@ -351,7 +351,7 @@ def generate_osl(decoder: DecoderWeights, lights: list[LightSpec], options: Gene
                             f"{s['spot_direction']}, {s['spot_size']}, {s['spot_blend']});")
         # key_closure: only the part of the key light beyond the albedo cap is shadowed here (Cycles does the rest;
         # an area light's sample points are not traced there). No shadow ray for a light below Ng (above a smooth
-        # N): Cycles lights that band of a smooth closed mesh too (tests/test_key_light_radius_bump.py, the
+        # N): Cycles lights that band of a smooth closed mesh too (tests/blender/test_key_light_radius_bump.py, the
         # terminator test); a ray into the mesh would darken it
         if not (closure and light.kind == "area"):
             body.append(f"{ind}if (Shadows && (e[0] != 0.0 || e[1] != 0.0 || e[2] != 0.0) && dot(l, Ng) > 0.0) {{")

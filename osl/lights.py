@@ -404,7 +404,7 @@ float nbtf_bump_shadowing(vector ns, vector nb, vector l, int correction)
 
 def osl_helpers() -> str:
     """The OSL text of the light model (one function per numpy function above), for ``osl.generator`` to
-    inline after ``osl.osl_source.COMMON_HELPERS``; oslc checks it (tests/test_light_model.py)."""
+    inline after ``osl.osl_source.COMMON_HELPERS``; oslc checks it (tests/blender/test_light_model.py)."""
     disc = spot_disc()
     arrays = "\n".join("    " + line for line in
                        (_array("da", disc[:, 0]) + "\n" + _array("db", disc[:, 1])).splitlines())

@@ -6,8 +6,12 @@ import sys
 import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-if ROOT not in sys.path:
-    sys.path.insert(0, ROOT)
+TESTS = os.path.dirname(os.path.abspath(__file__))
+# The repository root (trainer, osl, render_cmp), the shared helpers here (bpy_scene, addon_env, ...) and the
+# three kinds of tests, whose modules import each other's fixtures and helpers (unit/, blender/, robustness/).
+for _p in (ROOT, TESTS, *(os.path.join(TESTS, kind) for kind in ("unit", "blender", "robustness"))):
+    if _p not in sys.path:
+        sys.path.insert(0, _p)
 
 # Keep torch from oversubscribing the 2 CI cores when several tests train.
 os.environ.setdefault("OMP_NUM_THREADS", "2")
@@ -17,27 +21,3 @@ os.environ.setdefault("OMP_NUM_THREADS", "2")
 def rng():
     import numpy as np
     return np.random.default_rng(1234)
-
-
-@pytest.fixture(scope="module")
-def mods():
-    """(blender_addon.material, trainer.lobes) of the extension package, for the closure-mode bpy tests."""
-    import bpy_scene as bs
-
-    return bs.load("blender_addon.material"), bs.load("trainer.lobes")
-
-
-@pytest.fixture
-def material():
-    """``blender_addon.material`` of the extension package (bpy tests)."""
-    import bpy_scene as bs
-
-    return bs.load("blender_addon.material")
-
-
-@pytest.fixture
-def pca_nodes():
-    """``blender_addon.pca_nodes`` of the extension package (bpy tests)."""
-    import bpy_scene as bs
-
-    return bs.load("blender_addon.pca_nodes")

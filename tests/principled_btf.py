@@ -56,7 +56,7 @@ into the Blender image (whose row 0 is the bottom); texel (row r, column c)
 of an H x W albedo covers u in [c/W, (c+1)/W], v in [1 - (r+1)/H, 1 - r/H]
 of one texture repeat, the same texel (r, c) as the captured dataset's (its
 row 0 is the top texel). Checked by a render in
-tests/test_principled_capture.py (top view of the bpy_scene plane: pixel
+tests/blender/test_principled_capture.py (top view of the bpy_scene plane: pixel
 (r, c) shows texel (r, c)).
 """
 

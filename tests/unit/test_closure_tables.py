@@ -15,11 +15,11 @@ from trainer import closure_tables as ct
 from trainer import lobes
 from trainer.asset import AssetError, read_asset, write_asset
 
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 import bpy_scene as bs  # noqa: E402
 from lobe_assets import random_lobe_decoder, with_lobes  # noqa: E402
 
-ROOT = pathlib.Path(__file__).resolve().parent.parent
+ROOT = pathlib.Path(__file__).resolve().parents[2]
 
 
 def _asset(seed=0, ramps=1, **kw):

@@ -39,7 +39,7 @@ import time
 import numpy as np
 import pytest
 
-_HERE = os.path.dirname(os.path.abspath(__file__))
+_HERE = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))   # tests/: the helpers
 _ROOT = os.path.dirname(_HERE)
 for _p in (_HERE, _ROOT):
     if _p not in sys.path:

@@ -30,7 +30,7 @@ import time
 import numpy as np
 import pytest
 
-ROOT = pathlib.Path(__file__).resolve().parent.parent
+ROOT = pathlib.Path(__file__).resolve().parents[2]
 RESUME_ATOL = 1e-5
 
 def run_fit(src, out, ck, seed: int, steps: int) -> dict:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import pathlib
 import subprocess
 import sys
 
@@ -234,8 +235,7 @@ def test_threads_follow_affinity(monkeypatch):
 def test_neural_modules_keep_torch_out_of_numpy_modules():
     code = ("import sys; import trainer.decoder, trainer.preprocess, trainer.threads; "
             "assert 'torch' not in sys.modules, 'torch imported'")
-    subprocess.run([sys.executable, "-c", code], check=True, cwd=__import__("os").path.dirname(
-        __import__("os").path.dirname(__file__)))
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=str(pathlib.Path(__file__).resolve().parents[2]))
 
 
 _RESUME_SCRIPT = """
@@ -257,7 +257,7 @@ def test_resume_in_a_fresh_process(tmp_path):
     ck, out = str(tmp_path / "run.ckpt"), str(tmp_path / "out.npz")
     fit_neural(data, light, view, _tiny(max_steps=15, schedule_steps=30, checkpoint=ck))
     tests = os.path.dirname(os.path.abspath(__file__))
-    script = _RESUME_SCRIPT.format(root=os.path.dirname(tests), tests=tests, ck=ck, out=out)
+    script = _RESUME_SCRIPT.format(root=os.path.dirname(os.path.dirname(tests)), tests=tests, ck=ck, out=out)
     env = dict(os.environ, NBTF_NUM_THREADS=str(torch.get_num_threads()))
     subprocess.run([sys.executable, "-c", script], check=True, env=env)
     with np.load(out) as z:

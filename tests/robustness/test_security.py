@@ -27,7 +27,7 @@ from trainer.errors import AssetError
 from trainer.preprocess import Whitening
 from trainer.sampling import parse_spec
 
-ROOT = pathlib.Path(__file__).resolve().parent.parent
+ROOT = pathlib.Path(__file__).resolve().parents[2]
 SKIP_DIRS = {".venv", ".git", "build", "dist", "__pycache__", "demo_out", "node_modules"}
 
 

@@ -6,7 +6,7 @@
    Lambertian receives ``P / (4 pi (d^2 + r^2)) cos`` (disc) or ``P / (4 pi max(d^2, r^2)) cos`` (sphere)
    while the cone is above the horizon, and the projected solid angle of the clipped cap once the horizon
    cuts it. The key-light shader gives that irradiance (the BTF still looked up at the centre direction).
-   The Lambertian neural asset of tests/test_key_light_settings.py in key-light mode against a Diffuse BSDF
+   The Lambertian neural asset of tests/blender/test_key_light_settings.py in key-light mode against a Diffuse BSDF
    of the same albedo: a point light of radius 0.5 at 1-1.9 m with soft falloff on and off, one low over
    the plane (the horizon clips its cone), a wide spot of radius 0.5 with soft falloff on and off, and a
    60-degree spot with blend 0.6 whose edge falls on the plane: Cycles attenuates each point of the light by

@@ -2,7 +2,7 @@
 
 A neural asset that is exactly Lambertian (decoder output 0 in whitened log space, cosine not included,
 whitening mean ``log(a / pi + LOG_EPS)``: f = a / pi everywhere) in the key-light mode against a Diffuse
-BSDF of colour ``a``, in the light cases of tests/test_closure_lights_passes.py: a sun with exposure +1, a
+BSDF of colour ``a``, in the light cases of tests/blender/test_closure_lights_passes.py: a sun with exposure +1, a
 sun with a 3000 K blackbody temperature, an unnormalized area light, a light hidden from render after the
 build, a spot with blend. Each within 1 % relative RMSE over the lit plane. A spot on a non-uniformly
 scaled object (an elliptic cone in Cycles) is refused with a message that names it.

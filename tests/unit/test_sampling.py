@@ -9,7 +9,7 @@ from trainer.errors import UsageError
 from trainer.sampling import AngularSampling, directions_from_angles, parse_spec, ubo2014_angles, wrap_phi
 
 # a copy of the published UBO2014 direction list (shared/data), kept with the tests
-SHARED_TABLE = os.path.join(os.path.dirname(__file__), "data", "ubo2014_dome1_151_directions.csv")
+SHARED_TABLE = os.path.join(os.path.dirname(os.path.dirname(__file__)), "data", "ubo2014_dome1_151_directions.csv")
 
 
 def test_ubo2014_ring_table_matches_the_published_direction_list():

@@ -64,7 +64,7 @@ def test_backend_choice_without_openexr_is_oiio(tmp_path):
     code = (f"import sys; sys.modules['OpenEXR'] = None; sys.path.insert(0, {site!r}); "
             "from trainer import exr; print(exr.backend())")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
-                       cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+                       cwd=os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))),
                        env={k: v for k, v in os.environ.items() if k != "NBTF_EXR_BACKEND"})
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "oiio"

@@ -23,7 +23,6 @@ import addon_env  # noqa: E402
 import bpy_scene as bs  # noqa: E402
 from lobe_assets import with_lobes  # noqa: E402
 
-pytestmark = pytest.mark.bpy
 TEXEL_MM = 100.0     # 8 texels: a 0.8 m tile, a few repeats on a 1 m sphere at 48 px
 RES = 48
 

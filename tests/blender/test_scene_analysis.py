@@ -18,7 +18,6 @@ bpy = pytest.importorskip("bpy")
 import addon_env  # noqa: E402
 import bpy_scene as bs  # noqa: E402
 
-pytestmark = pytest.mark.bpy
 GRID = (64, 64)
 
 

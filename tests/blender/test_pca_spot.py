@@ -1,6 +1,6 @@
 """Spot lights in the PCA fallback node group (SVM, no OSL): a point light times Cycles' spot cone.
 
-Same scene and tolerances as tests/test_cycles_parity.py (8 x 8 texels on a 2 m plane, orthographic
+Same scene and tolerances as tests/blender/test_cycles_parity.py (8 x 8 texels on a 2 m plane, orthographic
 camera, 1 sample, 0.01 px filter): the render equals the numpy twin of the node group
 (``pca_nodes.grid_reference`` at the light and view directions) times the point irradiance
 ``P / (4 pi d^2)`` times the spot factor of the light model (``osl.lights.spot_attenuation``, the shader's

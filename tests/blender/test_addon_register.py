@@ -14,7 +14,6 @@ bpy = pytest.importorskip("bpy")
 
 import addon_env  # noqa: E402
 
-pytestmark = pytest.mark.bpy
 ROOT = addon_env.ROOT
 
 IDNAMES = ("import_btf", "train", "cancel_training", "load_asset", "build_material", "update_lights",

@@ -9,7 +9,7 @@ from __future__ import annotations
 import ast
 import pathlib
 
-ADDON = pathlib.Path(__file__).resolve().parent.parent / "blender_addon"
+ADDON = pathlib.Path(__file__).resolve().parents[2] / "blender_addon"
 MAX_LINES = 500
 
 

@@ -1,6 +1,6 @@
 """Frame handedness in the exact key-light modes (OSL emission shader and the PCA node group): a mirrored UV
 island or a negative object scale mirrors the BTF, and a back face shows it mirrored like its texels, as
-closure mode does (tests/test_closure_material.py); before, the frame b = n x t turned it by 180 degrees.
+closure mode does (tests/blender/test_closure_material.py); before, the frame b = n x t turned it by 180 degrees.
 
 Scene (tests/bpy_scene.py): 8 x 8 texels on a 2 m plane, orthographic top camera, 1 sample, one sun. The
 references are the numpy decoders at the mirrored light direction and texel layout.

@@ -13,7 +13,7 @@ import bpy_scene as bs
 import numpy as np
 import pytest
 
-TESTS = os.path.dirname(os.path.abspath(__file__))
+TESTS = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))   # the helpers (bpy_scene)
 
 
 def _asset_mod():

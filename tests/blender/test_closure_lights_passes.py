@@ -1,6 +1,6 @@
 """Closure mode under every kind of Cycles light, and in the light-group and denoising passes.
 
-The closure-mode Lambert asset of tests/test_closure_shadows.py (``lambert_asset``: one ramp on the
+The closure-mode Lambert asset of tests/blender/test_closure_shadows.py (``lambert_asset``: one ramp on the
 normal, knots ``a * i / 7``, exactly a Lambertian of albedo ``a``) against a Diffuse BSDF of colour
 ``a`` (Cycles' ``diffuse_ramp`` and ``diffuse`` closures both sample the cosine hemisphere, so the
 same seed gives the same paths and the two renders agree far below the sampling noise):

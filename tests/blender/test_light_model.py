@@ -7,8 +7,8 @@
   key-light shader (CPU, OSL) and the PCA node group (SVM), both on a Lambertian BTF (f = a / pi, the
   cosine not included, the same angular sampling, so the same horizon fade), against the numpy prediction
   ``sum_j f(l_j) E_j`` of ``osl.lights.light_entries`` for the light as the drivers see it
-  (``bpy_scene.light_params``). 8 x 8 texels, 1 sample (tests/test_cycles_parity.py's scene); REL 5e-3 and
-  ABS 1e-4 (the 0.01 px jitter of the shading position under a near light, as tests/test_pca_spot.py),
+  (``bpy_scene.light_params``). 8 x 8 texels, 1 sample (tests/blender/test_cycles_parity.py's scene); REL 5e-3 and
+  ABS 1e-4 (the 0.01 px jitter of the shading position under a near light, as tests/blender/test_pca_spot.py),
   the two renders against each other as well. The spot's cone edge and blend ramp and the area light's
   emission cosine cross the plane, so a change to either in one of the three copies fails here.
 """

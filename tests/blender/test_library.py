@@ -14,7 +14,6 @@ bpy = pytest.importorskip("bpy")
 import addon_env  # noqa: E402
 import bpy_scene  # noqa: E402
 
-pytestmark = pytest.mark.bpy
 ROOT = addon_env.ROOT
 
 

@@ -1,6 +1,6 @@
 """Area lights through sample points, the world through K directions, and the Neural/PCA switch.
 
-Same scene and tolerances as tests/test_cycles_parity.py (8 x 8 texels on a 2 m plane, orthographic
+Same scene and tolerances as tests/blender/test_cycles_parity.py (8 x 8 texels on a 2 m plane, orthographic
 camera, 1 sample, 0.01 px filter). The references use the same sample-point model as the shader
 (``osl.lights.light_entries``, ``osl.world.world_directions_constant``); the sanity checks
 against Cycles' own area light and world use a diffuse-like asset (zero decoder, cosine not
@@ -312,7 +312,7 @@ def test_world_directions_refusals(material):
     scene.world = None
     with pytest.raises(material.MaterialError, match="the scene has no world"):
         material.build_material(asset, plane, world_directions=4, mode="key_lights")
-    assert len(bpy.data.materials) == n_mat   # any other world is captured: tests/test_world_sphere.py
+    assert len(bpy.data.materials) == n_mat   # any other world is captured: tests/blender/test_world_sphere.py
 
 
 # -- one switch: Neural OSL or PCA fallback -------------------------------------------------------

@@ -1,6 +1,6 @@
 """The numpy (trainer/closures.py) and torch (trainer/closures_torch.py) closure twins agree,
 have finite gradients everywhere, and satisfy known analytic properties (no bpy needed; the
-renders are compared in tests/test_closure_parity.py)."""
+renders are compared in tests/blender/test_closure_parity.py)."""
 
 from __future__ import annotations
 
