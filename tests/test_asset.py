@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from trainer import asset as asset_mod
+from trainer import asset_files
 from trainer.asset import ASSET_VERSION, Asset, coefficient_counts, read_asset, write_asset
 from trainer.dataset import DatasetInfo, DenseDataset
 from trainer.decoder import DecoderWeights, evaluate
@@ -164,7 +165,7 @@ def test_interrupted_write_leaves_nothing(tmp_path, rng, monkeypatch):
         calls.append(sorted(p.name for p in pathlib.Path(path).parent.iterdir()))
         raise KeyboardInterrupt("killed")
 
-    monkeypatch.setattr(asset_mod, "_write_npz", boom)
+    monkeypatch.setattr(asset_files, "_write_npz", boom)
     with pytest.raises(KeyboardInterrupt):
         write_asset(a, tmp_path / "x.nbtf")
     assert calls and "latents_0.exr" in calls[0]       # some files had been written
@@ -173,7 +174,7 @@ def test_interrupted_write_leaves_nothing(tmp_path, rng, monkeypatch):
     # an interrupted overwrite keeps the previous asset
     monkeypatch.undo()
     write_asset(pca_asset(rng)[0], tmp_path / "x.nbtf")
-    monkeypatch.setattr(asset_mod, "_write_npz", boom)
+    monkeypatch.setattr(asset_files, "_write_npz", boom)
     with pytest.raises(KeyboardInterrupt):
         write_asset(a, tmp_path / "x.nbtf", overwrite=True)
     assert read_asset(tmp_path / "x.nbtf").method == "pca"

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from trainer import asset as asset_mod
+from trainer import asset_files
 from trainer.asset import read_asset, write_asset
 from trainer.cli_fit import FitOptions, add_subcommands, fit_asset
 from trainer.dataset import DatasetInfo, DenseDataset
@@ -176,7 +177,7 @@ def test_interrupted_fit_leaves_no_half_asset(src, tmp_path, monkeypatch):
         calls.append(sorted(p.name for p in pathlib.Path(path).parent.iterdir()))
         raise RuntimeError("simulated kill during the write")
 
-    monkeypatch.setattr(asset_mod, "_write_npz", boom)
+    monkeypatch.setattr(asset_files, "_write_npz", boom)
     out = tmp_path / "half.nbtf"
     with pytest.raises(RuntimeError, match="simulated"):
         run(["fit", src, out, "--method", "pca", "--latent", 3])

@@ -1,5 +1,5 @@
-"""The PCA grid atlas: computed at export time (write_asset), read back, and used by the Blender
-fallback without scipy (Blender ships none)."""
+"""The PCA grid atlas: computed by the fit (fit_asset), stored by write_asset as it is given, read back,
+and used by the Blender fallback without scipy (Blender ships none)."""
 
 from __future__ import annotations
 
@@ -23,6 +23,7 @@ def _asset_mod():
 def _write_pca(tmp_path, name="atlas", seed=60, k=5):
     asset_mod = _asset_mod()
     asset = bs.random_pca_asset(8, k=k, seed=seed, name=name)
+    asset.pca_grid = asset_mod.compute_pca_grid(asset)  # what the fit does
     path = asset_mod.write_asset(asset, tmp_path / f"{name}.nbtf")
     return asset, path
 
@@ -61,6 +62,24 @@ def test_write_asset_stores_the_grid_and_read_asset_loads_it(tmp_path):
     np.testing.assert_allclose(want[0, 40, 12], mean[0], rtol=1e-6, atol=1e-7)
     np.testing.assert_allclose(want[1:, 40, 12], basis[:, 0], rtol=1e-6, atol=1e-7)
     assert np.allclose(dirs[n * n // 2], [0.0, 0.0, 1.0])  # the centre grid point is the normal
+
+
+def test_the_writer_computes_nothing_and_the_fit_computes_the_grid(tmp_path):
+    asset_mod = _asset_mod()
+    asset = bs.random_pca_asset(8, k=3, seed=64, name="bare")
+    path = asset_mod.write_asset(asset, tmp_path / "bare.nbtf")   # no grid given: none written, still valid
+    assert asset.pca_grid is None
+    back = asset_mod.read_asset(path)
+    assert back.pca_grid is None and back.manifest["files"]["pca_basis"]["arrays"] == ["basis", "mean"]
+    dataset = bs.load("trainer.dataset")
+    cli_fit = bs.load("trainer.cli_fit")
+    rng = np.random.default_rng(65)
+    values = rng.uniform(0.1, 1.0, (4, 4, asset.sampling.n_configs, 3)).astype(np.float32)
+    ds = dataset.DenseDataset(values, asset.sampling, dataset.DatasetInfo(source="test", cosine_included=True))
+    fitted = cli_fit.fit_asset(ds, "pca", cli_fit.FitOptions(latent=2, quiet=True))
+    np.testing.assert_array_equal(fitted.pca_grid, asset_mod.compute_pca_grid(fitted))
+    written = asset_mod.read_asset(asset_mod.write_asset(fitted, tmp_path / "fitted.nbtf"))
+    np.testing.assert_array_equal(written.pca_grid, fitted.pca_grid)
 
 
 def test_grid_is_optional_on_read_and_validated(tmp_path):

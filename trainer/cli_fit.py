@@ -19,7 +19,16 @@ import time
 import numpy as np
 
 from .architecture import DEFAULT, DEFAULT_HOLDOUT, PRESETS
-from .asset import Asset, coefficient_counts, jsonable, read_asset, source_fingerprint, summary_line, write_asset
+from .asset import (
+    Asset,
+    coefficient_counts,
+    compute_pca_grid,
+    jsonable,
+    read_asset,
+    source_fingerprint,
+    summary_line,
+    write_asset,
+)
 from .errors import BTFFormatError, UsageError
 from .prepare import prepare, split_configs
 
@@ -164,6 +173,10 @@ def fit_asset(dataset, method: str, options: FitOptions | None = None, log=None)
         note(f"PCA: k={options.latent} of a {train.height * train.width:,} x {train.n_configs * 3:,} matrix")
         model = fit_pca(train, options.latent, seed=options.seed, config_weights=weights)
         asset = Asset(pca_coeffs=model.coeffs, pca_basis=model.basis, pca_mean=model.mean, **common)
+        try:  # the grid atlas the Blender PCA fallback reads (Blender has no scipy to resample); the writer stores it
+            asset.pca_grid = compute_pca_grid(asset)
+        except ImportError as exc:  # pragma: no cover (scipy is a trainer dependency)
+            note(f"PCA grid atlas not computed ({exc}); Blender will need scipy to render this asset's PCA fallback")
         # residual of an orthogonal projection: |Xc|^2 - |coeffs|^2 (no reconstructed copy of the data)
         resid = model.total_variance - float(np.sum(model.coeffs.astype(np.float64) ** 2))
         train_rmse_pre = float(np.sqrt(max(resid, 0.0) / train.values.size))
