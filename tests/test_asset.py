@@ -9,7 +9,6 @@ import pathlib
 import numpy as np
 import pytest
 
-from trainer import asset as asset_mod
 from trainer import asset_files
 from trainer.asset import ASSET_VERSION, Asset, coefficient_counts, read_asset, write_asset
 from trainer.dataset import DatasetInfo, DenseDataset

@@ -121,7 +121,7 @@ def test_bdi_round_trip(tmp_path, rng):
     c = rng.integers(0, 24, 100)
     assert_close(back.values(t, c), ds.array.reshape(35, 24, 3)[t, c], 1e-3)
     assert_close(back.block(3, 1, 2, 5, [23, 2]), ds.array[3:5, 1:6][:, :, [23, 2]], 1e-3)
-    assert not (tmp_path / "b.btf.tmp").exists()
+    assert not (tmp_path / "b.btf.tmp").exists() and not list(tmp_path.glob(".b.btf.tmp-*"))
 
 
 def test_cosine_flag_round_trip(tmp_path, rng):

@@ -10,7 +10,6 @@ import pathlib
 import numpy as np
 import pytest
 
-from trainer import asset as asset_mod
 from trainer import asset_files
 from trainer.asset import read_asset, write_asset
 from trainer.cli_fit import FitOptions, add_subcommands, fit_asset

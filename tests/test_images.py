@@ -68,7 +68,8 @@ def test_roundtrip_half_and_cosine_false(tmp_path, rng):
     big = DenseDataset(np.full((1, 1, 6, 3), 1e6, np.float32), ds.sampling)
     with pytest.raises(BTFFormatError, match="half"):
         write_image_folder(big, tmp_path / "big", half=True)
-    assert not (tmp_path / "big").exists() and not list(tmp_path.glob("big.tmp-*"))
+    assert not (tmp_path / "big").exists()
+    assert not list(tmp_path.glob(".big.tmp-*")) and not list(tmp_path.glob(".big.old-*"))
 
 
 def test_explicit_sampling_and_phi_wrap(tmp_path):

@@ -73,9 +73,11 @@ def umask() -> int:
     return mask
 
 
-def remove_stale(path, stale_s: float = STALE_TMP_S) -> None:
-    """Remove the ``.NAME.tmp-*`` temporaries of ``path`` older than ``stale_s`` seconds (killed writers')."""
+def remove_stale(path, stale_s: float | None = None) -> None:
+    """Remove the ``.NAME.tmp-*`` temporaries of ``path`` older than ``stale_s`` seconds (default
+    ``STALE_TMP_S``): a killed writer's."""
     path = pathlib.Path(path)
+    stale_s = STALE_TMP_S if stale_s is None else stale_s
     now = time.time()
     for p in _parent(path).glob(glob_escape(tmp_prefix(path)) + "*"):
         try:
@@ -132,7 +134,7 @@ def atomic_write_text(path, text: str, encoding: str = "utf-8", fsync: bool = Tr
     return atomic_write_bytes(path, text.encode(encoding), fsync=fsync)
 
 
-def recover_dir(path, is_complete=None, stale_s: float = STALE_TMP_S) -> None:
+def recover_dir(path, is_complete=None, stale_s: float | None = None) -> None:
     """Clean up after a killed ``atomic_dir`` of ``path``.
 
     A kill between moving the old folder aside and the new one in leaves ``.NAME.old-*`` and no ``NAME``:

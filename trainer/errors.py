@@ -33,3 +33,12 @@ class AssetError(NBTFError):
 
 class UsageError(NBTFError):
     """Bad options: unknown sampling spec, crop outside the texture, k above the rank."""
+
+
+class FocusError(NBTFError):
+    """A requirements file is missing, malformed, or belongs to another asset or source."""
+
+    def __init__(self, path: str | os.PathLike | None, problem: str):
+        self.path = None if path is None else os.fspath(path)
+        self.problem = problem
+        super().__init__(f"{self.path}: {problem}" if self.path else problem)

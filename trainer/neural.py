@@ -53,8 +53,8 @@ Training loop
     read as an error by an artist; this can.
 
 Checkpoints (``checkpoint`` path)
-    One dict saved with ``torch.save`` atomically (temporary file, then
-    ``os.replace``) every ``checkpoint_every_s`` seconds, at the end and on
+    One dict saved with ``torch.save`` atomically (``trainer.atomic.atomic_file``:
+    a temporary file, then ``os.replace``) every ``checkpoint_every_s`` seconds, at the end and on
     KeyboardInterrupt: decoder/encoder state, latents, Adam state, numpy and
     torch RNG states, step, elapsed seconds, best validation loss and state,
     history, config. Only tensors and plain Python types, so it loads with
@@ -84,6 +84,7 @@ import numpy as np
 import torch
 
 from .architecture import DEFAULT
+from .atomic import atomic_file
 from .decoder import ACTIVATIONS, DecoderWeights
 from .errors import UsageError
 from .models import Decoder, Encoder, abrdf_order, direction_features
@@ -503,9 +504,8 @@ class _Fit:
     def save_checkpoint(self, path: str) -> None:
         directory = os.path.dirname(os.path.abspath(path))
         os.makedirs(directory, exist_ok=True)
-        tmp = f"{path}.tmp{os.getpid()}"
-        torch.save(self.checkpoint_dict(), tmp)
-        os.replace(tmp, path)
+        with atomic_file(path, "wb") as f:
+            torch.save(self.checkpoint_dict(), f)
 
     def load_checkpoint(self, path: str) -> None:
         try:

@@ -4,18 +4,19 @@ Both stream the dataset by bands of texel rows (``Dataset.iter_blocks``), need a
 product sampling, store the values as they are and set the cosine flag to
 ``dataset.cosine_included`` (unless told otherwise), write texel rows in the
 btflib order (``r = x*h + y``; BDI: scan lines) and replace ``path``
-atomically (``path + ".tmp"``, then ``os.replace``).
+atomically (``trainer.atomic.atomic_file``: a temporary
+``.NAME.tmp-XXXX``, then ``os.replace``).
 """
 
 from __future__ import annotations
 
-import contextlib
 import os
 import pathlib
 import struct
 
 import numpy as np
 
+from ..atomic import atomic_file
 from ..dataset import Dataset
 from ..errors import BTFFormatError
 from .bonn_header import SCALAR_DTYPES, pack_meta, pack_sampling
@@ -45,18 +46,7 @@ def _header(dataset: Dataset, signature: bytes, cosine_flag: bool, ppmm: float |
     return signature + meta + pack_sampling(lt, lp, vt, vp) + struct.pack("<II", dataset.width, dataset.height)
 
 
-@contextlib.contextmanager
-def _atomic(path):
-    final = pathlib.Path(path)
-    tmp = pathlib.Path(str(final) + ".tmp")
-    try:
-        with open(tmp, "wb") as f:
-            yield f
-        os.replace(tmp, final)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            tmp.unlink()
-        raise
+_atomic = atomic_file  # a temporary .NAME.tmp-XXXX beside the file, fsync, os.replace
 
 
 def _cos_light(dataset: Dataset) -> np.ndarray:

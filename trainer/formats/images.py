@@ -24,13 +24,12 @@ import json
 import math
 import os
 import pathlib
-import shutil
 import struct
-import uuid
 import zlib
 
 import numpy as np
 
+from ..atomic import atomic_dir
 from ..dataset import Dataset, DatasetInfo
 from ..errors import BTFFormatError
 from ..sampling import AngularSampling, wrap_phi
@@ -472,8 +471,8 @@ def write_image_folder(dataset: Dataset, path: str | os.PathLike, fmt: str = "ex
                        overwrite: bool = False, **_ignored) -> pathlib.Path:
     """Write ``dataset`` as an image folder: one EXR per configuration plus btf.json.
 
-    Streams configuration by configuration. Atomic: writes into
-    ``PATH.tmp-XXXX`` and renames it into place at the end; an existing
+    Streams configuration by configuration. Atomic (``trainer.atomic.atomic_dir``): writes into
+    ``.NAME.tmp-XXXX`` beside it and renames it into place at the end; an existing
     non-empty folder is replaced only with ``overwrite=True``. Float32 EXR by
     default; ``half=True`` stores float16 and refuses values beyond its range.
     Returns the folder path.
@@ -495,9 +494,7 @@ def write_image_folder(dataset: Dataset, path: str | os.PathLike, fmt: str = "ex
     if np.any(~np.isfinite(deg)) or np.any(deg[:, [0, 2]] < 0) or np.any(deg[:, [0, 2]] >= 90):
         raise BTFFormatError(out, "the dataset has directions outside theta in [0, 90) degrees; "
                                   "the image-folder format cannot store them")
-    tmp = out.parent / f"{out.name}.tmp-{uuid.uuid4().hex[:8]}"
-    tmp.mkdir()
-    try:
+    with atomic_dir(out, overwrite=True) as tmp:  # the checks above decided that ``out`` may be replaced
         samples = []
         ndig = max(6, len(str(dataset.n_configs - 1)))
         for i in range(dataset.n_configs):
@@ -520,22 +517,5 @@ def write_image_folder(dataset: Dataset, path: str | os.PathLike, fmt: str = "ex
         if doc["texel_size_mm"] is None:
             del doc["texel_size_mm"]
         (tmp / "btf.json").write_text(json.dumps(doc, indent=1), encoding="utf-8")
-        _move_into_place(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return out
 
-
-def _move_into_place(tmp: pathlib.Path, out: pathlib.Path) -> None:
-    if not out.exists():
-        os.replace(tmp, out)
-        return
-    old = out.parent / f"{out.name}.old-{uuid.uuid4().hex[:8]}"
-    os.replace(out, old)
-    try:
-        os.replace(tmp, out)
-    except BaseException:
-        os.replace(old, out)
-        raise
-    shutil.rmtree(old, ignore_errors=True)

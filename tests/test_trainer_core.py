@@ -1,0 +1,55 @@
+"""The numpy core of the trainer imports without torch and scipy (Blender ships neither)."""
+
+from __future__ import annotations
+
+import pathlib
+import subprocess
+import sys
+import textwrap
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+CORE = ("errors", "sampling", "dataset", "decoder", "exr", "preprocess", "reconstruct", "atomic",
+        "asset", "asset_model", "asset_manifest", "asset_files", "asset_io",
+        "focus", "focus_geometry", "focus_weights")
+
+_CHILD = textwrap.dedent("""
+    import importlib
+    import importlib.abc
+    import sys
+
+    BLOCKED = ("torch", "scipy")
+
+    class Block(importlib.abc.MetaPathFinder):
+        def find_spec(self, name, path=None, target=None):
+            if name.split(".")[0] in BLOCKED:
+                raise ImportError(f"{{name}} is blocked: the trainer's numpy core must not import it")
+            return None
+
+    sys.meta_path.insert(0, Block())
+    sys.path.insert(0, {root!r})
+    for name in {core!r}:
+        importlib.import_module("trainer." + name)
+    loaded = sorted(m for m in sys.modules if m.split(".")[0] in BLOCKED)
+    assert not loaded, loaded
+    print("ok", len({core!r}))
+""")
+
+
+def core_imports(root=ROOT, core=CORE) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-c", _CHILD.format(root=str(root), core=tuple(core))],
+                          capture_output=True, text=True, timeout=120, cwd=str(root))
+
+
+def test_the_numpy_core_imports_without_torch_and_scipy():
+    proc = core_imports()
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    assert proc.stdout.strip() == f"ok {len(CORE)}"
+
+
+def test_the_blocker_blocks():
+    """The check itself: a core module importing torch at its top makes it fail."""
+    proc = subprocess.run([sys.executable, "-c", _CHILD.format(root=str(ROOT), core=("errors",)).replace(
+        'importlib.import_module("trainer." + name)', 'importlib.import_module("trainer." + name); import torch')],
+        capture_output=True, text=True, timeout=120, cwd=str(ROOT))
+    assert proc.returncode != 0 and "torch is blocked" in proc.stderr
