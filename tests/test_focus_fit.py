@@ -131,12 +131,12 @@ def _prepared(ds):
 
 
 def test_neural_fit_draws_only_weighted_configurations(monkeypatch):
-    from trainer import neural
+    from trainer import neural, neural_state
     ds = _dataset(4, 4)
     train = _prepared(ds)
     seen = []
     real = neural.draw
-    monkeypatch.setattr(neural, "draw", lambda cdf, rng, size: seen.append(real(cdf, rng, size)) or seen[-1])
+    monkeypatch.setattr(neural_state, "draw", lambda cdf, rng, size: seen.append(real(cdf, rng, size)) or seen[-1])
     wts = np.zeros(ds.n_configs)
     wts[[2, 5]] = [1.0, 3.0]
     cfg = neural.NeuralConfig(latent_dim=2, hidden=[8], max_steps=5, batch_size=512, progress=False,
