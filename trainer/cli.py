@@ -11,7 +11,7 @@ import json
 import os
 import sys
 
-from . import cli_fit, demo
+from . import cli_commands, demo
 from .errors import NBTFError, UsageError
 from .progress import say
 
@@ -76,7 +76,7 @@ def cmd_synth(args) -> int:
 def cmd_info(args) -> int:
     from .summary import describe, format_description
     if os.path.isfile(os.path.join(args.src, "manifest.json")):  # an asset folder NAME.nbtf
-        from .cli_fit import asset_info_command
+        from .cli_commands import asset_info_command
         args.asset = args.src
         return asset_info_command(args)
     ds = open_source(args.src, args.crop, args.orientation)
@@ -135,7 +135,7 @@ def build_parser() -> argparse.ArgumentParser:
         c.add_argument("--json", action="store_true")
         c.set_defaults(func=func)
 
-    cli_fit.add_subcommands(sub)
+    cli_commands.add_subcommands(sub)
     demo.add_subcommand(sub)
     return p
 
