@@ -280,8 +280,8 @@ def test_bdi_bzip2_hand_built(tmp_path):
 def test_pvf_hand_built_with_legacy_marker(tmp_path, monkeypatch, small_steps):
     """2 x 1 texels, 2 lights x 2 views, rank 1 per view: value = W C^T + mean."""
     if small_steps:
-        import trainer.formats.bonn as bonn
-        monkeypatch.setattr(bonn, "BLOCK_VALUES", 1)
+        import trainer.formats.bonn_datasets as bonn_datasets
+        monkeypatch.setattr(bonn_datasets, "BLOCK_VALUES", 1)
     h, w, nl, nv = 1, 2, 2, 2
     rng = np.random.default_rng(5)
     views = []
@@ -438,15 +438,15 @@ def test_old_signature_with_meta_size_looking_like_R(tmp_path):
 
 def test_small_internal_steps_give_the_same_values(tmp_path, rng, monkeypatch):
     """Blocks and gathers are computed in bounded steps; force many tiny steps and compare."""
-    import trainer.formats.bonn as bonn
+    import trainer.formats.bonn_datasets as bonn_datasets
     ds = small_dataset(rng)
     paths = [write_dfmf(ds, tmp_path / "d.btf", color_model=11), write_bdi(ds, tmp_path / "b.btf", lines_per_chunk=2)]
     ref = [read_bonn(p).to_array() for p in paths]
     t = rng.integers(0, 35, 300)
     c = rng.integers(0, 24, 300)
     ref_vals = [read_bonn(p).values(t, c) for p in paths]
-    monkeypatch.setattr(bonn, "BLOCK_VALUES", 100)
-    monkeypatch.setattr(bonn, "GATHER_CHUNK", 7)
+    monkeypatch.setattr(bonn_datasets, "BLOCK_VALUES", 100)
+    monkeypatch.setattr(bonn_datasets, "GATHER_CHUNK", 7)
     for p, want, want_vals in zip(paths, ref, ref_vals):
         back = read_bonn(p)
         np.testing.assert_array_equal(back.to_array(), want)
