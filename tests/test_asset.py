@@ -317,3 +317,16 @@ def _small_asset_for_leftovers():
                  latents=None, decoder=None, pca_coeffs=rng.normal(size=(2, 3, 2)).astype(np.float32),
                  pca_basis=rng.normal(size=(2, 2, 3)).astype(np.float32),
                  pca_mean=np.zeros((2, 3), np.float32), manifest={}, path=None)
+
+
+def test_a_killed_overwrite_is_recovered_before_the_next_write_checks(tmp_path):
+    """The next writer puts the old asset back first: without overwrite it refuses, and nothing is lost."""
+    import os
+
+    src = _small_asset_for_leftovers()
+    dest = tmp_path / "a.nbtf"
+    write_asset(src, dest)
+    os.replace(dest, tmp_path / ".a.nbtf.old-xyz")          # a kill between the two renames
+    with pytest.raises(AssetError, match="already exists"):
+        write_asset(_small_asset_for_leftovers(), dest)
+    assert read_asset(dest).name == src.name and sorted(p.name for p in tmp_path.iterdir()) == ["a.nbtf"]

@@ -58,6 +58,20 @@ def test_exception_inside_the_writer_keeps_the_old_file(tmp_path):
     assert not (tmp_path / "new.bin").exists() and sorted(q.name for q in tmp_path.iterdir()) == ["big.bin"]
 
 
+def test_atomic_path_for_a_writer_by_name(tmp_path):
+    p = tmp_path / "lib.blend"
+    atomic.atomic_write_bytes(p, b"old")
+    with pytest.raises(OSError):
+        with atomic.atomic_path(p, suffix=".blend") as tmp:
+            assert tmp.name.startswith(".lib.blend.tmp-") and tmp.suffix == ".blend"
+            tmp.write_bytes(b"half")
+            raise OSError("the writer failed")
+    assert p.read_bytes() == b"old" and sorted(q.name for q in tmp_path.iterdir()) == ["lib.blend"]
+    with atomic.atomic_path(p) as tmp:
+        tmp.write_bytes(b"new")
+    assert p.read_bytes() == b"new" and sorted(q.name for q in tmp_path.iterdir()) == ["lib.blend"]
+
+
 def test_exception_inside_atomic_dir_keeps_the_old_folder(tmp_path):
     d = tmp_path / "f.nbtf"
     with atomic.atomic_dir(d) as tmp:

@@ -62,6 +62,8 @@ def write_asset(asset: Asset, path, overwrite: bool = False, half="auto") -> pat
     """
     dest = pathlib.Path(path)
     asset.validate()
+    if (dest.parent if str(dest.parent) else pathlib.Path(".")).is_dir():
+        recover_leftovers(dest)   # first: a killed overwrite's old asset is back before the checks below
     if dest.exists() or dest.is_symlink():
         if not overwrite:
             raise AssetError(dest, "already exists; pass overwrite=True (--overwrite) to replace it")

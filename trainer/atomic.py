@@ -1,6 +1,7 @@
 """Atomic writes of files and folders: the one implementation (pure standard library; Blender imports it).
 
     atomic_file(path, mode="wb", fsync=True)     # context manager: yields a temp file beside ``path``
+    atomic_path(path, suffix="")                 # context manager: yields a temp *path* for a writer by name
     atomic_write_bytes(path, data) / atomic_write_text(path, text, encoding="utf-8")
     atomic_dir(path, overwrite=False)            # context manager: yields a temp folder beside ``path``
     tmp_prefix(path), old_prefix(path)           # ``.NAME.tmp-`` and ``.NAME.old-``
@@ -113,6 +114,34 @@ def atomic_file(path, mode: str = "wb", fsync: bool = True, encoding: str | None
             f.flush()
             if fsync:
                 os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+    if fsync:
+        fsync_dir(parent)
+
+
+@contextlib.contextmanager
+def atomic_path(path, suffix: str = "", fsync: bool = True):
+    """Like :func:`atomic_file` for a writer that takes a file *name* (e.g. ``bpy.data.libraries.write``):
+    yields the path of a fresh temporary ``.NAME.tmp-XXXX`` + ``suffix`` beside ``path``; on a normal exit
+    it is fsync'ed and renamed to ``path``; on an exception it is removed and ``path`` is untouched."""
+    path = pathlib.Path(path)
+    parent = _parent(path)
+    remove_stale(path)
+    fd, tmp = tempfile.mkstemp(prefix=tmp_prefix(path), suffix=suffix, dir=parent)
+    os.close(fd)
+    try:
+        os.chmod(tmp, 0o666 & ~umask())
+        yield pathlib.Path(tmp)
+        if fsync:
+            fd = os.open(tmp, os.O_RDONLY)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(OSError):
