@@ -349,9 +349,7 @@ def ensure_assets(cfg, args) -> list[dict]:
         _remove_stale_tmp(sdir)
         info = {"source": cfg["source"]["label"], "path": str(cfg["source"]["path"] or "(embedded default)"),
                 "fingerprint": ident["fingerprint"], "fits": {s["folder"]: s["args"] for s in specs}}
-        tmp = sdir / f".tmp-source.json-{os.getpid()}"
-        tmp.write_text(json.dumps(info, indent=2) + "\n")
-        os.replace(tmp, sdir / "source.json")
+        addon_module("trainer.atomic").atomic_write_text(sdir / "source.json", json.dumps(info, indent=2) + "\n")
     except OSError as exc:
         raise CmpError(f"{sdir}: cache folder cannot be written: {exc.strerror or exc}") from None
     records, found = [], {}
@@ -726,9 +724,8 @@ def rmse(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:
 
 
 def write_report(out: pathlib.Path, report: dict) -> None:
-    tmp = out / "report.json.tmp"
-    tmp.write_text(json.dumps(report, indent=2))
-    os.replace(tmp, out / "report.json")
+    atomic = addon_module("trainer.atomic")   # a kill never leaves a half report
+    atomic.atomic_write_text(out / "report.json", json.dumps(report, indent=2))
     env = report.get("env")
     env_text = (f", constant white environment {env['strength']} (BTF materials: {env['directions']} directions; "
                 "reference: 512 over the sphere)") if env else ""
@@ -752,9 +749,7 @@ def write_report(out: pathlib.Path, report: dict) -> None:
     for key, title in (("contact_sheet", "Contact sheet"), ("pareto", "Speed / accuracy")):
         if report.get(key):
             lines += [f"![{title}]({os.path.basename(report[key])})", ""]
-    tmp = out / "report.md.tmp"  # atomic like report.json: a kill never leaves a half report
-    tmp.write_text("\n".join(lines))
-    os.replace(tmp, out / "report.md")
+    atomic.atomic_write_text(out / "report.md", "\n".join(lines))
 
 
 def report_table(report: dict) -> list[str]:

@@ -27,6 +27,7 @@ import tempfile
 import bpy
 import numpy as np
 
+from ..trainer.atomic import atomic_path, atomic_write_text
 from . import bpy_env, tile_mapping
 from .library_files import (  # noqa: F401 (also library's interface)
     ASSET_TAG,
@@ -337,9 +338,7 @@ def save_material(material, folder: str, *, name: str = "", tags=(), catalog: st
     bpy.context.view_layer.update()  # driver values are current in the sockets' defaults
     own_name = material.name
     copy = material.copy()
-    tmp = path.with_suffix(".blend.tmp")
     cat_file = pathlib.Path(folder) / CATALOG_FILE
-    cat_tmp = cat_file.with_suffix(".txt.tmp")
     try:
         material.name = own_name + " (saving)"
         copy.name = name
@@ -360,18 +359,13 @@ def save_material(material, folder: str, *, name: str = "", tags=(), catalog: st
                 print(f"Neural BTF: the preview of {name!r} could not be rendered ({exc}); using its maps")
         set_preview(copy, pixels)
         copy[PENDING_PROP] = 1    # after the preview: its ball must not count as the object to adapt to
-        bpy.data.libraries.write(str(tmp), {copy}, path_remap="RELATIVE_ALL", fake_user=True, compress=True)
+        with atomic_path(path, suffix=".blend") as tmp:   # a kill leaves the old library file or the new one
+            bpy.data.libraries.write(str(tmp), {copy}, path_remap="RELATIVE_ALL", fake_user=True, compress=True)
         if cat_lines is not None:
-            cat_tmp.write_text("\n".join(cat_lines) + "\n", encoding="utf-8")
-        os.replace(tmp, path)
-        if cat_lines is not None:
-            os.replace(cat_tmp, cat_file)
+            atomic_write_text(cat_file, "\n".join(cat_lines) + "\n")
     except (RuntimeError, OSError) as exc:
         raise LibraryError(f"{path}: cannot write: {exc}") from None
     finally:
-        for leftover in (tmp, cat_tmp):
-            if leftover.exists():
-                leftover.unlink()
         bpy.data.materials.remove(copy)
         material.name = own_name
     return path

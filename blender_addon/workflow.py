@@ -96,9 +96,7 @@ def synthetic_source(material: str, folder: str) -> str:
         os.makedirs(folder, exist_ok=True)
         ds = make_synthetic(material, SYNTHETIC_SIZE, parse_spec(SYNTHETIC_SAMPLING), seed=0,
                             texel_size_mm=SYNTHETIC_TEXEL_MM)
-        tmp = path + ".tmp"
-        write_btf(ds, tmp, "dfmf")
-        os.replace(tmp, path)
+        write_btf(ds, path, "dfmf")   # atomic (trainer.atomic): a kill never leaves a half sample
     return path
 
 

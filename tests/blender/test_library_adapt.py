@@ -228,7 +228,7 @@ def test_saving_under_a_taken_name_asks_renames_or_replaces(asset_dir, library_d
     mat.nbtf.tile_size = 0.4
     assert bpy.ops.nbtf.save_to_library(if_exists="REPLACE", render_preview=False) == {"FINISHED"}
     assert blend.read_bytes() != before
-    assert len(list(library_dir.glob("*.blend"))) == 2 and not list(library_dir.glob("*.tmp"))
+    assert len(list(library_dir.glob("*.blend"))) == 2 and not list(library_dir.glob("*.tmp*"))   # no temp left
 
 
 def test_preview_is_a_rendered_shader_ball(asset_dir, library_dir):

@@ -261,7 +261,7 @@ def test_first_use_fits_are_cached_and_a_changed_source_refits(small, tmp_path):
     assert rep["modes"] == ALL_MODES and all(x["status"] == "done" for x in rep["renders"]), rep["renders"]
     assert [(f["label"], f["cached"]) for f in rep["fits"]] == [("pca8", False), ("neural8", False)]
     folders = list(cache.iterdir())
-    assert len(folders) == 1 and not list(cache.rglob(".tmp-*"))
+    assert len(folders) == 1 and not list(cache.rglob("*.tmp-*"))
     assert (folders[0] / "source.json").is_file()
 
     r = cmp()
@@ -277,7 +277,7 @@ def test_first_use_fits_are_cached_and_a_changed_source_refits(small, tmp_path):
     r = cmp("--methods", "reference,pca")
     assert r.returncode == 0, r.stderr[-3000:]
     assert "[fit 1/1] fitting pca8" in r.stderr
-    assert len(list(cache.iterdir())) == 2 and not list(cache.rglob(".tmp-*"))
+    assert len(list(cache.iterdir())) == 2 and not list(cache.rglob("*.tmp-*"))
 
 
 def test_default_source_is_written_for_the_trainer_and_fitted(tmp_path, monkeypatch):
@@ -299,7 +299,7 @@ def test_default_source_is_written_for_the_trainer_and_fitted(tmp_path, monkeypa
     assert neural.lobe_decoder is not None and neural.closure_tables is not None
     cfg = rc.validate(args)
     assert [r["cached"] for r in rc.ensure_assets(cfg, args)] == [True, True]
-    assert not list(folder.rglob(".tmp-*"))
+    assert not list(folder.rglob("*.tmp-*"))
 
 
 def test_no_fit_lists_the_asset_modes_as_skipped(small, tmp_path):
@@ -334,4 +334,4 @@ def test_first_use_bad_input(small, tmp_path, case):
     if case == "failing trainer":   # its log is kept and named; no asset, nothing half-written
         log = next(cache.rglob("pca8-*.failed.log"))
         assert str(log) in r.stderr
-        assert not list(cache.rglob("*.nbtf")) and not list(cache.rglob(".tmp-*"))
+        assert not list(cache.rglob("*.nbtf")) and not list(cache.rglob("*.tmp-*"))

@@ -9,7 +9,7 @@ import pathlib
 import numpy as np
 import pytest
 
-from trainer import asset as asset_mod
+from trainer import asset_files
 from trainer.asset import ASSET_VERSION, Asset, coefficient_counts, read_asset, write_asset
 from trainer.dataset import DatasetInfo, DenseDataset
 from trainer.decoder import DecoderWeights, evaluate
@@ -164,7 +164,7 @@ def test_interrupted_write_leaves_nothing(tmp_path, rng, monkeypatch):
         calls.append(sorted(p.name for p in pathlib.Path(path).parent.iterdir()))
         raise KeyboardInterrupt("killed")
 
-    monkeypatch.setattr(asset_mod, "_write_npz", boom)
+    monkeypatch.setattr(asset_files, "_write_npz", boom)
     with pytest.raises(KeyboardInterrupt):
         write_asset(a, tmp_path / "x.nbtf")
     assert calls and "latents_0.exr" in calls[0]       # some files had been written
@@ -173,7 +173,7 @@ def test_interrupted_write_leaves_nothing(tmp_path, rng, monkeypatch):
     # an interrupted overwrite keeps the previous asset
     monkeypatch.undo()
     write_asset(pca_asset(rng)[0], tmp_path / "x.nbtf")
-    monkeypatch.setattr(asset_mod, "_write_npz", boom)
+    monkeypatch.setattr(asset_files, "_write_npz", boom)
     with pytest.raises(KeyboardInterrupt):
         write_asset(a, tmp_path / "x.nbtf", overwrite=True)
     assert read_asset(tmp_path / "x.nbtf").method == "pca"
@@ -317,3 +317,16 @@ def _small_asset_for_leftovers():
                  latents=None, decoder=None, pca_coeffs=rng.normal(size=(2, 3, 2)).astype(np.float32),
                  pca_basis=rng.normal(size=(2, 2, 3)).astype(np.float32),
                  pca_mean=np.zeros((2, 3), np.float32), manifest={}, path=None)
+
+
+def test_a_killed_overwrite_is_recovered_before_the_next_write_checks(tmp_path):
+    """The next writer puts the old asset back first: without overwrite it refuses, and nothing is lost."""
+    import os
+
+    src = _small_asset_for_leftovers()
+    dest = tmp_path / "a.nbtf"
+    write_asset(src, dest)
+    os.replace(dest, tmp_path / ".a.nbtf.old-xyz")          # a kill between the two renames
+    with pytest.raises(AssetError, match="already exists"):
+        write_asset(_small_asset_for_leftovers(), dest)
+    assert read_asset(dest).name == src.name and sorted(p.name for p in tmp_path.iterdir()) == ["a.nbtf"]
