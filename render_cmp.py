@@ -84,6 +84,8 @@ def script_args(argv: list[str]) -> list[str]:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="render_cmp.py", description="render one scene with each BTF representation")
     p.add_argument("--src", help="BTF source (image folder, .btf, .zip, .binary); default: the embedded fabric")
+    p.add_argument("--orientation", default=None,
+                   help="Bonn texel order of --src (btflib, btfhh, transpose, flipud, fliplr), as the trainer's")
     p.add_argument("--asset", action="append", default=[], help="a .nbtf asset (repeatable)")
     p.add_argument("--methods", default="reference,closure,closure_nodes,neural,pca,lambert",
                    help=f"comma-separated subset of {', '.join(METHODS)}")
@@ -167,7 +169,7 @@ def validate(args) -> dict:
             raise CmpError("--fit-latent, --fit-steps, --fit-lobe-steps and --fit-minutes must be positive")
         cache = pathlib.Path(args.cache).resolve()
         check_writable(cache, "cache folder")
-    source = load_source(args.src)
+    source = load_source(args.src, args.orientation)
     for a in assets:
         if (a.height, a.width) != (source["dataset"].height, source["dataset"].width):
             raise CmpError(f"{a.path}: asset texel grid {a.width} x {a.height} differs from the source's "
@@ -186,7 +188,7 @@ def check_writable(folder: pathlib.Path, what: str) -> None:
         raise CmpError(f"{folder}: {what} cannot be written: {exc.strerror or exc}") from None
 
 
-def load_source(src: str | None) -> dict:
+def load_source(src: str | None, orientation: str | None = None) -> dict:
     formats = addon_module("trainer.formats")
     synth = addon_module("trainer.synth")
     errors_mod = addon_module("trainer.errors")
@@ -196,7 +198,7 @@ def load_source(src: str | None) -> dict:
             d = DEFAULT_SOURCE
             ds = synth.make_synthetic(d["material"], d["size"], sampling_mod.parse_spec(d["sampling"]), seed=d["seed"])
             return {"dataset": ds, "ground_truth": ds, "label": ds.source, "path": None}
-        ds = formats.open_btf(src)
+        ds = formats.open_btf(src, **({"orientation": orientation} if orientation else {}))
     except errors_mod.NBTFError as exc:
         raise CmpError(str(exc)) from None
     try:
@@ -220,6 +222,8 @@ def fit_specs(args, methods: list[str]) -> list[dict]:
         if kind not in kinds:
             continue
         fit_args = ["--method", kind, "--latent", str(args.fit_latent), "--seed", "0"]
+        if getattr(args, "orientation", None):   # the fit reads the source in the same texel order
+            fit_args += ["--orientation", args.orientation]
         if kind == "neural":   # with the lobe decoder and the closure tables (fit's default)
             fit_args += ["--max-steps", str(args.fit_steps), "--lobe-steps", str(args.fit_lobe_steps),
                          "--max-minutes", f"{args.fit_minutes:g}"]

@@ -57,9 +57,10 @@ def _emit(doc) -> None:
     sys.stdout.flush()
 
 
-def _open(src):
+def _open(src, orientation: str | None = None):
+    """The source; ``orientation``: the Bonn texel order (``--orientation``; formats.bonn.ORIENTATIONS)."""
     from .formats import open_btf
-    return open_btf(src)
+    return open_btf(src, **({"orientation": orientation} if orientation else {}))
 
 
 # The options a preset sets; each is None on the command line unless given, and then overrides the preset.
@@ -97,7 +98,7 @@ def fit_command(args) -> int:
         options.neural.setdefault("progress", False)  # the JSON lines replace the tqdm bar
         options.lobe.setdefault("progress", False)
         log({"event": "stage", "message": "reading the source"})
-    dataset = _open(args.src)
+    dataset = _open(args.src, getattr(args, "orientation", None))
     asset = fit_asset(dataset, args.method, options, log=log)
     return _write_and_report(asset, out, args.overwrite, log, args.json)
 
@@ -143,7 +144,7 @@ def lobes_command(args) -> int:
         if args.progress_jsonl else None
     if log is not None:
         log({"event": "stage", "message": "reading the source"})
-    dataset = _open(args.src)
+    dataset = _open(args.src, getattr(args, "orientation", None))
     crop = asset.manifest.get("source", {}).get("crop")
     if crop and (dataset.height, dataset.width) != (asset.height, asset.width):
         dataset = dataset.crop(*crop)
@@ -177,7 +178,7 @@ def lobes_command(args) -> int:
 def eval_command(args) -> int:
     from .evaluate import evaluate_asset
     asset = read_asset(args.asset)
-    dataset = _open(args.src)
+    dataset = _open(args.src, getattr(args, "orientation", None))
     crop = parse_crop(args.crop) if getattr(args, "crop", None) else asset.manifest.get("source", {}).get("crop")
     if crop and (dataset.height, dataset.width) != (asset.height, asset.width):
         dataset = dataset.crop(*crop)
@@ -231,7 +232,7 @@ def asset_info_command(args) -> int:
 
 def compare_command(args) -> int:
     from .compare import compare_assets, markdown_table, plot_tradeoff
-    dataset = _open(args.src)
+    dataset = _open(args.src, getattr(args, "orientation", None))
     rows = compare_assets(args.assets, dataset, log=say)
     md = markdown_table(rows)
     if args.markdown:
@@ -273,6 +274,8 @@ def add_subcommands(subparsers) -> None:
     f.add_argument("--lobe-steps", type=int, default=None, metavar="N",
                    help="closure mode's lobe fit: step budget (default: --max-steps)")
     f.add_argument("--crop", metavar="X,Y,W,H")
+    f.add_argument("--orientation", default=None,
+                   help="Bonn texel order of SRC (btflib, btfhh, transpose, flipud, fliplr; as info and convert)")
     f.add_argument("--focus", metavar="FILE.focus.json", default=None,
                    help="train to one shot's requirements (Analyze Scene): its texels, level and (wi, wo) weights")
     f.add_argument("--focus-floor", type=float, default=None, metavar="F",
@@ -302,6 +305,8 @@ def add_subcommands(subparsers) -> None:
     lo.add_argument("asset", help="a neural NAME.nbtf")
     lo.add_argument("src", help="the BTF source it was fitted on")
     lo.add_argument("--out", default=None, help="write here instead of replacing ASSET")
+    lo.add_argument("--orientation", default=None,
+                   help="Bonn texel order of SRC (btflib, btfhh, transpose, flipud, fliplr; as info and convert)")
     lo.add_argument("--max-minutes", type=float, default=3.0, metavar="M",
                     help="time budget (default 3); with --max-steps a safety cap")
     lo.add_argument("--max-steps", type=int, default=None, metavar="N", help="step budget of the lobe fit")
@@ -324,6 +329,8 @@ def add_subcommands(subparsers) -> None:
 
     e = subparsers.add_parser("eval", help="evaluate an asset at every sample of a BTF source")
     e.add_argument("asset")
+    e.add_argument("--orientation", default=None,
+                   help="Bonn texel order of SRC (btflib, btfhh, transpose, flipud, fliplr; as info and convert)")
     e.add_argument("src")
     e.add_argument("--crop", metavar="X,Y,W,H", default=None,
                    help="crop of SRC (default: the crop recorded in the asset, if SRC is larger)")
@@ -337,6 +344,8 @@ def add_subcommands(subparsers) -> None:
 
     c = subparsers.add_parser("compare", help="Table-1-style comparison of several assets on one source")
     c.add_argument("assets", nargs="+", metavar="ASSET")
+    c.add_argument("--orientation", default=None,
+                   help="Bonn texel order of SRC (btflib, btfhh, transpose, flipud, fliplr; as info and convert)")
     c.add_argument("--src", required=True)
     c.add_argument("--markdown", metavar="OUT.md")
     c.add_argument("--plot", metavar="OUT.png")

@@ -466,3 +466,23 @@ def test_writer_streams_when_the_dataset_is_big(tmp_path, rng, monkeypatch):
     full = read_bonn(write_dfmf(ds, tmp_path / "f.btf", band_rows=2))
     assert_close(full.to_array(), ds.array, 1e-5)
     assert back.info.extra["ncomp"] == [5, 5, 5]
+
+
+def test_orientation_reaches_fit_and_eval(tmp_path, capsys):
+    """`fit`, `eval` (and `lobes`, `compare`, render_cmp) take --orientation like info and convert: a transposed
+    2 x 3 file fits a 3 x 2 asset, which evaluates on the source read the same way and is refused otherwise."""
+    from trainer.asset import read_asset
+    from trainer.cli import run
+    from trainer.formats import write_btf
+    from trainer.synth import make_synthetic
+    ds = make_synthetic("lambert", (2, 3), "grid:3,3", seed=0)
+    src = tmp_path / "s.btf"
+    write_btf(ds, src, "dfmf")
+    out = tmp_path / "t.nbtf"
+    assert run(["fit", str(src), str(out), "--method", "pca", "--latent", "2", "--orientation", "transpose"]) == 0
+    a = read_asset(out)
+    assert (a.height, a.width) == (3, 2)
+    assert run(["eval", str(out), str(src), "--orientation", "transpose", "--json"]) == 0
+    capsys.readouterr()
+    assert run(["eval", str(out), str(src)]) != 0
+    assert "texel" in capsys.readouterr().err
