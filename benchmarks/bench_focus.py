@@ -78,18 +78,7 @@ def make_shot(path: str, height: int, width: int, n_configs: int, resolution: in
     sa = bs.load("blender_addon.scene_analysis")
     focus = bs.load("trainer.focus")
     scene, plane, _ortho = bs.reset_scene(resolution)
-    mat = bpy.data.materials.new("NBTF focus shot")
-    if mat.node_tree is None:
-        mat.use_nodes = True
-    nt = mat.node_tree
-    uv = nt.nodes.new("ShaderNodeUVMap")
-    uv.uv_map = plane.data.uv_layers.active.name
-    mapping = nt.nodes.new("ShaderNodeMapping")
-    mapping.name = "NBTF Mapping"
-    mapping.vector_type = "POINT"
-    mapping.inputs["Scale"].default_value = (0.5, 0.5, 1.0)
-    nt.links.new(uv.outputs["UV"], mapping.inputs["Vector"])
-    plane.data.materials.append(mat)
+    mat = bs.mapped_material(plane, (0.5, 0.5), name="NBTF focus shot")
     cam_data = bpy.data.cameras.new("ShotCam")
     cam_data.lens = 50.0
     cam = bpy.data.objects.new("ShotCam", cam_data)

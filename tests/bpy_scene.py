@@ -100,6 +100,27 @@ def reset_scene(resolution: int = 8, plane_size: float = 2.0):
     return scene, plane, cam
 
 
+def mapped_material(plane, scale=(1.0, 1.0), rotation: float = 0.0, name: str = "NBTF test"):
+    """A material on ``plane`` whose tree holds only the add-on's UV Map -> ``NBTF Mapping`` (Point: scale,
+    rotation about the normal): what scene analysis reads of a Neural BTF material's mapping."""
+    import bpy  # noqa: PLC0415
+
+    mat = bpy.data.materials.new(name)
+    if mat.node_tree is None:
+        mat.use_nodes = True
+    nt = mat.node_tree
+    uv = nt.nodes.new("ShaderNodeUVMap")
+    uv.uv_map = plane.data.uv_layers.active.name
+    mapping = nt.nodes.new("ShaderNodeMapping")
+    mapping.name = "NBTF Mapping"
+    mapping.vector_type = "POINT"
+    mapping.inputs["Scale"].default_value = (scale[0], scale[1], 1.0)
+    mapping.inputs["Rotation"].default_value = (0.0, 0.0, rotation)
+    nt.links.new(uv.outputs["UV"], mapping.inputs["Vector"])
+    plane.data.materials.append(mat)
+    return mat
+
+
 def tilt_camera(cam, theta_deg: float, phi_deg: float = 0.0, distance: float = 5.0) -> np.ndarray:
     """Put the camera on the sphere at (theta, phi) looking at the origin; returns wo (unit, world)."""
     from mathutils import Vector  # noqa: PLC0415

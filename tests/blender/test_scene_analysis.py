@@ -34,20 +34,7 @@ def focus():
 def _scene(resolution=32, scale=(1.0, 1.0), rotation=0.0):
     """reset_scene with a material on the plane whose tree holds the add-on's UV Map -> NBTF Mapping."""
     scene, plane, cam = bs.reset_scene(resolution)
-    mat = bpy.data.materials.new("NBTF test")
-    if mat.node_tree is None:
-        mat.use_nodes = True
-    nt = mat.node_tree
-    uv = nt.nodes.new("ShaderNodeUVMap")
-    uv.uv_map = plane.data.uv_layers.active.name
-    mapping = nt.nodes.new("ShaderNodeMapping")
-    mapping.name = "NBTF Mapping"
-    mapping.vector_type = "POINT"
-    mapping.inputs["Scale"].default_value = (scale[0], scale[1], 1.0)
-    mapping.inputs["Rotation"].default_value = (0.0, 0.0, rotation)
-    nt.links.new(uv.outputs["UV"], mapping.inputs["Vector"])
-    plane.data.materials.append(mat)
-    return scene, plane, cam, mat
+    return scene, plane, cam, bs.mapped_material(plane, scale, rotation)
 
 
 def _thetas(dirs):
