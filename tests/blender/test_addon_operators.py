@@ -94,11 +94,26 @@ def run_timers(material, timeout_s=30.0):
 
 
 # -- import_btf ---------------------------------------------------------------------------------
-def test_import_btf_reads_metadata(scene, btf_source):
-    import time
-    t0 = time.monotonic()
+def test_import_btf_reads_metadata(scene, btf_source, monkeypatch):
+    """Import reads the header only (the UI never waits on the texels): no texel value is read."""
+    dataset = addon_env.submodule("trainer.dataset")
+    formats = addon_env.submodule("trainer.formats")
+    formats.open_btf(btf_source)          # every reader's Dataset class is defined (imported) by now
+
+    def no_values(*_a, **_k):
+        raise AssertionError("import read texel values")
+
+    def every(cls):
+        yield cls
+        for sub in cls.__subclasses__():
+            yield from every(sub)
+
+    for cls in every(dataset.Dataset):
+        for name in ("_gather", "_block"):
+            if name in vars(cls):
+                monkeypatch.setattr(cls, name, no_values)
     assert bpy.ops.nbtf.import_btf(filepath=str(btf_source / "btf.json")) == {"FINISHED"}
-    assert time.monotonic() - t0 < 1.0  # never blocks the UI for long
+    monkeypatch.undo()
     mat = scene.active_material
     assert mat is not None
     s = mat.nbtf
@@ -113,19 +128,16 @@ def test_import_btf_reads_metadata(scene, btf_source):
 
 
 def test_import_the_synthetic_default(scene, tmp_path):
-    import time
     addon_env.enable_preferences(work_folder=str(tmp_path / "work"))
-    t0 = time.monotonic()
     assert bpy.ops.nbtf.import_btf(synthetic="fabric") == {"FINISHED"}
-    first = time.monotonic() - t0
     s = scene.active_material.nbtf
     assert s.source_path == str(tmp_path / "work" / "synthetic" / "synthetic_fabric_32.btf")   # the visible folder
     assert os.path.isfile(s.source_path)
     assert s.source_width == 32 and "2,601 configurations" in s.source_summary
-    t0 = time.monotonic()
+    written = os.stat(s.source_path).st_mtime_ns
     assert bpy.ops.nbtf.import_btf(synthetic="fabric") == {"FINISHED"}  # written once, then reused
-    assert time.monotonic() - t0 < 1.0
-    assert first < 5.0  # about 1 s on 2 shared cores
+    assert os.stat(s.source_path).st_mtime_ns == written
+    assert not [p for p in os.listdir(os.path.dirname(s.source_path)) if ".tmp" in p]   # atomic: no temp left
 
 
 @pytest.mark.parametrize("content, match", [
