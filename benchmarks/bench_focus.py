@@ -2,7 +2,7 @@
 """``fit --focus`` against uniform training, at the same step budget, on two BTFs and one shot (issue 13).
 
     python benchmarks/bench_focus.py [--sources fabric principled] [--size 64] [--sampling ubo2014:every=3]
-        [--steps 1500] [--lobe-steps 1000] [--floors 0.1] [--markdown OUT.md] [--json OUT.json]
+        [--steps 400] [--lobe-steps 1000] [--floors 0.3 0.1] [--markdown OUT.md] [--json OUT.json]
 
 The shot: a Cycles scene analysed by the add-on's own scene analysis (``blender_addon.scene_analysis``,
 what Analyze Scene runs): a 2 x 2 m plane whose Mapping scale 0.5 stretches one tile of the sample over 4 m
@@ -27,9 +27,10 @@ screen share, a uniform fit's texels averaged over the same blocks:
 * ``shot``: the configurations weighted by the shot's (wi, wo) pairs (each to its nearest configuration);
 * ``random``: 512 uniformly random configurations (fixed seed), equal weights, on the same texels.
 
-Acceptance (issue 13), per source, for the paper's decoder: shot(focus) <= 0.7 x shot(uniform);
-random(focus) <= 1.5 x random(uniform); shot(focus, half budget) <= shot(uniform), i.e. a focused fit
-reaches the uniform fit's final shot error within half the budget. Exit status 0 when all pass.
+Acceptance (issue 13), per source, for the paper's decoder and for closure mode, at the first floor:
+shot(focus) <= 0.7 x shot(uniform); random(focus) <= 1.5 x random(uniform); shot(focus, half budget) <=
+shot(uniform), i.e. a focused fit reaches the uniform fit's final shot error within half the budget; PCA:
+random(focus) <= 1.5 x random(uniform). Exit status 0 when all pass.
 """
 
 from __future__ import annotations
@@ -56,7 +57,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sampling", default="ubo2014:every=3")
     p.add_argument("--steps", type=int, default=400, help="the paper decoder's step budget (uniform and focus)")
     p.add_argument("--lobe-steps", type=int, default=1000, help="closure mode's lobe decoder step budget")
-    p.add_argument("--floors", type=float, nargs="+", default=[0.1], help="focus weight floors to measure")
+    p.add_argument("--floors", type=float, nargs="+", default=[0.3, 0.1],
+                   help="focus weight floors to measure; the first (default: fit's default 0.3) is the one judged")
     p.add_argument("--resolution", type=int, default=16, help="the shot's render width and height (pixels)")
     p.add_argument("--rays", type=int, default=48, help="scene-analysis rays per side")
     p.add_argument("--workdir", default=None)
@@ -171,8 +173,16 @@ def run(argv: list[str] | None = None) -> int:
                          if "closure_shot" in row else ""), flush=True)
             u, f0, half = rows["uniform"], rows[f"focus floor {args.floors[0]:g}"], rows["focus, half budget"]
             acc = {"shot_ratio": f0["shot"] / u["shot"], "random_ratio": f0["uniform_configs"] / u["uniform_configs"],
-                   "half_budget_ratio": half["shot"] / u["shot"]}
-            acc["pass"] = acc["shot_ratio"] <= 0.7 and acc["random_ratio"] <= 1.5 and acc["half_budget_ratio"] <= 1.0
+                   "half_budget_ratio": half["shot"] / u["shot"],
+                   "closure_shot_ratio": f0["closure_shot"] / u["closure_shot"],
+                   "closure_random_ratio": f0["closure_uniform_configs"] / u["closure_uniform_configs"],
+                   "closure_half_budget_ratio": half["closure_shot"] / u["closure_shot"],
+                   "pca_shot_ratio": rows["PCA focus"]["shot"] / max(rows["PCA uniform"]["shot"], 1e-12),
+                   "pca_random_ratio": rows["PCA focus"]["uniform_configs"] / rows["PCA uniform"]["uniform_configs"]}
+            # the issue's three criteria for the paper's decoder and closure mode; PCA: never worse elsewhere
+            acc["pass"] = all(acc[k] <= 0.7 for k in ("shot_ratio", "closure_shot_ratio")) and \
+                all(acc[k] <= 1.5 for k in ("random_ratio", "closure_random_ratio", "pca_random_ratio")) and \
+                all(acc[k] <= 1.0 for k in ("half_budget_ratio", "closure_half_budget_ratio"))
             ok &= acc["pass"]
             results.append({"source": kind, "summary": req.summary(), "crop": list(plan.crop), "level": plan.level,
                             "rows": list(rows.values()), "acceptance": acc})
@@ -189,12 +199,15 @@ def run(argv: list[str] | None = None) -> int:
             lines.append(f"| {r['source']} | {r['run']} | {r['seconds']:.0f} | {r['shot']:.4f} | "
                          f"{r['uniform_configs']:.4f} | {'' if cs is None else f'{cs:.4f}'} | "
                          f"{'' if cr is None else f'{cr:.4f}'} |")
-    lines += ["", "| source | shot: focus / uniform (<= 0.7) | random: focus / uniform (<= 1.5) | "
-              "half-budget focus / uniform shot (<= 1) | pass |", "|---|---|---|---|---|"]
+    lines += ["", "Focus / uniform, paper decoder (closure mode) [PCA]: shot <= 0.7, random <= 1.5, "
+              "half-budget shot <= 1",
+              "", "| source | shot | random | half-budget shot | pass |", "|---|---|---|---|---|"]
     for res in results:
         a = res["acceptance"]
-        lines.append(f"| {res['source']} | {a['shot_ratio']:.3f} | {a['random_ratio']:.3f} | "
-                     f"{a['half_budget_ratio']:.3f} | {'yes' if a['pass'] else 'NO'} |")
+        lines.append(f"| {res['source']} | {a['shot_ratio']:.3f} ({a['closure_shot_ratio']:.3f}) "
+                     f"[{a['pca_shot_ratio']:.3f}] | {a['random_ratio']:.3f} ({a['closure_random_ratio']:.3f}) "
+                     f"[{a['pca_random_ratio']:.3f}] | {a['half_budget_ratio']:.3f} "
+                     f"({a['closure_half_budget_ratio']:.3f}) | {'yes' if a['pass'] else 'NO'} |")
     text = "\n".join(lines)
     print(text)
     if args.markdown:

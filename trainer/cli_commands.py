@@ -279,7 +279,7 @@ def add_subcommands(subparsers) -> None:
     f.add_argument("--focus", metavar="FILE.focus.json", default=None,
                    help="train to one shot's requirements (Analyze Scene): its texels, level and (wi, wo) weights")
     f.add_argument("--focus-floor", type=float, default=None, metavar="F",
-                   help="with --focus: the weight every configuration keeps, 0..1 (default 0.1)")
+                   help="with --focus: the weight every configuration keeps, 0..1 (default 0.3)")
     f.add_argument("--focus-level", type=int, default=None, metavar="L",
                    help="with --focus: train at this level instead of the file's (0: full resolution)")
     f.add_argument("--seed", type=int, default=0)

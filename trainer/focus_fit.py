@@ -28,9 +28,11 @@ import numpy as np
 from . import focus
 from .focus import FocusError, Requirements
 
-# The floor chosen by measurement (benchmarks/bench_focus.py --floors ...; docs/focus.md "Choosing the floor"):
-# the share of a uniform weight every configuration keeps.
-DEFAULT_FLOOR = 0.1
+# The share of a uniform weight every configuration keeps, chosen by measurement (benchmarks/bench_focus.py;
+# docs/focus.md "Choosing the floor"): at 0.1 closure mode's error over random configurations grew to 1.87 x
+# that of uniform training on the Principled capture; at 0.3 it stays within 1 x on both test BTFs, for a shot
+# error 0.04-0.11 x (the paper's decoder) and 0.26-0.58 x (closure mode) that of uniform training.
+DEFAULT_FLOOR = 0.3
 UNIFORM_CONFIGS = 512      # shot_metrics: the fixed random configurations of the "uniformly random" error
 
 
