@@ -299,6 +299,7 @@ def test_make_extension_builds_on_a_fresh_copy(tmp_path):
     assert len(zips) == 1, zips
     names = zipfile.ZipFile(zips[0]).namelist()
     assert "blender_manifest.toml" in names and not any(n.startswith("render_cmp_cache/") for n in names)
+    assert "render_cmp.py" not in names and "trainer/identity.py" in names   # a development tool, not the add-on
 
 
 INSTALL_SCRIPT = r'''
