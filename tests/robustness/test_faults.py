@@ -56,7 +56,7 @@ print(json.dumps(run_fit(sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4])
 
 def env() -> dict:
     return dict(os.environ, OMP_NUM_THREADS="1", NBTF_NUM_THREADS="1",
-                PYTHONPATH=os.pathsep.join([str(ROOT), str(ROOT / "tests")]))
+                PYTHONPATH=os.pathsep.join([str(ROOT), str(ROOT / "tests"), str(ROOT / "tests" / "robustness")]))
 
 
 def make_source(folder: pathlib.Path, h: int = 6, w: int = 6, seed: int = 0) -> pathlib.Path:
@@ -354,7 +354,8 @@ def kill_during_write(tmp: pathlib.Path, n: int, size: int, rng, overwrite: bool
 def _check_cleanup(tmp: pathlib.Path, monkeypatch, overwrite: bool) -> None:
     """What the kills left, the next write's ``recover_leftovers`` removes once it is stale; the asset stays."""
     import trainer.asset as asset_mod
-    monkeypatch.setattr(asset_mod, "STALE_TMP_SECONDS", -1.0)   # every temp folder counts as stale now
+    import trainer.asset_io as asset_io
+    monkeypatch.setattr(asset_io, "STALE_TMP_SECONDS", -1.0)   # every temp folder counts as stale now
     asset_mod.recover_leftovers(tmp / "big.nbtf")
     assert not _leftovers(tmp, "tmp") and not _leftovers(tmp, "old")
     if overwrite:

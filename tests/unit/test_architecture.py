@@ -42,6 +42,6 @@ def test_fit_preset_sets_the_architecture_and_budgets_and_options_override_it(na
 
 def test_unknown_preset_is_refused(capsys):
     from trainer.cli import run
-    with pytest.raises(SystemExit):
-        run(["fit", "src", "out.nbtf", "--preset", "ultra"])
-    assert "ultra" in capsys.readouterr().err
+    assert run(["fit", "src", "out.nbtf", "--preset", "ultra"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: ") and "ultra" in err[0]
