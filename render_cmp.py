@@ -453,20 +453,7 @@ def build_default_scene(bpy, args, resolution):
 
 
 def configure_render(scene, resolution, env: float = 0.0):
-    scene.render.engine = "CYCLES"
-    scene.cycles.device = "CPU"
-    scene.cycles.shading_system = True           # OSL
-    scene.cycles.use_denoising = False
-    scene.cycles.max_bounces = 0                  # direct light only: every method sees the same light
-    scene.cycles.filter_width = 0.01              # pixel centres, like the AOV pass
-    scene.cycles.use_adaptive_sampling = False
-    scene.render.resolution_x, scene.render.resolution_y = resolution
-    scene.render.resolution_percentage = 100
-    scene.render.film_transparent = True
-    scene.view_settings.view_transform = "Standard"
-    scene.view_settings.look = "None"
-    scene.view_settings.exposure = 0.0
-    scene.view_settings.gamma = 1.0
+    addon_module("blender_addon.bpy_env").measurement_render(scene, resolution, film_transparent=True)
     if scene.world is None:
         scene.world = bpy_module().data.worlds.new("World")
     scene.world.color = (0.0, 0.0, 0.0)

@@ -131,3 +131,35 @@ def compile_script_node(node) -> None:
     ok = cycles_osl.update_script_node(node, report)
     if not ok:
         raise OSLCompileError(f"OSL script node {node.name!r} failed to compile", "\n".join(reports))
+
+
+def measurement_render(scene, resolution: tuple[int, int], film_transparent: bool) -> None:
+    """Render settings that make a Cycles render a measurement: CPU, OSL on, direct light only, no denoiser and
+    no adaptive sampling, a 0.01 px pixel filter (pixel centres), ``resolution`` (x, y) at 100 %, the Standard
+    view transform with no look, exposure or gamma. render_cmp's scenes and the tests' scene share them."""
+    scene.render.engine = "CYCLES"
+    scene.cycles.device = "CPU"
+    scene.cycles.shading_system = True           # OSL
+    scene.cycles.use_denoising = False
+    scene.cycles.max_bounces = 0                  # direct light only: every method sees the same light
+    scene.cycles.filter_width = 0.01              # pixel centres, like the AOV pass
+    scene.cycles.use_adaptive_sampling = False
+    scene.render.resolution_x, scene.render.resolution_y = resolution
+    scene.render.resolution_percentage = 100
+    scene.render.film_transparent = film_transparent
+    scene.view_settings.view_transform = "Standard"
+    scene.view_settings.look = "None"
+    scene.view_settings.exposure = 0.0
+    scene.view_settings.gamma = 1.0
+
+
+def poll_requirements(cls, requirements) -> bool:
+    """An operator's ``poll``: False, with the first unmet requirement's message set, else True.
+
+    ``requirements``: (unmet, message) pairs, in order; a generator is read only up to the first unmet one, so a
+    later requirement may assume the earlier ones hold."""
+    for unmet, message in requirements:
+        if unmet:
+            cls.poll_message_set(message)
+            return False
+    return True

@@ -7,6 +7,7 @@ from __future__ import annotations
 import bpy
 
 from . import library, preferences
+from .bpy_env import poll_requirements
 from .workflow import USER_ERRORS, adapt_material, fail, mesh_object, settings_material
 
 IF_EXISTS_ITEMS = [
@@ -41,13 +42,9 @@ class NBTF_OT_save_to_library(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        if settings_material(context) is None:
-            cls.poll_message_set("No material to save")
-            return False
-        if not preferences.library_folder(context):
-            cls.poll_message_set("Set the material library folder in the add-on preferences")
-            return False
-        return True
+        return poll_requirements(cls, [
+            (settings_material(context) is None, "No material to save"),
+            (not preferences.library_folder(context), "Set the material library folder in the add-on preferences")])
 
     def _target(self, context):
         material = settings_material(context)
@@ -103,10 +100,7 @@ class NBTF_OT_apply_from_library(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        if mesh_object(context) is None:
-            cls.poll_message_set("Select a mesh object")
-            return False
-        return True
+        return poll_requirements(cls, [(mesh_object(context) is None, "Select a mesh object")])
 
     def invoke(self, context, event):
         if self.filepath:

@@ -16,6 +16,7 @@ import bpy
 from bpy_extras.io_utils import ImportHelper
 
 from . import build_notes, paths, preferences, presets, properties, runner, timers
+from .bpy_env import poll_requirements
 from .library_operators import IF_EXISTS_ITEMS, NBTF_OT_apply_from_library, NBTF_OT_save_to_library  # noqa: F401
 from .material_common import needs_light_exclusion, release_light_linking
 from .workflow import (  # noqa: F401 (also operators' interface: tests use them)
@@ -71,10 +72,7 @@ class NBTF_OT_import_btf(bpy.types.Operator, ImportHelper):
 
     @classmethod
     def poll(cls, context):
-        if mesh_object(context) is None:
-            cls.poll_message_set("Select a mesh object to hold the BTF material")
-            return False
-        return True
+        return poll_requirements(cls, [(mesh_object(context) is None, "Select a mesh object to hold the BTF material")])
 
     def invoke(self, context, event):
         if self.synthetic != "NONE":
@@ -114,14 +112,7 @@ class NBTF_OT_train(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        material = settings_material(context)
-        if material is None or not material.nbtf.source_path:
-            cls.poll_message_set("Import a BTF source first")
-            return False
-        if timers.is_training(material):
-            cls.poll_message_set("Training is running")
-            return False
-        return True
+        return poll_requirements(cls, source_requirements(settings_material(context)))
 
     def execute(self, context):
         material = settings_material(context)
@@ -156,6 +147,12 @@ class NBTF_OT_train(bpy.types.Operator):
                 start_trainer(bpy.context, mat, cmd, pca_out, f"Training the PCA fallback ({label})", "fallback")
             timers.then(material, then)
         return result
+
+
+def source_requirements(material):
+    """``poll`` requirements of an operator that trains ``material``'s BTF source (poll_requirements)."""
+    yield material is None or not material.nbtf.source_path, "Import a BTF source first"
+    yield timers.is_training(material), "Training is running"
 
 
 def start_trainer(context, material, cmd, out, what: str, role: str = "main"):
@@ -204,17 +201,13 @@ class NBTF_OT_fit_lobes(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        material = settings_material(context)
-        if material is None or not material.nbtf.asset_path:
-            cls.poll_message_set("Load or train a neural asset first")
-            return False
-        if not material.nbtf.source_path:
-            cls.poll_message_set("Import the BTF source the asset was fitted on")
-            return False
-        if timers.is_training(material):
-            cls.poll_message_set("Training is running")
-            return False
-        return True
+        return poll_requirements(cls, cls._requirements(settings_material(context)))
+
+    @staticmethod
+    def _requirements(material):
+        yield material is None or not material.nbtf.asset_path, "Load or train a neural asset first"
+        yield not material.nbtf.source_path, "Import the BTF source the asset was fitted on"
+        yield timers.is_training(material), "Training is running"
 
     def execute(self, context):
         material = settings_material(context)
@@ -246,10 +239,8 @@ class NBTF_OT_cancel_training(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        if not timers.is_training(settings_material(context)):
-            cls.poll_message_set("No training is running for this material")
-            return False
-        return True
+        return poll_requirements(cls, [(not timers.is_training(settings_material(context)),
+                                        "No training is running for this material")])
 
     def execute(self, context):
         material = settings_material(context)
@@ -281,10 +272,7 @@ class NBTF_OT_load_asset(bpy.types.Operator, ImportHelper):
 
     @classmethod
     def poll(cls, context):
-        if mesh_object(context) is None:
-            cls.poll_message_set("Select a mesh object to hold the BTF material")
-            return False
-        return True
+        return poll_requirements(cls, [(mesh_object(context) is None, "Select a mesh object to hold the BTF material")])
 
     def execute(self, context):
         path = self.filepath or self.directory
@@ -344,13 +332,10 @@ class NBTF_OT_build_material(bpy.types.Operator):
     @classmethod
     def poll(cls, context):
         material = settings_material(context)
-        if mesh_object(context) is None:
-            cls.poll_message_set("Select a mesh object")
-            return False
-        if material is None or not (material.nbtf.asset_path or material.nbtf.fallback_asset_path):
-            cls.poll_message_set("Train or load an asset first")
-            return False
-        return True
+        return poll_requirements(cls, [
+            (mesh_object(context) is None, "Select a mesh object"),
+            (material is None or not (material.nbtf.asset_path or material.nbtf.fallback_asset_path),
+             "Train or load an asset first")])
 
     def execute(self, context):
         obj = context.object
@@ -411,10 +396,9 @@ class NBTF_OT_remove_material(bpy.types.Operator):
     @classmethod
     def poll(cls, context):
         obj = mesh_object(context)
-        if obj is None or obj.active_material is None or "nbtf_mode" not in obj.active_material:
-            cls.poll_message_set("The active slot holds no built BTF material")
-            return False
-        return True
+        return poll_requirements(cls, [(obj is None or obj.active_material is None
+                                        or "nbtf_mode" not in obj.active_material,
+                                        "The active slot holds no built BTF material")])
 
     def execute(self, context):
         obj = context.object

@@ -20,6 +20,7 @@ import bpy
 
 from ..trainer import focus
 from . import operators, paths, preferences, presets, properties, runner, scene_analysis, timers
+from .bpy_env import poll_requirements
 
 
 def output_path(context, mat) -> pathlib.Path:
@@ -108,14 +109,7 @@ class NBTF_OT_train_for_scene(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        mat = operators.settings_material(context)
-        if mat is None or not mat.nbtf.source_path:
-            cls.poll_message_set("Import a BTF source first")
-            return False
-        if timers.is_training(mat):
-            cls.poll_message_set("Training is running")
-            return False
-        return True
+        return poll_requirements(cls, operators.source_requirements(operators.settings_material(context)))
 
     def execute(self, context):
         mat = operators.settings_material(context)

@@ -19,6 +19,7 @@ import bpy
 
 from . import addon_prefs as preferences
 from . import trainer_setup
+from .bpy_env import poll_requirements
 
 INTERVAL_S = 0.25
 FIRST_CHECK_DELAY_S = 1.0   # on enable: after Blender has drawn its first frame
@@ -258,10 +259,7 @@ class NBTF_OT_setup_trainer(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        if is_setting_up():
-            cls.poll_message_set("The trainer set-up is running")
-            return False
-        return True
+        return poll_requirements(cls, [(is_setting_up(), "The trainer set-up is running")])
 
     def execute(self, context):
         level, message = start_setup(context, self.base_python)

@@ -54,28 +54,14 @@ def reset_scene(resolution: int = 8, plane_size: float = 2.0):
 
     bpy.ops.wm.read_factory_settings(use_empty=True)
     scene = bpy.context.scene
-    scene.render.engine = "CYCLES"
-    scene.cycles.device = "CPU"
-    scene.cycles.shading_system = True
+    load("blender_addon.bpy_env").measurement_render(scene, (resolution, resolution), film_transparent=False)
     scene.cycles.samples = 1
-    scene.cycles.use_adaptive_sampling = False
-    scene.cycles.use_denoising = False
-    scene.cycles.filter_width = 0.01
     scene.cycles.seed = 0
-    scene.cycles.max_bounces = 0
     scene.cycles.sample_clamp_direct = 0.0
     scene.cycles.sample_clamp_indirect = 0.0
     scene.render.threads_mode = "FIXED"
     scene.render.threads = 2
-    scene.render.film_transparent = False
-    scene.render.resolution_x = resolution
-    scene.render.resolution_y = resolution
-    scene.render.resolution_percentage = 100
     scene.render.use_simplify = False
-    scene.view_settings.view_transform = "Standard"
-    scene.view_settings.look = "None"
-    scene.view_settings.exposure = 0.0
-    scene.view_settings.gamma = 1.0
     scene.display_settings.display_device = "sRGB"
     world = bpy.data.worlds.new("black")
     if world.node_tree is None:
