@@ -41,29 +41,9 @@ import dataclasses
 import numpy as np
 
 try:  # inside the extension package (Blender) or the test alias package
-    from ..trainer.lobes import (
-        ALPHA_MAX,
-        ALPHA_MIN,
-        COLOR_LOG_MAX,
-        COLOR_LOG_MIN,
-        RAMP_KNOTS,
-        RAW_CLAMP,
-        TILT_EPS,
-        TILT_S_MAX,
-        LobeDecoderWeights,
-    )
+    from ..trainer import lobes
 except ImportError:  # `osl` imported as a top-level package (repository root on sys.path)
-    from trainer.lobes import (
-        ALPHA_MAX,
-        ALPHA_MIN,
-        COLOR_LOG_MAX,
-        COLOR_LOG_MIN,
-        RAMP_KNOTS,
-        RAW_CLAMP,
-        TILT_EPS,
-        TILT_S_MAX,
-        LobeDecoderWeights,
-    )
+    from trainer import lobes
 
 from .osl_source import (
     COMMON_HELPERS,
@@ -71,6 +51,7 @@ from .osl_source import (
     _array,
     _f,
     _param,
+    frame_params,
     latent_params,
     latent_reads,
     mlp_loops,
@@ -143,7 +124,7 @@ vector nbtf_valid_normal(vector Ngeo, vector Iv, vector Nsh)
 """
 
 
-def generate_closure_shader(dec: LobeDecoderWeights, options: ClosureShaderOptions | None = None) -> str:
+def generate_closure_shader(dec: lobes.LobeDecoderWeights, options: ClosureShaderOptions | None = None) -> str:
     """OSL source of closure mode for ``dec`` (see the module docstring)."""
     options = options or ClosureShaderOptions()
     dec.validate()
@@ -156,13 +137,7 @@ def generate_closure_shader(dec: LobeDecoderWeights, options: ClosureShaderOptio
 
     params = latent_params(k)
     params.append(_param("color StatsMean = color(0.0)", "Per-texel mean of the log ABRDF: the colour scale"))
-    params.append(_param("normal Normal = N", "Shading normal"))
-    params.append(_param("vector Tangent = vector(0.0)",
-                         "Tangent along the UV map's U (Tangent node, UV Map); zero: dPdu"))
-    params.append(_param("vector Bitangent = vector(0.0)",
-                         "Signed UV bitangent (Normal Map node, tangent space, colour 0.5 1 0.5); zero: right-handed"))
-    params.append(_param("float Rotation = 0.0", "Material rotation about the normal (radians)",
-                         'string unit = "radians"'))
+    params.extend(frame_params())
     params.append("    output closure color BSDF = 0")
     params.append("    output float IsOSL = 1.0")
 
@@ -174,8 +149,8 @@ def generate_closure_shader(dec: LobeDecoderWeights, options: ClosureShaderOptio
            f" * Closures: {layout.ramps} diffuse_ramp"
            + (", 1 microfacet ggx (anisotropic, tilted)" if layout.specular else "") + " */",
            "",
-           _HELPERS % {"act": _activation_body(dec.activation), "raw_clamp": _f(RAW_CLAMP), "tilt": _f(TILT_S_MAX),
-                       "tilt_eps": _f(TILT_EPS)},
+           _HELPERS % {"act": _activation_body(dec.activation), "raw_clamp": _f(lobes.RAW_CLAMP),
+                       "tilt": _f(lobes.TILT_S_MAX), "tilt_eps": _f(lobes.TILT_EPS)},
            f"shader {shader}(", ",\n".join(params), ")", "{"]
     body = []
     for i, (w, b) in enumerate(zip(dec.weights, dec.biases)):
@@ -217,8 +192,8 @@ def generate_closure_shader(dec: LobeDecoderWeights, options: ClosureShaderOptio
     body.append(f"""
     color scale = color(0.0);
     for (int c = 0; c < 3; ++c) {{
-        float m = isnan(StatsMean[c]) ? {_f(COLOR_LOG_MIN)} : StatsMean[c];
-        scale[c] = exp(clamp(m, {_f(COLOR_LOG_MIN)}, {_f(COLOR_LOG_MAX)}));
+        float m = isnan(StatsMean[c]) ? {_f(lobes.COLOR_LOG_MIN)} : StatsMean[c];
+        scale[c] = exp(clamp(m, {_f(lobes.COLOR_LOG_MIN)}, {_f(lobes.COLOR_LOG_MAX)}));
     }}
     closure color result = 0;
     if (woz > 0.0) {{""")
@@ -231,30 +206,31 @@ def generate_closure_shader(dec: LobeDecoderWeights, options: ClosureShaderOptio
             ts = sl[f"ramp{r}_tilt"]
             body.append(f"        vector a = nbtf_tilt({src}[{ts.start}], {src}[{ts.start + 1}]);")
             body.append("        vector axis = nbtf_normalize(a[0] * t + a[1] * bt + a[2] * n);")
-        body.append(f"        color knots[{RAMP_KNOTS}];")
-        body.append(f"        for (int j = 0; j < {RAMP_KNOTS}; ++j)")
+        body.append(f"        color knots[{lobes.RAMP_KNOTS}];")
+        body.append(f"        for (int j = 0; j < {lobes.RAMP_KNOTS}; ++j)")
         body.append("            for (int c = 0; c < 3; ++c)")
         body.append(f"                knots[j][c] = nbtf_finite(nbtf_softplus({src}[{ks.start} + 3 * j + c]) "
-                    f"* scale[c] * (j / {_f(RAMP_KNOTS - 1)}), {_f(MAX_COLOR)});   /* 0 at the horizon */")
+                    f"* scale[c] * (j / {_f(lobes.RAMP_KNOTS - 1)}), {_f(MAX_COLOR)});   /* 0 at the horizon */")
         # The weight carries the colour (Cycles' denoising albedo and passes read it), the knots the shape.
         body.append("        color w = color(0.0);")
-        body.append(f"        for (int j = 0; j < {RAMP_KNOTS}; ++j)")
+        body.append(f"        for (int j = 0; j < {lobes.RAMP_KNOTS}; ++j)")
         body.append("            w = max(w, knots[j]);")
-        body.append(f"        for (int j = 0; j < {RAMP_KNOTS}; ++j)")
+        body.append(f"        for (int j = 0; j < {lobes.RAMP_KNOTS}; ++j)")
         body.append("            for (int c = 0; c < 3; ++c)")
         body.append("                knots[j][c] = w[c] > 0.0 ? knots[j][c] / w[c] : 0.0;")
         body.append("        result += w * diffuse_ramp(axis, knots);")
         body.append("    }")
     if layout.specular:
         tint, alpha, tilt = sl["ggx_tint"], sl["ggx_alpha"], sl["ggx_tilt"]
+        a_min, a_span = _f(lobes.ALPHA_MIN), _f(lobes.ALPHA_MAX - lobes.ALPHA_MIN)
         body.append(f"""    {{
         vector m = nbtf_tilt({src}[{tilt.start}], {src}[{tilt.start + 1}]);
         /* anisotropy axis: the frame's x made orthogonal to the lobe normal */
         vector tl = nbtf_normalize(vector(1.0, 0.0, 0.0) - m * m[0]);
         vector mw = nbtf_normalize(m[0] * t + m[1] * bt + m[2] * n);
         vector tw = nbtf_normalize(tl[0] * t + tl[1] * bt + tl[2] * n);
-        float ax = {_f(ALPHA_MIN)} + {_f(ALPHA_MAX - ALPHA_MIN)} * nbtf_sigmoid({src}[{alpha.start}]);
-        float ay = {_f(ALPHA_MIN)} + {_f(ALPHA_MAX - ALPHA_MIN)} * nbtf_sigmoid({src}[{alpha.start + 1}]);
+        float ax = {a_min} + {a_span} * nbtf_sigmoid({src}[{alpha.start}]);
+        float ay = {a_min} + {a_span} * nbtf_sigmoid({src}[{alpha.start + 1}]);
         color tint = color(0.0);
         for (int c = 0; c < 3; ++c)
             tint[c] = nbtf_finite(nbtf_softplus({src}[{tint.start} + c]) * scale[c], {_f(MAX_COLOR)});

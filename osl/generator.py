@@ -116,6 +116,7 @@ from .osl_source import (
     _f,
     _param,
     decoder_helpers,
+    frame_params,
     latent_params,
     latent_reads,
     mlp_loops,
@@ -209,13 +210,7 @@ def generate_osl(decoder: DecoderWeights, lights: list[LightSpec], options: Gene
     params = latent_params(k)
     params.append(_param("color StatsMean = color(0.0)", "Per-texel mean of the log ABRDF (whitening)"))
     params.append(_param("color StatsStd = color(1.0)", "Per-texel standard deviation of the log ABRDF (whitening)"))
-    params.append(_param("normal Normal = N", "Shading normal"))
-    params.append(_param("vector Tangent = vector(0.0)",
-                         "Tangent along the UV map's U (Tangent node, UV Map); zero: dPdu"))
-    params.append(_param("vector Bitangent = vector(0.0)",
-                         "Signed UV bitangent (Normal Map node, tangent space, colour 0.5 1 0.5); zero: right-handed"))
-    params.append(_param("float Rotation = 0.0", "Material rotation about the normal (radians)",
-                         'string unit = "radians"'))
+    params.extend(frame_params())
     params.append(_param("int BumpMapCorrection = 1", "The material's Bump Map Correction (Cycles' terminator "
                          "softening when Normal is bumped)", 'string widget = "checkBox"'))
     params.append(_param("int Shadows = 0", "Shadow test with trace() for the modeled lights (CPU only)"

@@ -47,6 +47,16 @@ def latent_sockets(latent_dim: int) -> list[tuple[str, str, list[int]]]:
     return out
 
 
+def frame_params() -> list[str]:
+    """The shader parameter declarations of the shading frame (normal, UV tangent and bitangent, rotation),
+    the same in both shaders."""
+    return [_param("normal Normal = N", "Shading normal"),
+            _param("vector Tangent = vector(0.0)", "Tangent along the UV map's U (Tangent node, UV Map); zero: dPdu"),
+            _param("vector Bitangent = vector(0.0)",
+                   "Signed UV bitangent (Normal Map node, tangent space, colour 0.5 1 0.5); zero: right-handed"),
+            _param("float Rotation = 0.0", "Material rotation about the normal (radians)", 'string unit = "radians"')]
+
+
 def latent_params(latent_dim: int) -> list[str]:
     """The shader parameter declarations of the latent sockets (both shaders read the same images)."""
     params = []

@@ -269,6 +269,15 @@ def _load_npz(p: pathlib.Path) -> dict:
         raise AssetError(p, f"not a readable .npz (corrupt, truncated or pickled?): {exc}") from None
 
 
+def _npz_entry(root: pathlib.Path, mpath: pathlib.Path, files: dict, what: str) -> tuple[pathlib.Path, dict]:
+    """The manifest's ``files.<what>`` entry (an object naming an .npz): its path and its arrays."""
+    entry = files.get(what)
+    if not isinstance(entry, dict):
+        raise AssetError(mpath, f"files.{what} must be an object")
+    path = _safe_file(root, entry.get("file"), what)
+    return path, _load_npz(path)
+
+
 def _read_lobe_decoder(root: pathlib.Path, entry, k: int) -> LobeDecoderWeights:
     """The optional lobe decoder: every field checked, errors name the file and the field."""
     mpath = root / MANIFEST

@@ -15,13 +15,12 @@ import numpy as np
 
 from . import atomic
 from .asset_files import (
-    _load_npz,
+    _npz_entry,
     _read_closure_tables,
     _read_lobe_decoder,
     _read_map_group,
     _read_rgb,
     _req,
-    _safe_file,
     _write_contents,
     bytes_on_disk,
 )
@@ -144,11 +143,7 @@ def read_asset(path) -> Asset:
               texel_size_mm=None if tsize is None else float(tsize), whitening=whitening, manifest=man, path=root)
     if method == "neural":
         latents = _read_map_group(root, files.get("latents"), H, W, k, "latents")
-        dentry = files.get("decoder")
-        if not isinstance(dentry, dict):
-            raise AssetError(mpath, "files.decoder must be an object")
-        dpath = _safe_file(root, dentry.get("file"), "decoder")
-        arrays = _load_npz(dpath)
+        dpath, arrays = _npz_entry(root, mpath, files, "decoder")
         arch = _req(man, "architecture", dict, root)
         act = arch.get("activation")
         if act not in ACTIVATIONS:
@@ -168,11 +163,7 @@ def read_asset(path) -> Asset:
         asset = Asset(latents=latents, decoder=dec, lobe_decoder=lobe, closure_tables=tables, **kw)
     else:
         coeffs = _read_map_group(root, files.get("pca_coeffs"), H, W, k, "pca_coeffs")
-        pentry = files.get("pca_basis")
-        if not isinstance(pentry, dict):
-            raise AssetError(mpath, "files.pca_basis must be an object")
-        ppath = _safe_file(root, pentry.get("file"), "pca_basis")
-        arrays = _load_npz(ppath)
+        ppath, arrays = _npz_entry(root, mpath, files, "pca_basis")
         C = sampling.n_configs
         basis, pmean = arrays.get("basis"), arrays.get("mean")
         if basis is None or pmean is None:

@@ -93,6 +93,21 @@ def remove_stale(path, stale_s: float | None = None) -> None:
 
 
 @contextlib.contextmanager
+def _renamed_into_place(tmp, path, parent, fsync: bool):
+    """The end of an atomic write: on a normal exit ``tmp`` is renamed to ``path`` (then ``parent`` fsync'ed);
+    on an exception ``tmp`` is removed and ``path`` is untouched."""
+    try:
+        yield
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+    if fsync:
+        fsync_dir(parent)
+
+
+@contextlib.contextmanager
 def atomic_file(path, mode: str = "wb", fsync: bool = True, encoding: str | None = None):
     """Write ``path`` atomically: yields an open temporary file ``.NAME.tmp-XXXX`` in the same folder;
     on a normal exit it is flushed, fsync'ed and renamed to ``path`` (replacing an existing file);
@@ -103,7 +118,7 @@ def atomic_file(path, mode: str = "wb", fsync: bool = True, encoding: str | None
     parent = _parent(path)
     remove_stale(path)
     fd, tmp = tempfile.mkstemp(prefix=tmp_prefix(path), dir=parent)
-    try:
+    with _renamed_into_place(tmp, path, parent, fsync):
         os.chmod(tmp, 0o666 & ~umask())  # mkstemp makes 0600; the result is an ordinary file
         if mode == "w":
             f = os.fdopen(fd, "w", encoding=encoding or "utf-8", newline="")
@@ -114,13 +129,6 @@ def atomic_file(path, mode: str = "wb", fsync: bool = True, encoding: str | None
             f.flush()
             if fsync:
                 os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
-    if fsync:
-        fsync_dir(parent)
 
 
 @contextlib.contextmanager
@@ -133,7 +141,7 @@ def atomic_path(path, suffix: str = "", fsync: bool = True):
     remove_stale(path)
     fd, tmp = tempfile.mkstemp(prefix=tmp_prefix(path), suffix=suffix, dir=parent)
     os.close(fd)
-    try:
+    with _renamed_into_place(tmp, path, parent, fsync):
         os.chmod(tmp, 0o666 & ~umask())
         yield pathlib.Path(tmp)
         if fsync:
@@ -142,13 +150,6 @@ def atomic_path(path, suffix: str = "", fsync: bool = True):
                 os.fsync(fd)
             finally:
                 os.close(fd)
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
-    if fsync:
-        fsync_dir(parent)
 
 
 def atomic_write_bytes(path, data: bytes, fsync: bool = True) -> pathlib.Path:

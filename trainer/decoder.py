@@ -117,6 +117,19 @@ class MLPLayers:
     weights: list[np.ndarray]
     biases: list[np.ndarray]
 
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def layer_io(self) -> tuple[int, int, str]:
+        """(the first layer's input width, the last layer's output width, the name errors give)."""
+        raise NotImplementedError
+
+    def validate(self) -> None:
+        n_in, n_out, what = self.layer_io()
+        if self.activation not in ACTIVATIONS:
+            raise ValueError(f"{what}: unknown activation {self.activation!r}")
+        check_layers(self.weights, self.biases, n_in, n_out, what)
+
     @property
     def hidden_widths(self) -> list[int]:
         return [w.shape[0] for w in self.weights[:-1]]
@@ -143,13 +156,8 @@ class DecoderWeights(MLPLayers):
     biases: list[np.ndarray]
     activation: str = "relu"
 
-    def __post_init__(self) -> None:
-        self.validate()
-
-    def validate(self) -> None:
-        if self.activation not in ACTIVATIONS:
-            raise ValueError(f"decoder: unknown activation {self.activation!r}")
-        check_layers(self.weights, self.biases, self.latent_dim + 4, 3, "decoder")
+    def layer_io(self) -> tuple[int, int, str]:
+        return self.latent_dim + 4, 3, "decoder"
 
     def architecture(self) -> dict:
         return {"latent_dim": self.latent_dim, "hidden": self.hidden_widths, "activation": self.activation,

@@ -79,13 +79,19 @@ def _oiio_write(path, prepared: dict[str, np.ndarray]) -> None:
         raise BTFFormatError(path, f"cannot write EXR: {out.geterror() or oiio.geterror()}")
 
 
-def _oiio_read(path, header_only: bool):
-    oiio = _oiio(path)
+def _existing_file(path) -> str:
+    """``path`` as a string; BTFFormatError where it is missing or not a file."""
     p = os.fspath(path)
     if not os.path.exists(p):
         raise BTFFormatError(path, "no such EXR file")
     if not os.path.isfile(p):
         raise BTFFormatError(path, "not a file")
+    return p
+
+
+def _oiio_read(path, header_only: bool):
+    oiio = _oiio(path)
+    p = _existing_file(path)
     inp = oiio.ImageInput.open(p)
     if inp is None:
         raise BTFFormatError(path, f"not a readable OpenEXR file (corrupt or truncated?): {oiio.geterror()}")
@@ -141,11 +147,7 @@ def write_exr(path: str | os.PathLike, channels: dict[str, np.ndarray], half: bo
 
 def _open(path, header_only: bool):
     OpenEXR = _openexr(path)
-    p = os.fspath(path)
-    if not os.path.exists(p):
-        raise BTFFormatError(path, "no such EXR file")
-    if not os.path.isfile(p):
-        raise BTFFormatError(path, "not a file")
+    p = _existing_file(path)
     try:
         return OpenEXR.File(p, separate_channels=True, header_only=header_only)
     except (RuntimeError, ValueError, OSError) as exc:

@@ -37,7 +37,7 @@ import pathlib
 import numpy as np
 
 from .atomic import atomic_file
-from .errors import FocusError
+from .errors import FocusError, read_json
 from .focus_geometry import (  # noqa: F401 (re-exported: trainer.focus is their interface)
     _EDGE,
     DEFAULT_BINS,
@@ -313,16 +313,7 @@ def read_requirements(path) -> Requirements:
     path = pathlib.Path(path)
     if path.is_dir():
         raise FocusError(path, f"is a folder, not a requirements file (*{SUFFIX})")
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise FocusError(path, "no such requirements file (Analyze Scene writes it)") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise FocusError(path, f"cannot read: {exc}") from None
-    try:
-        doc = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise FocusError(path, f"invalid JSON: {exc}") from None
+    doc = read_json(path, FocusError, "no such requirements file (Analyze Scene writes it)")
     if not isinstance(doc, dict):
         raise FocusError(path, "not a requirements file (the JSON is not an object)")
     if doc.get("format") != FORMAT_NAME:

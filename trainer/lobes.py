@@ -57,7 +57,7 @@ import math
 
 import numpy as np
 
-from .decoder import ACTIVATIONS, MLPLayers, check_layers, layers_from_arrays, mlp_forward, stereographic
+from .decoder import MLPLayers, layers_from_arrays, mlp_forward, stereographic
 
 RAMP_KNOTS = 8
 RAW_CLAMP = 30.0
@@ -131,13 +131,8 @@ class LobeDecoderWeights(MLPLayers):
     biases: list[np.ndarray]
     activation: str = "relu"
 
-    def __post_init__(self) -> None:
-        self.validate()
-
-    def validate(self) -> None:
-        if self.activation not in ACTIVATIONS:
-            raise ValueError(f"lobe decoder: unknown activation {self.activation!r}")
-        check_layers(self.weights, self.biases, self.latent_dim + 2, self.layout.n_outputs, "lobe decoder")
+    def layer_io(self) -> tuple[int, int, str]:
+        return self.latent_dim + 2, self.layout.n_outputs, "lobe decoder"
 
     def architecture(self) -> dict:
         return {"latent_dim": self.latent_dim, "hidden": self.hidden_widths, "activation": self.activation,

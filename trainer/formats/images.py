@@ -30,7 +30,7 @@ import numpy as np
 
 from ..atomic import atomic_dir
 from ..dataset import Dataset, DatasetInfo
-from ..errors import BTFFormatError
+from ..errors import BTFFormatError, read_json
 from ..sampling import AngularSampling, wrap_phi
 from .pixels import (  # noqa: F401 (re-exported: the archive reader and tests import them from here)
     COLOR_SPACES,
@@ -254,16 +254,7 @@ def read_image_folder(path: str | os.PathLike, cache_images: int = DEFAULT_CACHE
     json_path = folder / "btf.json"
     if not folder.is_dir():
         raise BTFFormatError(folder, "no such image folder")
-    try:
-        text = json_path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise BTFFormatError(json_path, "missing btf.json (image-folder BTF expected)") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise BTFFormatError(json_path, f"cannot read: {exc}") from None
-    try:
-        doc = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise BTFFormatError(json_path, f"invalid JSON: {exc}") from None
+    doc = read_json(json_path, BTFFormatError, "missing btf.json (image-folder BTF expected)")
     meta = parse_btf_json(json_path, doc)
     files = []
     for i, rel in enumerate(meta["files"]):
