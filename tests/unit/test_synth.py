@@ -195,15 +195,19 @@ def test_reciprocity_without_meso(flat_btfs, material):
     np.testing.assert_allclose(a, b, rtol=2e-4, atol=1e-6)
 
 
+def _swapped(d, seed: int, n: int, z_min: float):
+    """``d`` at n random texels and direction pairs (z >= z_min), then with wi and wo swapped, each divided by
+    its light's cosine: (a, b, ty, tx); reciprocity is a == b."""
+    rng = np.random.default_rng(seed)
+    ty, tx = _texels(d, n, rng)
+    wi, wo = _random_dirs(rng, n, z_min), _random_dirs(rng, n, z_min)
+    return d.evaluate(ty, tx, wi, wo) / wi[:, 2:3], d.evaluate(ty, tx, wo, wi) / wo[:, 2:3], ty, tx
+
+
 def test_lambert_is_reciprocal_with_meso(btfs):
     d = btfs["lambert"]
     assert d.info.extra["reciprocal"] is True
-    rng = np.random.default_rng(5)
-    n = 1000
-    ty, tx = _texels(d, n, rng)
-    wi, wo = _random_dirs(rng, n, 0.01), _random_dirs(rng, n, 0.01)
-    a = d.evaluate(ty, tx, wi, wo) / wi[:, 2:3]
-    b = d.evaluate(ty, tx, wo, wi) / wo[:, 2:3]
+    a, b, ty, tx = _swapped(d, seed=5, n=1000, z_min=0.01)
     np.testing.assert_allclose(a, b, rtol=1e-5)
     # and it is exactly albedo / pi
     np.testing.assert_allclose(a, d.maps["kd"][ty, tx] / np.pi, rtol=1e-5)
@@ -213,12 +217,7 @@ def test_meso_breaks_reciprocity_for_bumpy_materials(btfs):
     """Documented: parallax, normal tilts and shadows make the meso-scale models non-reciprocal."""
     d = btfs["leather"]
     assert d.info.extra["reciprocal"] is False
-    rng = np.random.default_rng(6)
-    n = 500
-    ty, tx = _texels(d, n, rng)
-    wi, wo = _random_dirs(rng, n, 0.2), _random_dirs(rng, n, 0.2)
-    a = d.evaluate(ty, tx, wi, wo) / wi[:, 2:3]
-    b = d.evaluate(ty, tx, wo, wi) / wo[:, 2:3]
+    a, b, _, _ = _swapped(d, seed=6, n=500, z_min=0.2)
     assert not np.allclose(a, b, rtol=1e-3)
 
 

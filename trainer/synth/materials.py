@@ -120,12 +120,18 @@ def _flat_maps(shape, kd) -> dict:
     }
 
 
-def fabric_maps(shape, rng, p) -> dict:
-    """Plain weave: warp threads run along y (columns of cells), weft along x."""
-    cy, cx, ny, nx = _cell_coords(shape, p["thread_texels"], 2)
+def _thread_cells(shape: tuple[int, int], thread_texels: float, multiple: int):
+    """A weave's cells (_cell_coords: cy, cx, ny, nx), with each texel's cell column i and row j (the warp and
+    weft thread it lies on) and its place within the cell, fx and fy in [0, 1)."""
+    cy, cx, ny, nx = _cell_coords(shape, thread_texels, multiple)
     i = np.floor(cx)
     j = np.floor(cy)
-    fx, fy = cx - i, cy - j
+    return cy, cx, ny, nx, i, j, cx - i, cy - j
+
+
+def fabric_maps(shape, rng, p) -> dict:
+    """Plain weave: warp threads run along y (columns of cells), weft along x."""
+    cy, cx, ny, nx, i, j, fx, fy = _thread_cells(shape, p["thread_texels"], 2)
     arch, bulge = p["arch_height"], p["bulge_height"]
     # Warp i is on top in cells (i + j) even: its arch peaks there.
     z_warp = arch * np.cos(np.pi * (cy - 0.5 - i)) + bulge * np.sin(np.pi * fx)
@@ -178,10 +184,7 @@ def leather_maps(shape, rng, p) -> dict:
 
 def satin_maps(shape, rng, p) -> dict:
     """5-harness satin: warp floats over 4 picks; the weft surfaces at cells j = 2 i (mod 5)."""
-    cy, cx, ny, nx = _cell_coords(shape, p["thread_texels"], 5)
-    i = np.floor(cx)
-    j = np.floor(cy)
-    fx, fy = cx - i, cy - j
+    cy, cx, ny, nx, i, j, fx, fy = _thread_cells(shape, p["thread_texels"], 5)
     a, bulge = p["float_height"], p["bulge_height"]
     dy = np.mod(cy - 0.5 - np.mod(2 * i, 5) + 2.5, 5.0) - 2.5     # cells to the warp's interlacing
     dx = np.mod(cx - 0.5 - np.mod(3 * j, 5) + 2.5, 5.0) - 2.5     # cells to the weft's float
