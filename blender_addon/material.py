@@ -368,17 +368,10 @@ def build_material(asset, obj, lights=None, mode: str | None = None, representat
         pca = (pca_asset, pca_nodes.basis_grid(pca_asset, pca_grid))
 
     if representation == "pca":
-        created: list = []
-        try:
-            mat = pca_nodes.build_pca_material(asset, obj, lights, mode=mode, scene=scene, uv_scale=scale,
-                                               uv_map=uv_name, rotation=rotation, ambient_strength=ambient_strength,
-                                               basis=pca[1], created=created, area_samples=area_samples,
-                                               world=suns, slot=slot)
-            record_mapping(mat, asset, obj, scale)
-            return mat
-        except Exception:
-            remove_created(created)
-            raise
+        return _built_and_recorded(asset, obj, scale, lambda created: pca_nodes.build_pca_material(
+            asset, obj, lights, mode=mode, scene=scene, uv_scale=scale, uv_map=uv_name, rotation=rotation,
+            ambient_strength=ambient_strength, basis=pca[1], created=created, area_samples=area_samples,
+            world=suns, slot=slot))
 
     if not bpy_env.osl_available():
         raise MaterialError("this Blender has no OSL support; use representation='pca'")
@@ -393,11 +386,16 @@ def build_material(asset, obj, lights=None, mode: str | None = None, representat
         raise MaterialError(f"cannot generate the shader: {exc}") from exc
     _check_compiles(source)
 
-    created = []
+    return _built_and_recorded(asset, obj, scale, lambda created: build_neural(
+        asset, obj, lights, mode, scene, source, scale, uv_name, shadows, ambient_strength, rotation,
+        interpolation, created, image_dir, pca=pca, suns=suns, area_samples=area_samples, slot=slot))
+
+
+def _built_and_recorded(asset, obj, scale, build) -> bpy.types.Material:
+    """``build(created)``'s material with its mapping recorded; where it fails, what it created is removed."""
+    created: list = []
     try:
-        mat = build_neural(asset, obj, lights, mode, scene, source, scale, uv_name, shadows, ambient_strength,
-                            rotation, interpolation, created, image_dir, pca=pca, suns=suns,
-                            area_samples=area_samples, slot=slot)
+        mat = build(created)
         record_mapping(mat, asset, obj, scale)
         return mat
     except Exception:

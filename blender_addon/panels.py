@@ -209,8 +209,15 @@ def draw_representation(layout, material) -> None:
         layout.label(text="Build Material to apply", icon="INFO")
 
 
-class NBTF_PT_material(bpy.types.Panel):
+class _SettingsPanel:
+    """What both Neural BTF panels share: the label and the settings they draw."""
     bl_label = "Neural BTF"
+
+    def draw(self, context):
+        draw_settings(self.layout, context)
+
+
+class NBTF_PT_material(_SettingsPanel, bpy.types.Panel):
     bl_idname = "NBTF_PT_material"
     bl_space_type = "PROPERTIES"
     bl_region_type = "WINDOW"
@@ -220,19 +227,12 @@ class NBTF_PT_material(bpy.types.Panel):
     def poll(cls, context):
         return context.object is not None
 
-    def draw(self, context):
-        draw_settings(self.layout, context)
 
-
-class NBTF_PT_view3d(bpy.types.Panel):
-    bl_label = "Neural BTF"
+class NBTF_PT_view3d(_SettingsPanel, bpy.types.Panel):
     bl_idname = "NBTF_PT_view3d"
     bl_space_type = "VIEW_3D"
     bl_region_type = "UI"
     bl_category = "Neural BTF"
-
-    def draw(self, context):
-        draw_settings(self.layout, context)
 
 
 CLASSES = (NBTF_PT_material, NBTF_PT_view3d)

@@ -50,3 +50,16 @@ def scene_counts() -> dict:
     import bpy  # noqa: PLC0415
     return {name: len(getattr(bpy.data, name)) for name in
             ("objects", "materials", "images", "texts", "node_groups", "lights", "collections", "meshes")}
+
+
+def expect_failure(op, match: str, **kwargs):
+    """Run ``op``; it must report an error (RuntimeError from bpy.ops) or return CANCELLED, and leave the scene's
+    data (scene_counts) unchanged."""
+    before = scene_counts()
+    try:
+        result = op(**kwargs)
+    except RuntimeError as exc:
+        assert match in str(exc), str(exc)
+    else:
+        assert result == {"CANCELLED"}
+    assert scene_counts() == before

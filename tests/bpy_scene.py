@@ -107,6 +107,28 @@ def mapped_material(plane, scale=(1.0, 1.0), rotation: float = 0.0, name: str = 
     return mat
 
 
+def diffuse_material(obj, color_or_image, name: str = "reference diffuse"):
+    """A Cycles Diffuse BSDF material, the only one of ``obj``: ``color_or_image`` an (r, g, b) colour or an
+    image (sampled Closest); returns the material."""
+    import bpy  # noqa: PLC0415
+
+    mat = bpy.data.materials.new(name)
+    nt = mat.node_tree
+    nt.nodes.clear()
+    out = nt.nodes.new("ShaderNodeOutputMaterial")
+    diff = nt.nodes.new("ShaderNodeBsdfDiffuse")
+    if isinstance(color_or_image, bpy.types.Image):
+        tex = nt.nodes.new("ShaderNodeTexImage")
+        tex.image, tex.interpolation = color_or_image, "Closest"
+        nt.links.new(tex.outputs["Color"], diff.inputs["Color"])
+    else:
+        diff.inputs["Color"].default_value = (*color_or_image, 1.0)
+    nt.links.new(diff.outputs[0], out.inputs[0])
+    obj.data.materials.clear()
+    obj.data.materials.append(mat)
+    return mat
+
+
 def tilt_camera(cam, theta_deg: float, phi_deg: float = 0.0, distance: float = 5.0) -> np.ndarray:
     """Put the camera on the sphere at (theta, phi) looking at the origin; returns wo (unit, world)."""
     from mathutils import Vector  # noqa: PLC0415
@@ -128,18 +150,34 @@ def tilted_view_scene(theta_deg: float, phi_deg: float, size: int = 8):
     return scene, plane, wo
 
 
-def add_sun(scene, direction, strength: float = 1.0, color=(1.0, 1.0, 1.0), name: str = "Sun"):
-    """A sun whose light arrives from ``direction`` (world, towards the light)."""
+def add_light(scene, kind: str, name: str, location=(0.0, 0.0, 0.0), rotation=None, **settings):
+    """A ``kind`` light ("SUN", "POINT", "SPOT", "AREA") linked to ``scene`` at ``location`` (and ``rotation``,
+    where given); ``settings``: its light data's attributes (energy, color, ...), set in their order."""
     import bpy  # noqa: PLC0415
 
-    data = bpy.data.lights.new(name, "SUN")
-    data.energy = strength
-    data.color = color
-    data.angle = 0.0
+    data = bpy.data.lights.new(name, kind)
+    for key, value in settings.items():
+        setattr(data, key, value)
     obj = bpy.data.objects.new(name, data)
     scene.collection.objects.link(obj)
+    obj.location = location
+    if rotation is not None:
+        obj.rotation_euler = rotation
+    return obj
+
+
+def add_sun(scene, direction, strength: float = 1.0, color=(1.0, 1.0, 1.0), name: str = "Sun"):
+    """A sun whose light arrives from ``direction`` (world, towards the light)."""
+    obj = add_light(scene, "SUN", name, energy=strength, color=color, angle=0.0)
     point_sun(obj, direction)
     return obj
+
+
+def build_under_sun(material_mod, asset, scene, plane, theta_deg: float, phi_deg: float, strength: float = 1.0):
+    """``asset``'s material built on ``plane``, lit by one sun from (theta, phi) degrees: (material, wi)."""
+    wi = direction(theta_deg, phi_deg)
+    add_sun(scene, wi, strength=strength)
+    return material_mod.build_material(asset, plane), wi
 
 
 def point_sun(obj, direction) -> None:
@@ -151,16 +189,7 @@ def point_sun(obj, direction) -> None:
 
 
 def add_point(scene, location, power: float = 100.0, color=(1.0, 1.0, 1.0), name: str = "Point"):
-    import bpy  # noqa: PLC0415
-
-    data = bpy.data.lights.new(name, "POINT")
-    data.energy = power
-    data.color = color
-    data.shadow_soft_size = 0.0
-    obj = bpy.data.objects.new(name, data)
-    scene.collection.objects.link(obj)
-    obj.location = location
-    return obj
+    return add_light(scene, "POINT", name, location, energy=power, color=color, shadow_soft_size=0.0)
 
 
 LIGHT_KINDS = {"SUN": "sun", "POINT": "point", "SPOT": "spot", "AREA": "area"}

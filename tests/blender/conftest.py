@@ -6,6 +6,7 @@ Without bpy the folder is skipped with one reason instead of failing at import; 
 
 from __future__ import annotations
 
+import os
 import pathlib
 
 import pytest
@@ -47,3 +48,16 @@ def pca_nodes():
     import bpy_scene as bs
 
     return bs.load("blender_addon.pca_nodes")
+
+
+@pytest.fixture
+def library_dir(tmp_path):
+    """A material library folder (not created); the asset library a test registered for it is removed after."""
+    import bpy  # noqa: PLC0415
+
+    folder = tmp_path / "library"
+    yield folder
+    libs = bpy.context.preferences.filepaths.asset_libraries
+    for lib in list(libs):
+        if os.path.normpath(bpy.path.abspath(lib.path)) == os.path.normpath(str(folder)):
+            libs.remove(lib)

@@ -16,6 +16,7 @@ import pytest
 bpy = pytest.importorskip("bpy")
 
 import addon_env  # noqa: E402
+from addon_env import expect_failure  # noqa: E402
 
 ROOT = addon_env.ROOT
 
@@ -59,18 +60,6 @@ def add_sun(name="Sun", energy=3.0):
     bpy.context.scene.collection.objects.link(obj)
     obj.location = (0, 0, 3)
     return obj
-
-
-def expect_failure(op, match: str, **kwargs):
-    """Run ``op``; it must report an error (RuntimeError from bpy.ops) or return CANCELLED."""
-    before = addon_env.scene_counts()
-    try:
-        result = op(**kwargs)
-    except RuntimeError as exc:
-        assert match in str(exc), str(exc)
-    else:
-        assert result == {"CANCELLED"}
-    assert addon_env.scene_counts() == before
 
 
 def fake_interpreter(tmp_path, body: str) -> str:

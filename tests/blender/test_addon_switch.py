@@ -15,6 +15,7 @@ bpy = pytest.importorskip("bpy")
 
 import addon_env  # noqa: E402
 import bpy_scene as bs  # noqa: E402
+from addon_env import expect_failure  # noqa: E402
 
 pytestmark = [pytest.mark.bpy, pytest.mark.skipif(not bs.have_bpy_osl(), reason="needs bpy with Cycles OSL")]
 
@@ -39,18 +40,6 @@ def scene():
     sc, plane, _cam = bs.reset_scene(8)  # 8 x 8 px, orthographic camera on the 2 m plane, 1 sample
     addon_env.enable_preferences()
     return sc, plane
-
-
-def expect_failure(op, match: str, **kwargs):
-    """Run ``op``; it must report an error (RuntimeError from bpy.ops) or return CANCELLED."""
-    before = addon_env.scene_counts()
-    try:
-        result = op(**kwargs)
-    except RuntimeError as exc:
-        assert match in str(exc), str(exc)
-    else:
-        assert result == {"CANCELLED"}
-    assert addon_env.scene_counts() == before
 
 
 _render = bs.render_rgb

@@ -75,25 +75,6 @@ def _world(scene, radiance):
     bg.inputs["Strength"].default_value = radiance
 
 
-def _diffuse(obj, color_or_image):
-    import bpy
-
-    mat = bpy.data.materials.new("reference diffuse")
-    nt = mat.node_tree
-    nt.nodes.clear()
-    out = nt.nodes.new("ShaderNodeOutputMaterial")
-    diff = nt.nodes.new("ShaderNodeBsdfDiffuse")
-    if isinstance(color_or_image, bpy.types.Image):
-        tex = nt.nodes.new("ShaderNodeTexImage")
-        tex.image, tex.interpolation = color_or_image, "Closest"
-        nt.links.new(tex.outputs["Color"], diff.inputs["Color"])
-    else:
-        diff.inputs["Color"].default_value = (*color_or_image, 1.0)
-    nt.links.new(diff.outputs[0], out.inputs[0])
-    obj.data.materials.clear()
-    obj.data.materials.append(mat)
-
-
 @pytest.mark.bpy
 @pytest.mark.skipif(not bs.have_bpy_osl(), reason="needs bpy with Cycles OSL")
 @pytest.mark.parametrize("representation", ["neural", "pca"])
@@ -118,7 +99,7 @@ def test_ambient_is_the_albedo_map_lit_by_the_world(material, tmp_path, represen
     ref_img.update()
     ref_img.pack()
     ref_img.colorspace_settings.name = "Non-Color"
-    _diffuse(plane, ref_img)
+    bs.diffuse_material(plane, ref_img)
     ref = bs.render_rgb(scene, tmp_path, "reference").astype(np.float64)
     assert ref.mean() > 0.05
     np.testing.assert_allclose(img, ref, rtol=2e-3, atol=1e-5)
@@ -144,7 +125,7 @@ def test_key_closure_has_no_ambient_glow(material, tmp_path, representation):
     material.build_material(asset, plane, mode="key_closure", representation=representation)
     img = bs.render_rgb(scene, tmp_path, "kc").astype(np.float64)
     if representation == "neural":
-        _diffuse(plane, (0.5, 0.5, 0.5))
+        bs.diffuse_material(plane, (0.5, 0.5, 0.5))
         ref = bs.render_rgb(scene, tmp_path, "diffuse").astype(np.float64)
         np.testing.assert_allclose(img, ref, rtol=2e-3, atol=1e-5)
     else:   # the world through the capped key closure only: never above the world's own radiance
@@ -172,7 +153,7 @@ def test_key_closure_caps_the_albedo_and_emits_the_rest(material, tmp_path):
     _world(scene, 0.2)
     material.build_material(asset, plane, mode="key_closure", lights=[bs.add_sun(scene, wi, 0.0)])
     world_only = bs.render_rgb(scene, tmp_path, "world").astype(np.float64)
-    _diffuse(plane, (1.0, 1.0, 1.0))
+    bs.diffuse_material(plane, (1.0, 1.0, 1.0))
     ref = bs.render_rgb(scene, tmp_path, "white").astype(np.float64)
     np.testing.assert_allclose(world_only, ref, rtol=2e-3, atol=1e-5)     # uncapped: 3 x this
     assert "min(key_albedo" in bpy.data.texts[material.text_name(asset)].as_string()

@@ -30,16 +30,6 @@ def neural_asset(tmp_path_factory):
     return base / "velvet.nbtf"
 
 
-@pytest.fixture
-def library_dir(tmp_path):
-    folder = tmp_path / "library"
-    yield folder
-    libs = bpy.context.preferences.filepaths.asset_libraries
-    for lib in list(libs):
-        if os.path.normpath(bpy.path.abspath(lib.path)) == os.path.normpath(str(folder)):
-            libs.remove(lib)
-
-
 def scene_with_sun():
     """bpy_scene's 8 x 8 orthographic plane scene with one sun at 30 degrees; returns (scene, plane)."""
     addon_env.register()

@@ -11,7 +11,6 @@
 
 from __future__ import annotations
 
-import os
 import shutil
 
 import numpy as np
@@ -37,16 +36,6 @@ def asset_dir(tmp_path_factory):
     pca = bs.random_pca_asset(8, k=4, seed=2)
     pca.name, pca.texel_size_mm = "tweed pca", TEXEL_MM
     return write(asset, base / "tweed.nbtf"), write(pca, base / "tweed_pca.nbtf")
-
-
-@pytest.fixture
-def library_dir(tmp_path):
-    folder = tmp_path / "library"
-    yield folder
-    libs = bpy.context.preferences.filepaths.asset_libraries
-    for lib in list(libs):
-        if os.path.normpath(bpy.path.abspath(lib.path)) == os.path.normpath(str(folder)):
-            libs.remove(lib)
 
 
 def _cycles(scene, samples: int = 8) -> None:

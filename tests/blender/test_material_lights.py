@@ -39,16 +39,8 @@ def _add_area(scene, location, shape="SQUARE", size=0.6, size_y=0.3, power=50.0,
               name="Area", color=(1.0, 1.0, 1.0)):
     import bpy
 
-    data = bpy.data.lights.new(name, "AREA")
-    data.shape = shape
-    data.size = size
-    data.size_y = size_y
-    data.energy = power
-    data.color = color
-    obj = bpy.data.objects.new(name, data)
-    scene.collection.objects.link(obj)
-    obj.location = location
-    obj.rotation_euler = rotation
+    obj = bs.add_light(scene, "AREA", name, location, rotation, shape=shape, size=size, size_y=size_y, energy=power,
+                       color=color)
     bpy.context.view_layer.update()
     return obj
 
@@ -73,18 +65,7 @@ def _diffuse_like_asset(albedo=0.6):
 
 
 def _diffuse_material(plane, albedo):
-    import bpy
-
-    mat = bpy.data.materials.new("cycles diffuse")
-    nt = mat.node_tree
-    nt.nodes.clear()
-    out = nt.nodes.new("ShaderNodeOutputMaterial")
-    diff = nt.nodes.new("ShaderNodeBsdfDiffuse")
-    diff.inputs["Color"].default_value = (albedo, albedo, albedo, 1.0)
-    nt.links.new(diff.outputs[0], out.inputs[0])
-    plane.data.materials.clear()
-    plane.data.materials.append(mat)
-    return mat
+    return bs.diffuse_material(plane, (albedo, albedo, albedo), name="cycles diffuse")
 
 
 # -- area lights ------------------------------------------------------------------------------------

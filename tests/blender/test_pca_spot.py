@@ -35,16 +35,8 @@ def _add_spot(scene, location, rotation=(0.0, 0.0, 0.0), power=60.0, size_deg=50
               color=(1.0, 1.0, 1.0), name="Spot"):
     import bpy
 
-    data = bpy.data.lights.new(name, "SPOT")
-    data.energy = power
-    data.color = color
-    data.shadow_soft_size = 0.0
-    data.spot_size = math.radians(size_deg)
-    data.spot_blend = blend
-    obj = bpy.data.objects.new(name, data)
-    scene.collection.objects.link(obj)
-    obj.location = location
-    obj.rotation_euler = rotation
+    obj = bs.add_light(scene, "SPOT", name, location, rotation, energy=power, color=color, shadow_soft_size=0.0,
+                       spot_size=math.radians(size_deg), spot_blend=blend)
     bpy.context.view_layer.update()
     return obj
 

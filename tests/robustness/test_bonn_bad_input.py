@@ -274,7 +274,8 @@ def _pvf(nl=2, nv=2, w=2, h=3) -> bytes:
     return _prefix(b"!PVF06FCR", nl, nv, w, h) + body
 
 
-def _bdi(compression, nl=2, nv=2, w=2, h=3, mask=None) -> bytes:
+def _bdi(compression, nl=2, nv=2, w=2, h=3, mask=None, values=None) -> bytes:
+    """A BDI body; ``values(n)``: each block's n texel values (default all 0.5)."""
     import bz2
     mask = np.ones((h, w), np.uint8) if mask is None else np.asarray(mask, np.uint8)
     out = _prefix(b"!BDIF06R2!", nl, nv, w, h, rotations=False) + struct.pack("<IB", 2, compression)
@@ -282,7 +283,8 @@ def _bdi(compression, nl=2, nv=2, w=2, h=3, mask=None) -> bytes:
     for y0 in range(0, h, 2):
         m = mask[y0:y0 + 2]
         n = int(m.sum()) if compression == 2 else m.size
-        data = np.full(n * nl * nv * 3, 0.5, "<f2").tobytes()
+        count = n * nl * nv * 3
+        data = (np.full(count, 0.5) if values is None else values(count)).astype("<f2").tobytes()
         if compression == 1:
             data = bz2.compress(data)
         out += struct.pack("<I", len(data)) + data
