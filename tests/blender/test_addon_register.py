@@ -259,12 +259,18 @@ def _blender_ext() -> pathlib.Path:
             / "blender_ext.py")
 
 
-def test_extension_zip_builds_with_blenders_tool(tmp_path):
+def _build_extension(tmp_path) -> pathlib.Path:
+    """The extension built by Blender's own tool into ``tmp_path/dist`` (which it returns); the build must succeed."""
     out = tmp_path / "dist"
     out.mkdir()
     r = subprocess.run([sys.executable, str(_blender_ext()), "build", "--source-dir", str(ROOT),
                         "--output-dir", str(out)], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stdout + r.stderr
+    return out
+
+
+def test_extension_zip_builds_with_blenders_tool(tmp_path):
+    out = _build_extension(tmp_path)
     zips = list(out.glob("*.zip"))
     assert len(zips) == 1, zips
     names = zipfile.ZipFile(zips[0]).namelist()
@@ -320,11 +326,7 @@ print("INSTALLED-OK")
 
 def test_built_zip_installs_and_enables_as_an_extension(tmp_path):
     """Blender's own installer takes the zip, enables it (registers) and disables it (unregisters)."""
-    out = tmp_path / "dist"
-    out.mkdir()
-    r = subprocess.run([sys.executable, str(_blender_ext()), "build", "--source-dir", str(ROOT),
-                        "--output-dir", str(out)], capture_output=True, text=True, timeout=120)
-    assert r.returncode == 0, r.stdout + r.stderr
+    out = _build_extension(tmp_path)
     script = tmp_path / "install.py"
     script.write_text(INSTALL_SCRIPT)
     env = dict(os.environ, BLENDER_USER_RESOURCES=str(tmp_path / "user"))  # never the real user config

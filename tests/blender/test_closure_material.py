@@ -53,9 +53,7 @@ def test_closure_render_equals_numpy_lobe_model(mods, tmp_path, theta_i, phi_i):
     material, _ = mods
     asset = lobe_asset(mods)
     scene, plane, _ = bs.reset_scene(8)
-    wi = bs.direction(theta_i, phi_i)
-    bs.add_sun(scene, wi, strength=2.0)
-    mat = material.build_material(asset, plane)
+    mat, wi = bs.build_under_sun(material, asset, scene, plane, theta_i, phi_i, strength=2.0)
     assert mat["nbtf_mode"] == "closure"
     _assert_close(bs.render_rgb(scene, tmp_path), reference(mods, asset, wi, [0.0, 0.0, 1.0], 2.0))
 
@@ -89,41 +87,38 @@ def test_lights_added_after_the_build_are_lit_without_rebuild(mods, tmp_path):
     _assert_close(bs.render_rgb(scene, tmp_path, "two"), ref)
 
 
+def _assert_mirrored_render(mods, tmp_path, asset, scene, plane, **mirror):
+    """Lit by a sun from (55, 20) degrees, the render of ``asset`` on ``plane`` is the reference mirrored as
+    ``mirror`` says; the reference with the light's y turned (un-mirrored, or the frame turned by 180 degrees)
+    is not."""
+    material, _ = mods
+    _, wi = bs.build_under_sun(material, asset, scene, plane, 55.0, 20.0, strength=1.0)
+    img = bs.render_rgb(scene, tmp_path)
+    ref = reference(mods, asset, wi, [0, 0, 1], **mirror)
+    _assert_close(img, ref)
+    other = reference(mods, asset, [wi[0], -wi[1], wi[2]], [0, 0, 1], **mirror)
+    assert np.max(np.abs(other - ref)) > 10 * REL * np.max(np.abs(ref))
+
+
 def test_mirrored_uv_mirrors_the_btf(mods, tmp_path):
     """A mirrored UV island mirrors the BTF (signed bitangent), it does not turn it by 180 degrees."""
-    material, _ = mods
     asset = lobe_asset(mods, seed=7)
     scene, plane, _ = bs.reset_scene(8)
     uv = plane.data.uv_layers.active
     for loop in uv.data:
         loop.uv = (1.0 - loop.uv[0], loop.uv[1])
-    wi = bs.direction(55.0, 20.0)
-    bs.add_sun(scene, wi, strength=1.0)
-    material.build_material(asset, plane)
-    img = bs.render_rgb(scene, tmp_path)
-    ref = reference(mods, asset, wi, [0, 0, 1], mirror_u=True)
-    _assert_close(img, ref)
     # not vacuous: the frame turned by 180 degrees (b = n x t, unsigned) would give local (-x, -y, z)
-    turned = reference(mods, asset, [wi[0], -wi[1], wi[2]], [0, 0, 1], mirror_u=True)
-    assert np.max(np.abs(turned - ref)) > 10 * REL * np.max(np.abs(ref))
+    _assert_mirrored_render(mods, tmp_path, asset, scene, plane, mirror_u=True)
 
 
 def test_back_face_shows_the_btf_mirrored_like_its_texels(mods, tmp_path):
     """Turned over (the camera sees the back), the texel layout is mirrored, and so is each texel's BTF."""
     import math
 
-    material, _ = mods
     asset = lobe_asset(mods, seed=7)
     scene, plane, _ = bs.reset_scene(8)
     plane.rotation_euler = (math.pi, 0.0, 0.0)   # the back faces the camera; +v runs along world -y
-    wi = bs.direction(55.0, 20.0)
-    bs.add_sun(scene, wi, strength=1.0)
-    material.build_material(asset, plane)
-    img = bs.render_rgb(scene, tmp_path)
-    ref = reference(mods, asset, wi, [0, 0, 1], mirror_v=True)
-    _assert_close(img, ref)
-    unmirrored = reference(mods, asset, [wi[0], -wi[1], wi[2]], [0, 0, 1], mirror_v=True)
-    assert np.max(np.abs(unmirrored - ref)) > 10 * REL * np.max(np.abs(ref))
+    _assert_mirrored_render(mods, tmp_path, asset, scene, plane, mirror_v=True)
 
 
 def test_closure_build_leaves_lights_links_and_other_slots_alone(mods):

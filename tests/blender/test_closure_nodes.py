@@ -67,9 +67,7 @@ def test_node_group_render_equals_its_numpy_twin(mods, tables_mod, tmp_path, the
     material, _ = mods
     asset = lobe_asset(mods)
     scene, plane, _ = bs.reset_scene(8)
-    wi = bs.direction(theta_i, phi_i)
-    bs.add_sun(scene, wi, strength=2.0)
-    mat = material.build_material(asset, plane)
+    mat, wi = bs.build_under_sun(material, asset, scene, plane, theta_i, phi_i, strength=2.0)
     assert mat["nbtf_mode"] == "closure"
     img = bs.render_rgb(_svm(scene), tmp_path)
     ref = node_reference(tables_mod, asset, wi, [0.0, 0.0, 1.0], 2.0)

@@ -17,7 +17,6 @@ nothing else may escape; each case ends within ``TIME_BOUND_S``; the tracemalloc
 
 from __future__ import annotations
 
-import bz2
 import io
 import json
 import os
@@ -58,23 +57,13 @@ def _dataset(h=3, w=4, nl=3, nv=2, seed=0):
 
 
 # the hand-built Bonn bodies of the bad-input tests are the fuzzer's seeds too
+from test_bonn_bad_input import _bdi  # noqa: E402
 from test_bonn_bad_input import _fmf12 as fmf12_bytes  # noqa: E402
-from test_bonn_bad_input import _prefix  # noqa: E402
 from test_bonn_bad_input import _pvf as pvf_bytes  # noqa: E402
 
 
 def bdi_bytes(compression, nl=2, nv=2, w=2, h=3, mask=None) -> bytes:
-    mask = np.ones((h, w), np.uint8) if mask is None else np.asarray(mask, np.uint8)
-    out = _prefix(b"!BDIF06R2!", nl, nv, w, h, rotations=False) + struct.pack("<IB", 2, compression)
-    out += mask.tobytes() + struct.pack("<I", 0)
-    for y0 in range(0, h, 2):
-        m = mask[y0:y0 + 2]
-        n = int(m.sum()) if compression == 2 else m.size
-        data = np.linspace(0.1, 0.9, n * nl * nv * 3).astype("<f2").tobytes()
-        if compression == 1:
-            data = bz2.compress(data)
-        out += struct.pack("<I", len(data)) + data
-    return out
+    return _bdi(compression, nl, nv, w, h, mask, values=lambda n: np.linspace(0.1, 0.9, n))
 
 
 def _jpeg(colour, size=(4, 3)) -> bytes:
@@ -336,6 +325,14 @@ class Fuzzer:
         self.memory_bound = int(MERL_MEMORY_FACTOR * merl.FILE_SIZE)
         self._restore = None
 
+    def _empty_folder(self, name: str) -> pathlib.Path:
+        """``self.dir / name``, emptied (a fresh folder for a case's files)."""
+        folder = self.dir / name
+        if folder.exists():
+            shutil.rmtree(folder)
+        folder.mkdir()
+        return folder
+
     def restore(self) -> None:
         if self.fmt == "merl" and self._restore is not None:
             pos, original = self._restore
@@ -350,10 +347,7 @@ class Fuzzer:
         if self.fmt == "merl":
             return self._merl_case(rng)
         if self.fmt == "asset":
-            folder = self.dir / "case.nbtf"
-            if folder.exists():
-                shutil.rmtree(folder)
-            folder.mkdir()
+            folder = self._empty_folder("case.nbtf")
             files = dict(self.files)
             name = sorted(files)[int(rng.integers(0, len(files)))]
             if name == "manifest.json" and rng.random() < 0.6:
@@ -365,10 +359,7 @@ class Fuzzer:
                 (folder / n).write_bytes(data)
             return kind, folder
         if self.fmt == "images":
-            folder = self.dir / "folder"
-            if folder.exists():
-                shutil.rmtree(folder)
-            folder.mkdir()
+            folder = self._empty_folder("folder")
             files = dict(self.files)
             r = rng.random()
             if r < 0.35:
@@ -548,6 +539,14 @@ def _traced(p):
         tracemalloc.stop()
 
 
+def _asset_with(folder: pathlib.Path, files: dict, name: str, data) -> pathlib.Path:
+    """The asset ``files`` written into the new ``folder``, the file ``name`` replaced by ``data``."""
+    folder.mkdir()
+    for n, content in files.items():
+        (folder / n).write_bytes(bytes(data) if n == name else content)
+    return folder
+
+
 def test_corrupt_npz_stream_is_an_asset_error(tmp_path):
     from trainer.asset import read_asset
     files = asset_files()
@@ -555,10 +554,7 @@ def test_corrupt_npz_stream_is_an_asset_error(tmp_path):
     name_len, extra_len = struct.unpack_from("<HH", data, 26)
     start = 30 + name_len + extra_len            # the first member's deflate stream
     data[start:start + 4] = b"\xff\xff\xff\xff"
-    folder = tmp_path / "corrupt.nbtf"
-    folder.mkdir()
-    for name, content in files.items():
-        (folder / name).write_bytes(bytes(data) if name == "decoder.npz" else content)
+    folder = _asset_with(tmp_path / "corrupt.nbtf", files, "decoder.npz", data)
     with pytest.raises(AssetError):
         read_asset(folder)
 
@@ -569,10 +565,7 @@ def test_exr_header_size_is_checked_before_pixels(tmp_path):
     key = b"dataWindow\x00box2i\x00"
     off = data.find(key) + len(key) + 4
     struct.pack_into("<4i", data, off, 0, 0, 4095, 4095)
-    folder = tmp_path / "window.nbtf"
-    folder.mkdir()
-    for name, content in files.items():
-        (folder / name).write_bytes(bytes(data) if name == "stats_mean.exr" else content)
+    folder = _asset_with(tmp_path / "window.nbtf", files, "stats_mean.exr", data)
     outcome, _, peak, msg = _traced(folder)
     assert outcome == "AssetError", msg
     assert peak < MEMORY_BOUND, f"{peak / 2 ** 20:.0f} MB for a {len(data)} byte EXR"
@@ -587,9 +580,6 @@ def test_npz_unknown_compression_method_is_an_asset_error(tmp_path):
     while i >= 0:
         struct.pack_into("<H", data, i + 10, 99)              # every central directory entry
         i = data.find(b"PK\x01\x02", i + 4)
-    folder = tmp_path / "method.nbtf"
-    folder.mkdir()
-    for name, content in files.items():
-        (folder / name).write_bytes(bytes(data) if name == "decoder.npz" else content)
+    folder = _asset_with(tmp_path / "method.nbtf", files, "decoder.npz", data)
     with pytest.raises(AssetError):
         read_asset(folder)
