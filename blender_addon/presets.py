@@ -27,8 +27,9 @@ measured is None, and the tooltip says so instead of quoting one:
 
 Fast was measured on 2 CPU cores shared with other work, with ``--cap-minutes 60`` so that the load could
 not cut the budgets short (the figures are the step budgets'); Balanced on the same 2 cores idle, with its
-own cap (``bench_presets.py --presets BALANCED``; its budget ran whole). Accurate is not measured yet
-(about 20 minutes of training here). Update the dict, not the UI: ``tooltip()`` and the
+own cap (``bench_presets.py --presets BALANCED``; its budget ran whole); Accurate on the same 2 cores idle
+(``bench_presets.py --presets ACCURATE --cap-minutes 60``: the 30-minute cap was not reached, 689 s).
+Update the dict, not the UI: ``tooltip()`` and the
 panel read it.
 """
 
@@ -47,8 +48,10 @@ MEASURED: dict[str, dict] = {
     # bench_presets.py --presets BALANCED, 2 cores, idle (load 0.2): 6,000 + 4,000 steps done in 318 s
     "BALANCED": {"psnr_db": 31.13, "closure_psnr_db": 27.88, "train_s": 318,
                  "closure_x_principled": 2.92, "key_x_principled": 4.87},
-    "ACCURATE": {"psnr_db": None, "closure_psnr_db": None, "train_s": None,
-                 "closure_x_principled": None, "key_x_principled": None},
+    # bench_presets.py --presets ACCURATE --cap-minutes 60, 2 cores, idle (load 0.2): 3,600 + 5,000 steps done
+    # in 689 s; the node group (SVM) 2.10 x Principled
+    "ACCURATE": {"psnr_db": 31.21, "closure_psnr_db": 31.49, "train_s": 689,
+                 "closure_x_principled": 5.67, "key_x_principled": 15.68},
 }
 
 # The panel's presets: the trainer's (architecture and budgets, trainer/architecture.py: `fit --preset NAME`)
