@@ -3,8 +3,10 @@
 builder (:class:`Nodes`), the OSL shaders' tangent frame (:func:`frame_nodes`), the light model of
 ``osl.lights`` (:func:`light_entries`, the distance rule :func:`inverse_square`, the spot cone
 :func:`spot_attenuation`) and ``trainer.preprocess.inverse_log`` (:func:`inverse_log`), all written with the
-constants of those modules. The node group models radius 0 and a sun angle of 0 (it has their sockets but
-no horizon-clipped cone: ``osl.lights.cone_horizon`` is the shader's alone).
+constants of those modules: a sun's angle and a point or spot light's radius and soft falloff with the
+horizon-clipped cone (:func:`cone_horizon`) as the shader has them. One difference is left: a spot with a
+radius takes its cone at the direction to its centre (the shader averages it over the light's cone of
+directions, ``osl.lights.spot_cone``, 8 x 8 directions that would cost 64 copies of the cone in nodes).
 
 bpy is imported inside the functions that need it.
 """
@@ -99,6 +101,34 @@ def inverse_square(nb, dd):
     return nb.math("DIVIDE", nb.math("GREATER_THAN", dd, d2_min), nb.math("MAXIMUM", dd, d2_min))
 
 
+def _select(nb, cond, a, b):
+    """``a`` where the 0 / 1 socket ``cond`` is 1, else ``b`` (both finite)."""
+    return nb.math("MULTIPLY_ADD", cond, nb.math("SUBTRACT", a, b), b)
+
+
+def cone_horizon(nb, cos_t, s2):
+    """``osl.lights.cone_horizon`` in nodes: a uniform cone of directions (``sin^2`` of its half-angle ``s2``)
+    about a light at ``cos_t`` to the normal, its projected solid angle over ``pi s2 cos_t``. Every branch
+    stays finite (``s2`` clamped to [1e-30, 1], float32 holds 1e30), so the selects never see a NaN."""
+    c = nb.math("MAXIMUM", cos_t, 1e-3)
+    cos2 = nb.math("MULTIPLY", cos_t, cos_t)
+    sin_t = nb.math("SQRT", nb.math("MAXIMUM", nb.math("SUBTRACT", 1.0, cos2), 0.0))
+    s2c = nb.math("MINIMUM", nb.math("MAXIMUM", s2, 1e-30), 1.0)
+    x = nb.math("SQRT", nb.math("SUBTRACT", nb.math("DIVIDE", 1.0, s2c), 1.0))
+    y = nb.math("DIVIDE", nb.math("MULTIPLY", nb.math("MULTIPLY", x, cos_t), -1.0), nb.math("MAXIMUM", sin_t, 1e-12))
+    y = nb.math("MINIMUM", nb.math("MAXIMUM", y, -1.0), 1.0)
+    sty = nb.math("MULTIPLY", sin_t, nb.math("SQRT", nb.math("MAXIMUM", nb.math("SUBTRACT", 1.0,
+                                                                                 nb.math("MULTIPLY", y, y)), 0.0)))
+    part = nb.math("MULTIPLY_ADD", nb.math("SUBTRACT", nb.math("MULTIPLY", cos_t, nb.math("ARCCOSINE", y)),
+                                           nb.math("MULTIPLY", x, sty)), s2c, nb.math("ARCTAN2", sty, x))
+    clipped = nb.math("DIVIDE", nb.math("MAXIMUM", part, 0.0), nb.math("MULTIPLY", nb.math("MULTIPLY", s2c, c),
+                                                                       math.pi))
+    whole = nb.math("MAXIMUM", nb.math("LESS_THAN", s2, 1e-37), nb.math("GREATER_THAN", cos2, s2))   # s2 <= 0
+    out = _select(nb, whole, 1.0, clipped)
+    out = _select(nb, nb.math("GREATER_THAN", s2, 1.0 - 1e-7), nb.math("DIVIDE", 1.0, c), out)        # s2 >= 1
+    return nb.math("MULTIPLY", nb.math("GREATER_THAN", cos_t, 0.0), out)
+
+
 def spot_attenuation(nb, to_surface, spot_direction, spot_size, spot_blend):
     """``osl.lights.spot_attenuation``, Cycles' smoothstep cone (hard edge for blend 0); sockets or values."""
     size = nb.math("MINIMUM", nb.math("MAXIMUM", spot_size, 0.0), math.pi)
@@ -112,22 +142,34 @@ def spot_attenuation(nb, to_surface, spot_direction, spot_size, spot_blend):
     return nb.math("MULTIPLY", nb.math("GREATER_THAN", c, cos_half), smooth)
 
 
-def light_entries(nb, kind: str, socks: dict, pos, offsets=None) -> list:
-    """``osl.lights.light_entries`` in nodes, radius 0: [(world direction towards the light, E)] at the shading
-    position ``pos``; ``socks``: role -> socket (``osl.lights.light_sockets``); ``offsets``: an area light's
-    sample points (``osl.lights.area_offsets``, (n, 2))."""
+def light_entries(nb, kind: str, socks: dict, pos, normal, offsets=None) -> list:
+    """``osl.lights.light_entries`` in nodes: [(world direction towards the light, E)] at the shading position
+    ``pos`` of normal ``normal``; ``socks``: role -> socket (``osl.lights.light_sockets``); ``offsets``: an
+    area light's sample points (``osl.lights.area_offsets``, (n, 2))."""
     color = socks["color"]
-    if kind == "sun":
-        return [(nb.vmath("NORMALIZE", socks["direction"]), color)]
-    if kind in ("point", "spot"):
+    if kind == "sun":   # osl.lights.sun_irradiance: a cone of half-angle angle / 2
+        l_dir = nb.vmath("NORMALIZE", socks["direction"])
+        s = nb.math("SINE", nb.math("MULTIPLY", nb.math("MINIMUM", nb.math("MAXIMUM", socks["angle"], 0.0),
+                                                         math.pi), 0.5))
+        cone = cone_horizon(nb, nb.vmath("DOT_PRODUCT", l_dir, normal), nb.math("MULTIPLY", s, s))
+        return [(l_dir, nb.vmath("SCALE", color, scale=cone))]
+    if kind in ("point", "spot"):   # osl.lights.point_irradiance: the facing disc (soft falloff) or a sphere
         to_light = nb.vmath("SUBTRACT", socks["position"], pos)
-        factor = nb.math("MULTIPLY", inverse_square(nb, nb.vmath("DOT_PRODUCT", to_light, to_light)),
-                         light_model.POINT_IRRADIANCE_FACTOR)
-        if kind == "spot":
-            factor = nb.math("MULTIPLY", factor, spot_attenuation(
-                nb, nb.vmath("SCALE", to_light, scale=-1.0), socks["spot_direction"], socks["spot_size"],
-                socks["spot_blend"]))
-        return [(nb.vmath("NORMALIZE", to_light), nb.vmath("SCALE", color, scale=factor))]
+        l_dir = nb.vmath("NORMALIZE", to_light)
+        d2 = nb.vmath("DOT_PRODUCT", to_light, to_light)
+        r = nb.math("MAXIMUM", socks["radius"], 0.0)
+        r2 = nb.math("MULTIPLY", r, r)
+        soft = nb.math("GREATER_THAN", socks["soft_falloff"], 0.5)
+        dd = _select(nb, soft, nb.math("ADD", d2, r2), nb.math("MAXIMUM", d2, r2))
+        inv = inverse_square(nb, dd)
+        cone = cone_horizon(nb, nb.vmath("DOT_PRODUCT", l_dir, normal), nb.math("MULTIPLY", r2, inv))
+        factor = nb.math("MULTIPLY", nb.math("MULTIPLY", inv, cone), light_model.POINT_IRRADIANCE_FACTOR)
+        if kind == "spot":   # the cone at the centre; none inside a sphere light (osl.lights.spot_factor)
+            spot = spot_attenuation(nb, nb.vmath("SCALE", to_light, scale=-1.0), socks["spot_direction"],
+                                    socks["spot_size"], socks["spot_blend"])
+            inside = nb.math("MULTIPLY", nb.math("SUBTRACT", 1.0, soft), nb.math("LESS_THAN", d2, r2))
+            factor = nb.math("MULTIPLY", factor, _select(nb, inside, 1.0, spot))
+        return [(l_dir, nb.vmath("SCALE", color, scale=factor))]
     if kind != "area":
         raise ValueError(f"unsupported light kind {kind!r}")
     area_n = nb.vmath("NORMALIZE", socks["area_normal"])

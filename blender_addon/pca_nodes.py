@@ -51,7 +51,7 @@ ambient diffuse closure of the texel's albedo map (``material.ambient_albedo``);
 ``key_closure`` -> ``min(pi f(wi_key, wo), 1) * diffuse`` plus the emitted rest of
 the key light beyond that cap (unshadowed: SVM has no ``trace``). A spot is a point light times the shader's cone factor
 (``osl.lights.spot_attenuation``, Cycles' smoothstep blend) in math nodes: the light model is
-``osl.lights``' (``blender_addon.node_math.light_entries``), at radius 0 and sun angle 0.
+``osl.lights``' (``blender_addon.node_math.light_entries``), a spot with a radius taking its cone at its centre.
 
 The numpy side (grid, atlas, bilinear fits) is ``pca_grid``, which needs no bpy; it is re-exported here.
 """
@@ -278,7 +278,7 @@ def _build_group(asset, lights, mode, uv_scale, uv_map, rotation, images, atlas_
         if kind == "area":   # the sample points (the centre only in the closure mode), as the OSL shader
             offsets = light_model.area_offsets(shapes[i], area_samples) if mode != "key_closure" else np.zeros((1, 2))
         entries = node_math.light_entries(nb, kind, {role: gin.outputs[name] for role, name in socks.items()}, pos,
-                                          offsets)
+                                          nrm, offsets)
         for wi_world, e in entries:
             f_cos, wi_z = light_value(wi_world)
             if mode == "key_closure":   # capped as the OSL shader: the rest of the key light is emitted

@@ -3,7 +3,8 @@
 * numpy: the distance rule, the horizon-clipped cone, the spot cone (pure numpy, no bpy).
 * OSL: the helper source the generator inlines compiles with Cycles' oslc on its own, with a probe shader
   that calls every helper, and is written with the model's constants.
-* Per light kind (sun, point, spot, area, the world as directions), one scene rendered twice: the OSL
+* Per light kind (sun, point, spot, area, the world as directions; a sun with an angle, a point light with
+  a radius, soft falloff on and off), one scene rendered twice: the OSL
   key-light shader (CPU, OSL) and the PCA node group (SVM), both on a Lambertian BTF (f = a / pi, the
   cosine not included, the same angular sampling, so the same horizon fade), against the numpy prediction
   ``sum_j f(l_j) E_j`` of ``osl.lights.light_entries`` for the light as the drivers see it
@@ -182,6 +183,18 @@ def _area(scene):
     return [obj]
 
 
+def _sun_angle(scene):   # grazing with a 40 degree disc: the horizon clips its cone
+    sun = bs.add_sun(scene, bs.direction(80.0, 30.0), strength=2.0, color=(1.0, 0.8, 0.6))
+    sun.data.angle = math.radians(40.0)
+    return [sun]
+
+
+def _point_radius(scene, soft: bool = True):   # low and wide: 1 / (d^2 + r^2) and the clipped cone
+    point = bs.add_point(scene, (-0.4, 0.3, 0.35), power=25.0, color=(1.0, 0.9, 0.7))
+    point.data.shadow_soft_size, point.data.use_soft_falloff = 0.45, soft
+    return [point]
+
+
 def _world(scene):
     bg = scene.world.node_tree.nodes["Background"]
     bg.inputs["Color"].default_value = (0.2, 0.3, 0.5, 1.0)
@@ -190,7 +203,8 @@ def _world(scene):
 
 
 WORLD_DIRECTIONS = 4
-CASES = {"sun": _sun, "point": _point, "spot": _spot, "area": _area, "world": _world}
+CASES = {"sun": _sun, "point": _point, "spot": _spot, "area": _area, "world": _world, "sun_angle": _sun_angle,
+         "point_radius": _point_radius, "point_sphere": functools.partial(_point_radius, soft=False)}
 
 
 def _prediction(neural, light_objs, texels, world_on: bool) -> np.ndarray:
@@ -205,6 +219,12 @@ def _prediction(neural, light_objs, texels, world_on: bool) -> np.ndarray:
         for d, w in zip(dirs, weights):
             entries += lights.light_entries("sun", {"direction": d, "color": radiance * w}, texels, UP)
     return sum(bs.reference(neural, to_light, WO_TOP, e) for to_light, e in entries)
+
+
+def _prediction_without_size(neural, kind, params, texels) -> np.ndarray:
+    params = dict(params, radius=0.0, angle=0.0)
+    return sum(bs.reference(neural, to_light, WO_TOP, e)
+               for to_light, e in lights.light_entries(kind, params, texels, UP))
 
 
 @pytest.mark.bpy
@@ -227,7 +247,11 @@ def test_numpy_osl_and_node_group_agree(material, tmp_path, case):
     scene.cycles.shading_system = False   # the node group in SVM, as on the GPU
     nodes_img = bs.render_rgb(scene, tmp_path, "nodes").astype(np.float64)
     lit = np.count_nonzero(pred[..., 0] > 0.0)
-    assert lit == 64 if case in ("sun", "point", "world") else 0 < lit < 64   # the cone, the emitter's back
+    assert lit == 64 if case not in ("spot", "area") else 0 < lit < 64   # the cone, the emitter's back
+    if case in ("sun_angle", "point_radius", "point_sphere"):   # the radius or angle matters here
+        kind, params = bs.light_params(light_objs[0])
+        sharp = _prediction_without_size(neural, kind, params, texels)
+        assert np.max(np.abs(pred - sharp) / np.maximum(np.abs(pred), 1e-6)) > 0.05
     if case == "spot":   # the cone's edge and its blend ramp lie on the plane
         _, params = bs.light_params(light_objs[0])
         cone = lights.spot_attenuation(texels - params["position"], params["spot_direction"], params["spot_size"],
