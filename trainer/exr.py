@@ -3,7 +3,9 @@
 Arrays are (H, W) per channel, row 0 = top of the image (the order EXR stores
 scanlines in, ``INCREASING_Y``). Values are float32 on read whatever the
 stored pixel type (HALF, FLOAT or UINT). Writing uses ZIP compression, float32
-by default, float16 ("half") per channel on request.
+by default, float16 ("half") per channel on request. A multilayer EXR (Blender's
+render passes: one part per pass, channels ``ViewLayer.uv.R``...) is read whole
+with :func:`read_parts` / :func:`read_layers` and written with :func:`write_parts`.
 
 Two backends, chosen once per process: the ``OpenEXR`` package (3.x, its
 ``OpenEXR.File`` API; what the trainer installs) and, where that is missing,
@@ -108,15 +110,8 @@ def _oiio_read(path, header_only: bool):
         inp.close()
 
 
-def write_exr(path: str | os.PathLike, channels: dict[str, np.ndarray], half: bool | dict[str, bool] = False) -> None:
-    """Write ``channels`` (name -> (H, W) array, all the same shape) as a scanline EXR.
-
-    ``half`` is one flag for all channels or a per-channel dict (missing names: float).
-    Non-finite values are written as they are (EXR can hold them); callers that
-    must not store them check first.
-    """
-    use_oiio = backend() == "oiio"
-    OpenEXR = None if use_oiio else _openexr(path)
+def _prepared(path, channels: dict[str, np.ndarray], half: bool | dict[str, bool]) -> dict[str, np.ndarray]:
+    """``channels`` as contiguous float32 / float16 (H, W) arrays of one shape; BTFFormatError otherwise."""
     if not channels:
         raise BTFFormatError(path, "cannot write an EXR with no channels")
     shape = None
@@ -134,6 +129,19 @@ def write_exr(path: str | os.PathLike, channels: dict[str, np.ndarray], half: bo
         use_half = half.get(name, False) if isinstance(half, dict) else bool(half)
         with np.errstate(over="ignore", invalid="ignore"):
             prepared[name] = np.ascontiguousarray(a, dtype=np.float16 if use_half else np.float32)
+    return prepared
+
+
+def write_exr(path: str | os.PathLike, channels: dict[str, np.ndarray], half: bool | dict[str, bool] = False) -> None:
+    """Write ``channels`` (name -> (H, W) array, all the same shape) as a scanline EXR.
+
+    ``half`` is one flag for all channels or a per-channel dict (missing names: float).
+    Non-finite values are written as they are (EXR can hold them); callers that
+    must not store them check first.
+    """
+    use_oiio = backend() == "oiio"
+    OpenEXR = None if use_oiio else _openexr(path)
+    prepared = _prepared(path, channels, half)
     if use_oiio:
         _oiio_write(path, prepared)
         return
@@ -160,17 +168,15 @@ def exr_size(path: str | os.PathLike) -> tuple[int, int]:
         return _oiio_read(path, header_only=True)[0]
     f = _open(path, header_only=True)
     try:
-        lo, hi = f.header()["dataWindow"]
-    except (KeyError, RuntimeError, ValueError, TypeError) as exc:
-        raise BTFFormatError(path, f"EXR header has no usable dataWindow: {exc}") from None
-    return int(hi[1]) - int(lo[1]) + 1, int(hi[0]) - int(lo[0]) + 1
+        header = f.header()
+    except (RuntimeError, ValueError, TypeError) as exc:
+        raise BTFFormatError(path, f"EXR header cannot be read: {exc}") from None
+    return _window_size(path, header)
 
 
 def read_exr(path: str | os.PathLike) -> dict[str, np.ndarray]:
     """All channels of the first part: name -> float32 (H, W), row 0 = top."""
-    h, w = exr_size(path)  # header first: a corrupt data window must not turn into an allocation
-    if h < 1 or w < 1 or h * w > MAX_PIXELS:
-        raise BTFFormatError(path, f"EXR header claims {w} x {h} pixels (at most {MAX_PIXELS:,}): corrupt header?")
+    _checked_size(path, *exr_size(path))  # header first: a corrupt data window must not turn into an allocation
     if backend() == "oiio":
         out = _oiio_read(path, header_only=False)[1]
         if not out:
@@ -193,6 +199,122 @@ def read_exr(path: str | os.PathLike) -> dict[str, np.ndarray]:
     if not out:
         raise BTFFormatError(path, "EXR has no channels")
     return out
+
+
+def _checked_size(path, h: int, w: int) -> None:
+    if h < 1 or w < 1 or h * w > MAX_PIXELS:
+        raise BTFFormatError(path, f"EXR header claims {w} x {h} pixels (at most {MAX_PIXELS:,}): corrupt header?")
+
+
+def _window_size(path, header) -> tuple[int, int]:
+    try:
+        lo, hi = header["dataWindow"]
+    except (KeyError, RuntimeError, ValueError, TypeError) as exc:
+        raise BTFFormatError(path, f"EXR header has no usable dataWindow: {exc}") from None
+    return int(hi[1]) - int(lo[1]) + 1, int(hi[0]) - int(lo[0]) + 1
+
+
+def _oiio_parts(path) -> list[dict[str, np.ndarray]]:
+    oiio = _oiio(path)
+    inp = oiio.ImageInput.open(_existing_file(path))
+    if inp is None:
+        raise BTFFormatError(path, f"not a readable OpenEXR file (corrupt or truncated?): {oiio.geterror()}")
+    parts, index = [], 0
+    try:
+        while inp.seek_subimage(index, 0):
+            spec = inp.spec()
+            _checked_size(path, spec.height, spec.width)
+            px = inp.read_image(index, 0, 0, spec.nchannels, "float")
+            if px is None:
+                raise BTFFormatError(path, f"cannot read EXR pixels (corrupt or truncated?): {inp.geterror()}")
+            px = np.asarray(px, dtype=np.float32).reshape(spec.height, spec.width, spec.nchannels)
+            parts.append({n: px[:, :, i].copy() for i, n in enumerate(spec.channelnames)})
+            index += 1
+    finally:
+        inp.close()
+    return parts
+
+
+def read_parts(path: str | os.PathLike) -> dict[str, np.ndarray]:
+    """Every channel of every part (a multi-part EXR such as Blender's multilayer render: one part per pass):
+    full channel name (``ViewLayer.uv.R``) -> float32 (H, W), row 0 = top. A name in two parts is an error."""
+    if backend() == "oiio":
+        parts = _oiio_parts(path)
+    else:
+        for part in _open(path, header_only=True).parts:   # sizes first: no allocation from a corrupt header
+            _checked_size(path, *_window_size(path, part.header))
+        try:
+            parts = [{name: np.asarray(ch.pixels).astype(np.float32, copy=False) for name, ch in part.channels.items()}
+                     for part in _open(path, header_only=False).parts]
+        except (RuntimeError, ValueError, TypeError, AttributeError) as exc:
+            raise BTFFormatError(path, f"cannot read EXR pixels (corrupt or truncated?): {exc}") from None
+    out: dict[str, np.ndarray] = {}
+    for chans in parts:
+        for name, px in chans.items():
+            if px.ndim != 2:
+                raise BTFFormatError(path, f"channel {name!r}: unexpected pixel array shape {px.shape}"
+                                           " (subsampled or deep channels are not supported)")
+            if name in out:
+                raise BTFFormatError(path, f"channel {name!r} is in two parts")
+            out[name] = px
+    if not out:
+        raise BTFFormatError(path, "EXR has no channels")
+    return out
+
+
+def read_layers(path: str | os.PathLike, order: str = "RGBAXYZW") -> dict[str, np.ndarray]:
+    """The layers of a multilayer EXR: layer name (a channel name up to its last dot: ``ViewLayer.uv``; ``""``
+    for plain ``R``, ``G``...) -> float32 (H, W, C), its channels stacked in ``order`` (one letter per channel
+    suffix); suffixes not in ``order`` are left out, and so is a layer left with none."""
+    rank = {c: i for i, c in enumerate(order)}
+    grouped: dict[str, dict[str, np.ndarray]] = {}
+    for name, px in read_parts(path).items():
+        layer, _, suffix = name.rpartition(".")
+        if suffix in rank:
+            grouped.setdefault(layer, {})[suffix] = px
+    return {layer: np.stack([chans[c] for c in sorted(chans, key=rank.get)], axis=-1)
+            for layer, chans in grouped.items()}
+
+
+def write_parts(path: str | os.PathLike, parts: dict[str, dict[str, np.ndarray]]) -> None:
+    """Write a multi-part EXR: part name -> its channels (name -> (H, W) float32 array, one shape per part),
+    the layout Blender's multilayer render writes; :func:`read_parts` reads it back."""
+    if not parts:
+        raise BTFFormatError(path, "cannot write an EXR with no parts")
+    prepared = {name: _prepared(path, chans, False) for name, chans in parts.items()}
+    if backend() == "oiio":
+        _oiio_write_parts(path, prepared)
+        return
+    OpenEXR = _openexr(path)
+    try:
+        f = OpenEXR.File([OpenEXR.Part({"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage},
+                                       chans, name=name) for name, chans in prepared.items()])
+        f.write(os.fspath(path))
+    except (RuntimeError, ValueError, TypeError, OSError) as exc:
+        raise BTFFormatError(path, f"cannot write EXR: {exc}") from None
+
+
+def _oiio_write_parts(path, prepared: dict[str, dict[str, np.ndarray]]) -> None:
+    oiio = _oiio(path)
+    specs = []
+    for name, chans in prepared.items():
+        h, w = next(iter(chans.values())).shape
+        spec = oiio.ImageSpec(w, h, len(chans), "float")
+        spec.channelnames = tuple(chans)
+        spec.attribute("compression", "zip")
+        spec.attribute("oiio:subimagename", name)
+        specs.append(spec)
+    out = oiio.ImageOutput.create(os.fspath(path))
+    if out is None or not out.open(os.fspath(path), tuple(specs)):
+        raise BTFFormatError(path, f"cannot write EXR: {oiio.geterror() or 'OpenImageIO refused the file'}")
+    try:
+        for i, chans in enumerate(prepared.values()):
+            if i and not out.open(os.fspath(path), specs[i], "AppendSubimage"):
+                raise BTFFormatError(path, f"cannot write EXR part {i}: {out.geterror()}")
+            if not out.write_image(np.ascontiguousarray(np.stack(list(chans.values()), axis=-1))):
+                raise BTFFormatError(path, f"cannot write EXR: {out.geterror() or oiio.geterror()}")
+    finally:
+        out.close()
 
 
 def write_rgba(path: str | os.PathLike, array: np.ndarray, half: bool = False) -> None:

@@ -49,6 +49,24 @@ def test_oiio_reads_what_openexr_wrote_and_back(tmp_path, rng, oiio_backend, mon
     np.testing.assert_array_equal(exr.read_rgba(tmp_path / "b.exr"), expect)
 
 
+@pytest.mark.parametrize("writer", ["openexr", "oiio"])
+def test_multipart_read_by_either_backend(tmp_path, rng, oiio_backend, monkeypatch, writer):
+    """A multilayer EXR (one part per pass, as Blender renders it), written by either backend, reads back the
+    same with both: every part, every channel."""
+    uv = rng.normal(size=(4, 6, 4)).astype(np.float32)
+    z = rng.normal(size=(4, 6)).astype(np.float32)
+    parts = {"ViewLayer.uv": {f"ViewLayer.uv.{c}": uv[..., i] for i, c in enumerate("RGBA")},
+             "ViewLayer.Depth": {"ViewLayer.Depth.Z": z}}
+    monkeypatch.setenv("NBTF_EXR_BACKEND", writer)
+    exr.write_parts(tmp_path / "m.exr", parts)
+    for reader in ("openexr", "oiio"):
+        monkeypatch.setenv("NBTF_EXR_BACKEND", reader)
+        layers = exr.read_layers(tmp_path / "m.exr")
+        assert set(layers) == {"ViewLayer.uv", "ViewLayer.Depth"}, (writer, reader, set(layers))
+        np.testing.assert_array_equal(layers["ViewLayer.uv"], uv)
+        np.testing.assert_array_equal(layers["ViewLayer.Depth"][..., 0], z)
+
+
 def test_oiio_errors_name_the_file(tmp_path, oiio_backend):
     bad = tmp_path / "broken.exr"
     bad.write_bytes(b"v/1\x01" + b"\x00" * 20)

@@ -120,3 +120,43 @@ def test_missing_exr_packages(tmp_path, monkeypatch):
     monkeypatch.setenv("NBTF_EXR_BACKEND", "oiio")
     with pytest.raises(BTFFormatError, match="x.exr.*neither the OpenEXR nor the OpenImageIO"):
         exr.write_rgba(tmp_path / "x.exr", np.zeros((1, 1, 3)))
+
+
+def _blender_like_parts(rng):
+    """Two render passes as Blender's multilayer EXR holds them: one part each, channels named in any order."""
+    uv = rng.normal(size=(3, 5, 4)).astype(np.float32)
+    depth = rng.normal(size=(3, 5)).astype(np.float32)
+    return uv, depth, {"ViewLayer.uv": {f"ViewLayer.uv.{c}": uv[..., "RGBA".index(c)] for c in "ABGR"},
+                       "ViewLayer.Depth": {"ViewLayer.Depth.Z": depth}}
+
+
+def test_multipart_roundtrip_and_layers(tmp_path, rng):
+    uv, depth, parts = _blender_like_parts(rng)
+    p = tmp_path / "passes.exr"
+    exr.write_parts(p, parts)
+    chans = exr.read_parts(p)
+    assert set(chans) == {"ViewLayer.uv.R", "ViewLayer.uv.G", "ViewLayer.uv.B", "ViewLayer.uv.A", "ViewLayer.Depth.Z"}
+    np.testing.assert_array_equal(chans["ViewLayer.Depth.Z"], depth)
+    layers = exr.read_layers(p)
+    assert set(layers) == {"ViewLayer.uv", "ViewLayer.Depth"}
+    np.testing.assert_array_equal(layers["ViewLayer.uv"], uv)            # stacked R G B A, not as stored
+    np.testing.assert_array_equal(layers["ViewLayer.Depth"], depth[..., None])
+    rgb = exr.read_layers(p, order="RGB")                                # alpha and Z left out
+    assert set(rgb) == {"ViewLayer.uv"}
+    np.testing.assert_array_equal(rgb["ViewLayer.uv"], uv[..., :3])
+    assert set(exr.read_exr(p)) == set(parts["ViewLayer.uv"])            # read_exr: the first part only
+
+
+def test_layers_of_a_plain_image_and_part_errors(tmp_path):
+    p = tmp_path / "plain.exr"
+    a = np.arange(24, dtype=np.float32).reshape(2, 3, 4)
+    exr.write_rgba(p, a)
+    np.testing.assert_array_equal(exr.read_layers(p)[""], a)
+    with pytest.raises(BTFFormatError, match="dup.exr.*'X.R' is in two parts"):
+        dup = tmp_path / "dup.exr"
+        exr.write_parts(dup, {"one": {"X.R": np.zeros((1, 1))}, "two": {"X.R": np.ones((1, 1))}})
+        exr.read_parts(dup)
+    with pytest.raises(BTFFormatError, match="no parts"):
+        exr.write_parts(tmp_path / "none.exr", {})
+    with pytest.raises(BTFFormatError, match="nope.exr.*no such"):
+        exr.read_layers(tmp_path / "nope.exr")
