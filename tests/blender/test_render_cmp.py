@@ -3,7 +3,6 @@ first-use fits cached), and the demo command."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import pathlib
 import shutil
@@ -50,7 +49,7 @@ def cmp_cmd(small, out, *extra):
 
 
 def _mean_luminance(path: pathlib.Path, mask) -> float:
-    rgb = render_cmp_module().read_rgba(path)[..., :3]
+    rgb = comparison("render").read_rgba(path)[..., :3]
     return float((rgb @ [0.2126, 0.7152, 0.0722])[mask].mean())
 
 
@@ -79,7 +78,7 @@ def test_render_cmp_writes_images_errors_sheet_and_report(small, tmp_path):
     assert rep["reference_pixels"] > 0.3 * 48 * 36
     assert by["neural"]["rmse"] < by["pca"]["rmse"] < by["lambert"]["rmse"], {m: by[m]["rmse"] for m in by
                                                                               if m != "reference"}
-    mask = render_cmp_module().read_rgba(out / by["reference"]["exr"])[..., 3] > 0.5   # render_cmp's mask
+    mask = comparison("render").read_rgba(out / by["reference"]["exr"])[..., 3] > 0.5   # render_cmp's mask
     ref = _mean_luminance(out / by["reference"]["exr"], mask)
     assert ref > 0.05
     for x in rep["renders"]:
@@ -185,29 +184,26 @@ def test_demo_command_end_to_end(tmp_path):
 ALL_MODES = ["reference", "closure mode (OSL)", "closure node group", "exact key lights", "raw-BTF PCA", "Lambertian"]
 
 
-def render_cmp_module():
-    """render_cmp.py imported (its helpers compute the cache layout the tests pre-fill)."""
-    if "render_cmp_under_test" not in sys.modules:
-        spec = importlib.util.spec_from_file_location("render_cmp_under_test", ROOT / "render_cmp.py")
-        mod = importlib.util.module_from_spec(spec)
-        sys.modules[spec.name] = mod
-        spec.loader.exec_module(mod)
-    return sys.modules["render_cmp_under_test"]
+def comparison(name: str):
+    """A module of render_cmp.py's package, ``blender_addon/comparison`` (its helpers compute the cache layout
+    the tests pre-fill), imported as render_cmp imports it."""
+    import bpy_scene as bs
+    return bs.load(f"blender_addon.comparison.{name}")
 
 
 def prefill_default_cache(cache: pathlib.Path, argv: list[str]) -> list[pathlib.Path]:
     """Tiny random assets where the bare run looks for its first-use fits of the embedded fabric."""
     import bpy_scene as bs
     from lobe_assets import with_lobes
-    rc = render_cmp_module()
-    args = rc.build_parser().parse_args(argv)
-    folder = cache / rc.source_identity(rc.load_source(None))["folder"]
-    size = rc.DEFAULT_SOURCE["size"]
+    assets, config = comparison("assets"), comparison("config")
+    args = comparison("cli").build_parser().parse_args(argv)
+    folder = cache / assets.source_identity(comparison("validation").load_source(None))["folder"]
+    size = config.DEFAULT_SOURCE["size"]
     made = {"neural": with_lobes(bs.random_asset(size, latent_dim=args.fit_latent, hidden=(16, 16), seed=5),
                                  bs.load("trainer.lobes"), seed=5),
             "pca": bs.random_pca_asset(size, k=args.fit_latent, seed=5)}
     paths = []
-    for spec in rc.fit_specs(args, list(rc.METHODS)):
+    for spec in assets.fit_specs(args, list(config.METHODS)):
         path = folder / spec["folder"] / f"{spec['label']}.nbtf"
         path.parent.mkdir(parents=True)
         bs.load("trainer.asset").write_asset(made[spec["kind"]], path)
@@ -283,13 +279,13 @@ def test_first_use_fits_are_cached_and_a_changed_source_refits(small, tmp_path):
 def test_default_source_is_written_for_the_trainer_and_fitted(tmp_path, monkeypatch):
     """The bare run's first use, in process with a tiny embedded default: the source is written to the cache
     once, both assets are fitted (the neural one with lobes and closure tables) and reused."""
-    rc = render_cmp_module()
-    monkeypatch.setattr(rc, "DEFAULT_SOURCE", {"material": "fabric", "size": 6, "sampling": "ubo2014:every=15",
-                                               "seed": 0})
-    args = rc.build_parser().parse_args(["--cache", str(tmp_path / "cache"), "--fit-steps", "2",
-                                         "--fit-lobe-steps", "2", "--out", str(tmp_path / "out")])
-    cfg = rc.validate(args)
-    records = rc.ensure_assets(cfg, args)
+    assets, validation = comparison("assets"), comparison("validation")
+    monkeypatch.setattr(comparison("config"), "DEFAULT_SOURCE", {"material": "fabric", "size": 6,
+                                                                 "sampling": "ubo2014:every=15", "seed": 0})
+    args = comparison("cli").build_parser().parse_args(["--cache", str(tmp_path / "cache"), "--fit-steps", "2",
+                                                        "--fit-lobe-steps", "2", "--out", str(tmp_path / "out")])
+    cfg = validation.validate(args)
+    records = assets.ensure_assets(cfg, args)
     assert [(r["label"], r["cached"]) for r in records] == [("pca8", False), ("neural8", False)]
     folder = cfg["cache_folder"]
     assert (folder / "source" / "fabric_btf").is_dir()
@@ -297,8 +293,8 @@ def test_default_source_is_written_for_the_trainer_and_fitted(tmp_path, monkeypa
     pca, neural = cfg["assets"]
     assert (pca.method, neural.method) == ("pca", "neural") and (neural.height, neural.width) == (6, 6)
     assert neural.lobe_decoder is not None and neural.closure_tables is not None
-    cfg = rc.validate(args)
-    assert [r["cached"] for r in rc.ensure_assets(cfg, args)] == [True, True]
+    cfg = validation.validate(args)
+    assert [r["cached"] for r in assets.ensure_assets(cfg, args)] == [True, True]
     assert not list(folder.rglob("*.tmp-*"))
 
 
