@@ -227,10 +227,8 @@ def render(scene, path: str) -> dict[str, np.ndarray]:
     settings.exr_codec = "ZIP"
     settings.color_mode = "RGBA"
     bpy.ops.render.render(write_still=True)
-    import OpenEXR  # noqa: PLC0415
-
-    f = OpenEXR.File(path, separate_channels=True)
-    return {name: np.asarray(ch.pixels, dtype=np.float32) for name, ch in f.channels().items()}
+    from trainer import exr  # noqa: PLC0415 (as package() imports trainer: once the root is on sys.path)
+    return exr.read_exr(path)
 
 
 def rgb(channels: dict[str, np.ndarray]) -> np.ndarray:

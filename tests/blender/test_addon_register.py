@@ -281,6 +281,16 @@ def test_extension_zip_builds_with_blenders_tool(tmp_path):
     assert any(n.startswith("osl/") for n in names)
     for forbidden in ("tests/", ".venv/", ".git/", "benchmarks/", "__pycache__/", ".pytest_cache/"):
         assert not any(n.startswith(forbidden) or f"/{forbidden}" in n for n in names), forbidden
+    _assert_no_comparison(names)
+
+
+def _assert_no_comparison(names: list[str]) -> None:
+    """render_cmp.py and its package are a development tool, not the add-on (blender_manifest.toml)."""
+    assert (ROOT / "blender_addon" / "comparison" / "cli.py").is_file()   # there to leave out
+    assert "render_cmp.py" not in names
+    assert not any(n.startswith("blender_addon/comparison") for n in names), \
+        [n for n in names if "comparison" in n]
+    assert "trainer/identity.py" in names and "blender_addon/material.py" in names
 
 
 def test_make_extension_builds_on_a_fresh_copy(tmp_path):
@@ -305,7 +315,7 @@ def test_make_extension_builds_on_a_fresh_copy(tmp_path):
     assert len(zips) == 1, zips
     names = zipfile.ZipFile(zips[0]).namelist()
     assert "blender_manifest.toml" in names and not any(n.startswith("render_cmp_cache/") for n in names)
-    assert "render_cmp.py" not in names and "trainer/identity.py" in names   # a development tool, not the add-on
+    _assert_no_comparison(names)
 
 
 INSTALL_SCRIPT = r'''

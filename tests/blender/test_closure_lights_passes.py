@@ -188,21 +188,15 @@ def render_layers(scene, path: str) -> dict[str, np.ndarray]:
     """Render a multilayer EXR: pass name (``Combined``, ``Denoising Albedo``, ...) -> (H, W, C),
     channels in the order R G B / X Y Z, alpha dropped."""
     import bpy
-    import OpenEXR
+
+    from trainer import exr
 
     scene.render.filepath = path
     settings = scene.render.image_settings
     settings.media_type = "MULTI_LAYER_IMAGE"
     settings.color_depth = "32"
     bpy.ops.render.render(write_still=True)
-    order = {c: i for i, c in enumerate("RGBXYZ")}
-    layers = {}
-    for part in OpenEXR.File(path, separate_channels=True).parts:
-        chans = {name.rsplit(".", 1)[-1]: np.asarray(ch.pixels, dtype=np.float64)
-                 for name, ch in part.channels.items()}
-        keep = sorted((c for c in chans if c in order), key=order.get)
-        layers[part.name().split(".", 1)[-1]] = np.stack([chans[c] for c in keep], axis=-1)
-    return layers
+    return {name.split(".", 1)[-1]: px.astype(np.float64) for name, px in exr.read_layers(path, "RGBXYZ").items()}
 
 
 def test_light_group_pass_is_the_combined_pass_of_its_only_light(mods, tmp_path):

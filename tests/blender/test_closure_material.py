@@ -181,7 +181,8 @@ def test_light_reaches_the_diffuse_and_glossy_passes(mods, tmp_path):
     vl.use_pass_glossy_direct = True
     vl.use_pass_emit = True
     import bpy
-    import OpenEXR
+
+    from trainer import exr
 
     scene.render.filepath = str(tmp_path / "passes.exr")
     settings = scene.render.image_settings
@@ -191,9 +192,7 @@ def test_light_reaches_the_diffuse_and_glossy_passes(mods, tmp_path):
         settings.file_format = "OPEN_EXR_MULTILAYER"
     scene.render.image_settings.color_depth = "32"
     bpy.ops.render.render(write_still=True)
-    f = OpenEXR.File(str(tmp_path / "passes.exr"), separate_channels=True)
-    chans = {f"{part.name()}.{name}": np.asarray(ch.pixels, dtype=np.float64)
-             for part in f.parts for name, ch in part.channels.items()}
+    chans = {name: px.astype(np.float64) for name, px in exr.read_parts(tmp_path / "passes.exr").items()}
     names = list(chans)
 
     def total(part):

@@ -9,12 +9,14 @@ from __future__ import annotations
 import ast
 import pathlib
 
-ADDON = pathlib.Path(__file__).resolve().parents[2] / "blender_addon"
+REPO = pathlib.Path(__file__).resolve().parents[2]
+ADDON = REPO / "blender_addon"
+COMPARISON = ADDON / "comparison"   # render_cmp.py's package: a development tool, left out of the zip
 MAX_LINES = 500
 
 
-def modules() -> dict[str, ast.Module]:
-    return {p.stem: ast.parse(p.read_text(encoding="utf-8"), str(p)) for p in sorted(ADDON.glob("*.py"))}
+def modules(folder: pathlib.Path = ADDON) -> dict[str, ast.Module]:
+    return {p.stem: ast.parse(p.read_text(encoding="utf-8"), str(p)) for p in sorted(folder.glob("*.py"))}
 
 
 def sibling_imports(tree: ast.AST, names) -> list[tuple[str, ast.ImportFrom]]:
@@ -98,5 +100,53 @@ def test_the_checks_catch_what_they_look_for():
 
 
 def test_no_module_over_500_lines():
-    sizes = {p.name: len(p.read_text(encoding="utf-8").splitlines()) for p in ADDON.glob("*.py")}
+    sizes = {str(p.relative_to(ADDON)): len(p.read_text(encoding="utf-8").splitlines())
+             for p in [*ADDON.glob("*.py"), *COMPARISON.glob("*.py")]}
     assert {name: n for name, n in sizes.items() if n > MAX_LINES} == {}
+
+
+def test_the_comparison_package_follows_the_same_rules():
+    mods = modules(COMPARISON)
+    assert {"cli", "reference", "scene", "assets", "report"} <= set(mods)
+    assert function_level_imports(mods) == []
+    assert find_cycle(import_graph(mods)) is None
+
+
+def comparison_imports(tree: ast.AST, level_of_addon: int) -> list[int]:
+    """Lines of ``tree`` that import the comparison package: ``from .comparison ...`` / ``from . import
+    comparison`` seen from blender_addon (relative level ``level_of_addon``), or an absolute
+    ``...blender_addon.comparison``."""
+    lines = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom):
+            parts = (node.module or "").split(".")
+            if node.level == level_of_addon and (parts[0] == "comparison" or not node.module and any(
+                    a.name == "comparison" for a in node.names)):
+                lines.append(node.lineno)
+            elif "blender_addon" in parts and (parts[parts.index("blender_addon") + 1:][:1] == ["comparison"]
+                                               or any(a.name == "comparison" for a in node.names)):
+                lines.append(node.lineno)
+        elif isinstance(node, ast.Import) and any(".blender_addon.comparison" in f".{a.name}" for a in node.names):
+            lines.append(node.lineno)
+    return lines
+
+
+def test_nothing_in_the_extension_imports_the_comparison():
+    """The extension zip leaves blender_addon/comparison out: no module that ships may import it."""
+    shipped = [*ADDON.glob("*.py"), REPO / "__init__.py", *(REPO / "trainer").rglob("*.py"),
+               *(REPO / "osl").rglob("*.py")]
+    found = []
+    for path in shipped:
+        level = len(path.relative_to(ADDON).parts) if path.is_relative_to(ADDON) else None
+        tree = ast.parse(path.read_text(encoding="utf-8"), str(path))
+        found += [f"{path.relative_to(REPO)}:{n}" for n in comparison_imports(tree, level or -1)]
+    assert found == []
+
+
+def test_the_comparison_import_check_is_not_vacuous():
+    for text in ("from .comparison import cli\n", "from . import comparison\n",
+                 "def f():\n    from .comparison.reference import reference_image\n"):
+        assert comparison_imports(ast.parse(text), 1) == [text.count("\n")], text
+    assert comparison_imports(ast.parse("from ..blender_addon.comparison import cli\n"), -1) == [1]
+    assert comparison_imports(ast.parse("import neural_btf.blender_addon.comparison.cli\n"), -1) == [1]
+    assert comparison_imports(ast.parse("from . import material\nfrom ..comparison import x\n"), 1) == []

@@ -160,3 +160,27 @@ def test_layers_of_a_plain_image_and_part_errors(tmp_path):
         exr.write_parts(tmp_path / "none.exr", {})
     with pytest.raises(BTFFormatError, match="nope.exr.*no such"):
         exr.read_layers(tmp_path / "nope.exr")
+
+
+def openexr_imports(tree) -> list[int]:
+    import ast
+    return [n.lineno for n in ast.walk(tree)
+            if isinstance(n, ast.Import) and any(a.name.split(".")[0] == "OpenEXR" for a in n.names)
+            or isinstance(n, ast.ImportFrom) and n.level == 0 and (n.module or "").split(".")[0] == "OpenEXR"]
+
+
+def test_openexr_is_imported_by_trainer_exr_only():
+    """Every EXR read and write goes through trainer/exr.py (its two backends, its errors naming the file)."""
+    import ast
+    import pathlib
+    root = pathlib.Path(__file__).resolve().parents[2]
+    skip = {".git", ".venv", "build", "dist", "__pycache__", "node_modules"}
+    found = []
+    for path in root.rglob("*.py"):
+        rel = path.relative_to(root)
+        if skip & set(rel.parts) or rel.as_posix() == "trainer/exr.py":
+            continue
+        found += [f"{rel}:{n}" for n in openexr_imports(ast.parse(path.read_text(encoding="utf-8"), str(path)))]
+    assert found == []
+    assert openexr_imports(ast.parse((root / "trainer" / "exr.py").read_text(encoding="utf-8")))   # the check sees one
+    assert openexr_imports(ast.parse("def f():\n    from OpenEXR import File\n")) == [2]
