@@ -1,0 +1,135 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""Where closure mode's render time goes: the closure material with one part taken away at a time.
+
+    python benchmarks/bench_closure_parts.py [--resolution 128] [--samples 4 132] [--rounds 3]
+    blender -b --python benchmarks/bench_closure_parts.py -- [same options]
+
+Method as benchmarks/bench_render.py (a plane filling an orthographic frame, random latents from float
+images, one sun, process CPU time at two sample counts), with two changes for sub-microsecond
+differences on a shared machine: every variant is a material on the same plane, and the rounds
+interleave them (Principled, as built, each variant, again), so a burst of load hits all of them; the
+cost is ``(min t(S2) - min t(S1)) / ((S2 - S1) pixels)`` over the rounds (load only adds time).
+
+Variants (none is a product option): ``OSL closures only`` is the as-built material without its Mix
+Shader and closure node group (what SVM renders); each further variant is that minus one thing:
+
+* ``no frame nodes``: the Tangent and Normal Map (bitangent) nodes unlinked (the shader's dPdu fallback
+  frame);
+* ``no lobe decoder``: the decoder's layers replaced by a copy of the latents (the head, the closures and
+  the reads stay);
+* ``Lambert for the ramp``: ``diffuse_ramp`` replaced by ``diffuse``;
+* ``no GGX lobe``: the microfacet closure left out (its parameters are still computed).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import sys
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.join(ROOT, "tests"))
+sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+
+import bench_closure_render as bcr  # noqa: E402
+import bench_render as br  # noqa: E402
+import bpy_scene as bs  # noqa: E402
+from lobe_assets import with_lobes  # noqa: E402
+
+VARIANTS = ("as built", "OSL closures only", "no frame nodes", "no lobe decoder", "Lambert for the ramp",
+            "no GGX lobe")
+_LAYER = re.compile(r"for \(int o = 0; o < (\d+); \+\+o\) \{ /\* layer")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--resolution", type=int, default=128)
+    p.add_argument("--samples", type=int, nargs=2, default=(4, 132), metavar=("S1", "S2"))
+    p.add_argument("--rounds", type=int, default=3)
+    p.add_argument("--lobe-hidden", type=int, nargs="+", default=(32, 32))
+    p.add_argument("--ramps", type=int, default=1)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--markdown")
+    return p
+
+
+def _edit_source(script, variant: str) -> None:
+    src = script.script.as_string()
+    if variant == "no lobe decoder":   # each layer's loop becomes a copy of its input (the latents)
+        src = _LAYER.sub(lambda m: f"for (int o = 0; o < {m.group(1)}; ++o) {{ y[o] = x[o % 8]; }} if (0) {m.group(0)}",
+                         src)
+    elif variant == "Lambert for the ramp":
+        src = src.replace("diffuse_ramp(axis, knots)", "diffuse(axis)")
+    elif variant == "no GGX lobe":
+        src = src.replace("result += tint * microfacet", "if (0) result += tint * microfacet")
+    else:
+        return
+    if src == script.script.as_string():
+        raise SystemExit(f"variant {variant!r}: the closure shader no longer has the text it edits")
+    script.script.from_string(src)
+    bs.load("blender_addon.bpy_env").compile_script_node(script)
+
+
+def _variant(material, lobes_mod, plane, args, variant: str):
+    asset = with_lobes(bs.random_asset(args.resolution, latent_dim=8, hidden=(64, 64, 64), seed=1,
+                                       name=f"parts {variant}"), lobes_mod, seed=1, hidden=tuple(args.lobe_hidden),
+                       ramps=args.ramps)
+    mat = material.build_material(asset, plane, mode="closure")
+    mat.name = f"parts {variant}"
+    nt = mat.node_tree
+    script = nt.nodes["NBTF Closures"]
+    if variant != "as built":
+        out = next(n for n in nt.nodes if n.bl_idname == "ShaderNodeOutputMaterial")
+        nt.links.new(script.outputs["BSDF"], out.inputs["Surface"])
+        for node in [n for n in nt.nodes if n.bl_idname == "ShaderNodeGroup"] + [nt.nodes["NBTF Mix"]]:
+            nt.nodes.remove(node)
+    if variant == "no frame nodes":
+        for name in ("Tangent", "Bitangent"):
+            for link in list(script.inputs[name].links):
+                nt.links.remove(link)
+    _edit_source(script, variant)
+    return mat
+
+
+def run(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    material = bs.load("blender_addon.material")
+    lobes_mod = bs.load("trainer.lobes")
+    r, (s1, s2) = args.resolution, args.samples
+    scene, plane = bcr._scene(r, 1, args.threads)
+    mats = {"Principled BSDF": br._principled(plane)}
+    for v in VARIANTS:
+        mats[v] = _variant(material, lobes_mod, plane, args, v)
+    times = {name: [] for name in mats}
+    for rnd in range(args.rounds):
+        for name, mat in mats.items():
+            plane.data.materials.clear()
+            plane.data.materials.append(mat)
+            br._time_render(scene, 1, 1)   # sync, compile, JIT
+            times[name].append((br._time_render(scene, s1, 1), br._time_render(scene, s2, 1)))
+        print(f"round {rnd + 1} / {args.rounds} done", file=sys.stderr, flush=True)
+
+    def cost(ts):
+        return max(min(t[1] for t in ts) - min(t[0] for t in ts), 0.0) / ((s2 - s1) * r * r) * 1e6
+
+    base = cost(times["Principled BSDF"])
+    built = cost(times["as built"])
+    lines = [f"Closure mode's parts, {r} x {r} px, samples {s1} -> {s2}, {args.threads} threads, OSL, one sun, "
+             f"lobe decoder {'x'.join(map(str, args.lobe_hidden))}, {args.ramps} ramp(s) + GGX; min over "
+             f"{args.rounds} interleaved rounds", "",
+             "| material | us / sample | x Principled | saved (us) |", "|---|---:|---:|---:|"]
+    closures = cost(times["OSL closures only"])
+    for name in mats:
+        c = cost(times[name])
+        saved = ("" if name in ("Principled BSDF", "as built") else
+                 f"{built - c:.2f} against as built" if name == "OSL closures only" else
+                 f"{closures - c:.2f} against OSL closures only")
+        lines.append(f"| {name} | {c:.3f} | {bcr._ratio(c, base):.2f} | {saved} |")
+    spread = [max(b - a for a, b in times[n]) / max(min(b - a for a, b in times[n]), 1e-9) for n in mats]
+    lines += ["", f"Spread: the slowest round's (t(S2) - t(S1)) is up to {max(spread):.2f} x the fastest's."]
+    return br.print_table("\n".join(lines), args.markdown)
+
+
+if __name__ == "__main__":
+    sys.exit(run(sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:]))
