@@ -15,7 +15,7 @@ import pathlib
 import bpy
 from bpy_extras.io_utils import ImportHelper
 
-from . import build_notes, paths, preferences, presets, properties, runner, timers
+from . import build_notes, paths, preferences, presets, properties, runner, timers, training
 from .bpy_env import poll_requirements
 from .library_operators import IF_EXISTS_ITEMS, NBTF_OT_apply_from_library, NBTF_OT_save_to_library  # noqa: F401
 from .material_common import needs_light_exclusion, release_light_linking
@@ -38,6 +38,7 @@ from .workflow import (  # noqa: F401 (also operators' interface: tests use them
     read_asset,
     scene_state,
     settings_material,
+    source_file,
     synthetic_folder,
     synthetic_source,
     training_output,
@@ -118,35 +119,14 @@ class NBTF_OT_train(bpy.types.Operator):
         material = settings_material(context)
         s = material.nbtf
         try:
-            src = abspath(s.source_path, "BTF source")
-            out = training_output(s, context)
-        except paths.PathError as exc:
+            src = source_file(s)
+        except USER_ERRORS as exc:
             return fail(self, str(exc), s)
-        if not os.path.exists(src):
-            return fail(self, f"{src}: BTF source not found", s)
         crop = s.crop()
         if crop and s.source_width and (crop[0] + crop[2] > s.source_width or crop[1] + crop[3] > s.source_height):
             return fail(self, f"Crop {crop[0]},{crop[1]} + {crop[2]} x {crop[3]} lies outside the "
                                f"{s.source_width} x {s.source_height} source", s)
-        python, _why = preferences.trainer_python(context)
-        options = {"method": properties.REPRESENTATION_ARGUMENT[s.representation], "crop": crop,
-                   "seed": s.seed, "overwrite": True}
-        label = presets.PRESETS[s.preset]["label"]
-        try:
-            cmd = runner.fit_command(python, src, out, presets.PRESETS[s.preset], options)
-            fallback = None
-            if options["method"] == "neural" and s.train_fallback:   # one click: the neural asset, then its fallback
-                pca_out = training_output(s, context, method="pca")
-                fallback = (runner.fit_command(python, src, pca_out, presets.PRESETS[s.preset],
-                                               {**options, "method": "pca"}), pca_out)
-        except USER_ERRORS as exc:
-            return fail(self, f"Cannot start the trainer: {exc}", s)
-        result = _start_trainer(self, context, material, cmd, out, f"Training ({label})")
-        if fallback is not None and result == {"FINISHED"}:
-            def then(mat, cmd=fallback[0], pca_out=fallback[1]):
-                start_trainer(bpy.context, mat, cmd, pca_out, f"Training the PCA fallback ({label})", "fallback")
-            timers.then(material, then)
-        return result
+        return started(self, lambda: training.start_training(context, material, src, options={"crop": crop}), s)
 
 
 def source_requirements(material):
@@ -155,37 +135,15 @@ def source_requirements(material):
     yield timers.is_training(material), "Training is running"
 
 
-def start_trainer(context, material, cmd, out, what: str, role: str = "main"):
-    """Start ``cmd`` (a trainer command writing ``out``) as the material's background job; return the runner.
-
-    ``role`` "fallback": the finished asset becomes the material's PCA fallback (timers.apply_state)."""
-    s = material.nbtf
-    prefs = preferences.preferences(context)
-    hang = prefs.hang_timeout_s if prefs is not None else runner.DEFAULT_HANG_TIMEOUT_S
-    env = dict(os.environ)
-    root = str(preferences.EXTENSION_ROOT)
-    env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-    env.setdefault("PYTHONUNBUFFERED", "1")
-    trainer = runner.TrainerRunner(cmd, cwd=root, env=env, hang_timeout_s=hang, expected_asset=out).start()
-    trainer.role = role
-    timers.track(material, trainer)
-    s.training_state = "RUNNING"
-    s.training_progress = 0.0
-    s.training_eta_s = -1.0
-    s.training_loss = -1.0
-    s.training_psnr_db = -1.0
-    s.set_status(f"{what} -> {out}")
-    return trainer
-
-
-def _start_trainer(op, context, material, cmd, out, what: str) -> set[str]:
-    """Start ``cmd`` for an operator: its failure reported, nothing changed."""
-    s = material.nbtf
+def started(op, start, settings=None) -> set[str]:
+    """Call ``start()`` (training.start_training or start_trainer: -> (runner, what)) for an operator: its
+    failure reported (``settings``: in the panel's status line too), nothing started."""
     try:
-        trainer = start_trainer(context, material, cmd, out, what)
+        trainer, what = start()
     except USER_ERRORS as exc:
-        return fail(op, f"Cannot start the trainer: {exc}", s)
-    op.report({"INFO"}, f"Neural BTF: {what.lower()} started (pid {trainer.pid})")
+        return fail(op, f"Cannot start the trainer: {exc}", settings)
+    asset = os.path.basename(os.path.normpath(trainer.expected_asset))
+    op.report({"INFO"}, f"Neural BTF: {what.lower()} started (pid {trainer.pid}) -> {asset}")
     return {"FINISHED"}
 
 
@@ -213,22 +171,21 @@ class NBTF_OT_fit_lobes(bpy.types.Operator):
         material = settings_material(context)
         s = material.nbtf
         try:
-            src = abspath(s.source_path, "BTF source")
+            src = source_file(s)
             asset = read_asset(s.asset_path)
         except USER_ERRORS as exc:
             return fail(self, str(exc), s)
-        if not os.path.exists(src):
-            return fail(self, f"{src}: BTF source not found", s)
         if asset.method != "neural":
             return fail(self, f"asset {asset.name!r} is a {asset.method} asset: closures need a neural asset", s)
         python, _why = preferences.trainer_python(context)
         p = presets.PRESETS[s.preset]
-        try:
+
+        def start():
             cmd = runner.lobes_command(python, s.asset_path, src, self.max_minutes,
                                        p.get("lobe_layers", 2), p.get("lobe_width", 32), p.get("lobe_ramps", 1))
-        except USER_ERRORS as exc:
-            return fail(self, f"Cannot start the trainer: {exc}", s)
-        return _start_trainer(self, context, material, cmd, s.asset_path, "Fitting closures")
+            what = "Fitting closures"
+            return training.start_trainer(context, material, cmd, s.asset_path, what), what
+        return started(self, start, s)
 
 
 class NBTF_OT_cancel_training(bpy.types.Operator):

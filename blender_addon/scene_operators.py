@@ -19,15 +19,14 @@ import pathlib
 import bpy
 
 from ..trainer import focus
-from . import operators, paths, preferences, presets, properties, runner, scene_analysis, timers
+from . import operators, preferences, presets, scene_analysis, training
 from .bpy_env import poll_requirements
+from .workflow import fail
 
 
 def output_path(context, mat) -> pathlib.Path:
     """Where the requirements go: beside the asset folder, else beside the source, else the work folder."""
     s = mat.nbtf
-    scene = context.scene
-    cam = scene.camera.name if scene.camera is not None else "camera"
     if s.asset_path:
         asset = pathlib.Path(operators.abspath(s.asset_path, "Neural BTF asset"))
         folder, stem = asset.parent, asset.name[:-5] if asset.name.endswith(".nbtf") else asset.name
@@ -37,7 +36,12 @@ def output_path(context, mat) -> pathlib.Path:
         folder, stem = pathlib.Path(preferences.work_folder(context)), src.stem
     else:
         folder, stem = pathlib.Path(preferences.work_folder(context)), mat.name
-    return focus.requirements_path(folder, f"{stem}_{scene.name}_{cam}")
+    return focus.requirements_path(folder, f"{stem}_{shot_name(context.scene)}")
+
+
+def shot_name(scene) -> str:
+    """``SCENE_CAMERA``: what names a shot's requirements file and its focused asset."""
+    return f"{scene.name}_{scene.camera.name if scene.camera is not None else 'camera'}"
 
 
 def analyze_into(context, mat, use_frame_range: bool = False, frames: int = scene_analysis.DEFAULT_FRAMES,
@@ -82,11 +86,11 @@ class NBTF_OT_analyze_scene(bpy.types.Operator):
     def execute(self, context):
         mat = operators.settings_material(context)
         if mat is None:
-            return _fail(self, "Select an object with a Neural BTF material first")
+            return fail(self, "Select an object with a Neural BTF material first")
         try:
             req, path = analyze_into(context, mat, self.use_frame_range, self.frames, self.rays)
         except ANALYSIS_ERRORS as exc:
-            return _fail(self, str(exc))
+            return fail(self, str(exc))
         self.report({"INFO"}, f"{os.path.basename(path)}: {req.summary()}")
         return {"FINISHED"}
 
@@ -115,51 +119,17 @@ class NBTF_OT_train_for_scene(bpy.types.Operator):
         mat = operators.settings_material(context)
         s = mat.nbtf
         if s.use_crop:
-            return _fail(self, "Train for This Scene crops to what the camera sees: turn Crop off first")
+            return fail(self, "Train for This Scene crops to what the camera sees: turn Crop off first")
         try:
-            src = operators.abspath(s.source_path, "BTF source")
-        except paths.PathError as exc:
-            return _fail(self, str(exc))
-        if not os.path.exists(src):
-            return _fail(self, f"{src}: BTF source not found")
-        try:
+            src = operators.source_file(s)
             req, path = analyze_into(context, mat, self.use_frame_range, self.frames, self.rays)
         except ANALYSIS_ERRORS as exc:
-            return _fail(self, str(exc))
+            return fail(self, str(exc))
         key = presets.suggest_preset(req)[0] if self.use_suggested_preset else s.preset
-        cam = context.scene.camera.name if context.scene.camera is not None else "camera"
-        suffix = "_" + bpy.path.clean_name(f"{context.scene.name}_{cam}")
-        method = properties.REPRESENTATION_ARGUMENT[s.representation]
-        options = {"method": method, "focus": str(path), "seed": s.seed, "overwrite": True}
-        python, _why = preferences.trainer_python(context)
-        label = presets.PRESETS[key]["label"]
-        try:
-            out = operators.training_output(s, context, preset=key, suffix=suffix)
-            cmd = runner.fit_command(python, src, out, presets.PRESETS[key], options)
-            fallback = None
-            if method == "neural" and s.train_fallback:
-                pca_out = operators.training_output(s, context, method="pca", preset=key, suffix=suffix)
-                pca_cmd = runner.fit_command(python, src, pca_out, presets.PRESETS[key], {**options, "method": "pca"})
-                fallback = (pca_cmd, pca_out)
-        except operators.USER_ERRORS as exc:
-            return _fail(self, f"Cannot start the trainer: {exc}")
-        what = f"Training for this scene ({label}: {req.summary()})"
-        try:
-            operators.start_trainer(context, mat, cmd, out, what)
-        except operators.USER_ERRORS as exc:
-            return _fail(self, f"Cannot start the trainer: {exc}")
-        if fallback is not None:
-            def then(m, cmd=fallback[0], pca_out=fallback[1]):
-                operators.start_trainer(bpy.context, m, cmd, pca_out, f"Training the PCA fallback for this scene "
-                                        f"({label})", "fallback")
-            timers.then(mat, then)
-        self.report({"INFO"}, f"Neural BTF: {what.lower()} started -> {os.path.basename(out)}")
-        return {"FINISHED"}
-
-
-def _fail(op, message: str) -> set[str]:
-    op.report({"ERROR"}, message)
-    return {"CANCELLED"}
+        suffix = "_" + bpy.path.clean_name(shot_name(context.scene))
+        return operators.started(self, lambda: training.start_training(
+            context, mat, src, key, {"focus": str(path)}, suffix=suffix, scope="for this scene",
+            detail=req.summary()))
 
 
 CLASSES = (NBTF_OT_analyze_scene, NBTF_OT_train_for_scene)

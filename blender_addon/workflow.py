@@ -51,6 +51,14 @@ def fail(op, message: str, settings=None) -> set[str]:
     return {"CANCELLED"}
 
 
+def source_file(settings) -> str:
+    """The settings' BTF source as an absolute path; raises PathError where it is not set or does not exist."""
+    src = abspath(settings.source_path, "BTF source")
+    if not os.path.exists(src):
+        raise paths.PathError(f"{src}: BTF source not found")
+    return src
+
+
 def describe_source(path: str) -> dict:
     """Metadata of a BTF source via the trainer's numpy readers; raises the reader's NBTFError."""
     from ..trainer.formats import detect_format, open_btf  # noqa: PLC0415
