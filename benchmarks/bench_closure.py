@@ -32,6 +32,9 @@ import time
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 sys.path.insert(0, os.path.join(ROOT, "tests"))
+sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+
+import bench_output  # noqa: E402
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -127,10 +130,7 @@ def run(argv=None) -> int:
         for name, r in res.items():
             lines.append(f"| {label} | {name} | {r['rmse']:.5f} | {r['rmse_preprocessed']:.4f} | "
                          f"{r['rmse'] / n:.2f} | {r['rmse'] / p:.2f} |")
-    text = "\n".join(lines)
-    import bench_render  # noqa: PLC0415  (beside this file; imports bpy_scene only)
-
-    return bench_render.print_table(text, args.markdown)
+    return bench_output.report("\n".join(lines), args.markdown)
 
 
 if __name__ == "__main__":

@@ -26,6 +26,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(ROOT, "tests"))
 sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
 
+import bench_output  # noqa: E402
 import bench_render as br  # noqa: E402
 import bpy_scene as bs  # noqa: E402
 from lobe_assets import with_lobes  # noqa: E402
@@ -115,8 +116,7 @@ def run(argv: list[str] | None = None) -> int:
     lines.append("")
     lines.append(f"Growth from {first[0]} to {last[0]} lights: closure mode x{_ratio(last[2], first[2]):.2f}, "
                  f"exact key lights x{_ratio(last[3], first[3]):.2f}, Principled x{_ratio(last[1], first[1]):.2f}")
-    text = "\n".join(lines)
-    return br.print_table(text, args.markdown)
+    return bench_output.report("\n".join(lines), args.markdown)
 
 
 if __name__ == "__main__":

@@ -36,7 +36,6 @@ random(focus) <= 1.5 x random(uniform). Exit status 0 when all pass.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import tempfile
@@ -45,9 +44,11 @@ import time
 import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-for _p in (ROOT, os.path.join(ROOT, "tests")):
+for _p in (ROOT, os.path.join(ROOT, "tests"), os.path.join(ROOT, "benchmarks")):
     if _p not in sys.path:
         sys.path.insert(0, _p)
+
+import bench_output  # noqa: E402
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -208,14 +209,7 @@ def run(argv: list[str] | None = None) -> int:
                      f"[{a['pca_shot_ratio']:.3f}] | {a['random_ratio']:.3f} ({a['closure_random_ratio']:.3f}) "
                      f"[{a['pca_random_ratio']:.3f}] | {a['half_budget_ratio']:.3f} "
                      f"({a['closure_half_budget_ratio']:.3f}) | {'yes' if a['pass'] else 'NO'} |")
-    text = "\n".join(lines)
-    print(text)
-    if args.markdown:
-        with open(args.markdown, "w", encoding="utf-8") as f:
-            f.write(text + "\n")
-    if args.json:
-        with open(args.json, "w", encoding="utf-8") as f:
-            json.dump({"args": vars(args), "results": results}, f, indent=2, default=float)
+    bench_output.report("\n".join(lines), args.markdown, args.json, {"args": vars(args), "results": results})
     return 0 if ok else 1
 
 

@@ -24,6 +24,9 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(ROOT, "tests"))
 sys.path.insert(0, os.path.join(ROOT, "tests", "robustness"))
 sys.path.insert(0, ROOT)
+sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+
+import bench_output  # noqa: E402
 
 
 def child(fmt: str, cases: int, seed: int, workdir: str) -> None:
@@ -86,8 +89,7 @@ def main(argv=None) -> int:
               f"{', '.join(f'{k} {v}' for k, v in other.items()) or 0} | {1000 * r['max_seconds']:.1f} | "
               f"{r['max_peak_bytes'] / 2 ** 20:.2f} | {r['memory_bound'] / 2 ** 20:.0f} |")
     if args.json:
-        with open(args.json, "w", encoding="utf-8") as f:
-            json.dump(rows, f, indent=1)
+        bench_output.write_json(args.json, rows, indent=1)
     print(f"\nunexpected failures (other exceptions, time or memory bound): {total_bad}")
     return 1 if total_bad else 0
 

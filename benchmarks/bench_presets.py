@@ -28,6 +28,9 @@ import time
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "tests"))
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+import bench_output  # noqa: E402
 
 FABRIC = ("fabric", 32, "ubo2014:every=3")   # blender_addon.operators SYNTHETIC_SIZE, SYNTHETIC_SAMPLING
 
@@ -137,11 +140,7 @@ def main(argv=None) -> int:
                      f"{fmt(r.get('relative_rmse'), '.4f')} | {fmt(r.get('stored_bytes'), ',')} | "
                      f"{fmt(r.get('compression_ratio'), '.1f')} | {fmt(r.get('closure_x_principled'), '.2f')} | "
                      f"{fmt(r.get('key_x_principled'), '.2f')} | {fmt(r.get('node_group_x_principled_svm'), '.2f')} |")
-    text = "\n".join(lines)
-    print(text)
-    if args.markdown:
-        pathlib.Path(args.markdown).write_text(text + "\n", encoding="utf-8")
-    return 0
+    return bench_output.report("\n".join(lines), args.markdown)
 
 
 if __name__ == "__main__":

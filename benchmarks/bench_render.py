@@ -27,7 +27,9 @@ import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(ROOT, "tests"))
+sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
 
+import bench_output  # noqa: E402
 import bpy_scene as bs  # noqa: E402  (test helpers: scene set-up and random assets)
 
 NEURAL = [("2 x 32", (32, 32)), ("3 x 64", (64, 64, 64)), ("4 x 106", (106, 106, 106, 106))]
@@ -44,15 +46,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--skip-pca", action="store_true")
     p.add_argument("--markdown", help="also write the table to this Markdown file")
     return p
-
-
-def print_table(text: str, markdown: str | None) -> int:
-    """Print a benchmark's table and, with ``--markdown``, write it there too; exit status 0."""
-    print(text)
-    if markdown:
-        with open(markdown, "w", encoding="utf-8") as f:
-            f.write(text + "\n")
-    return 0
 
 
 def _principled(plane):
@@ -130,8 +123,7 @@ def run(argv: list[str] | None = None) -> int:
     for name, shading, cost, base in rows:
         rel = cost / base if base > 0 else float("nan")
         lines.append(f"| {name} | {shading} | {cost:.3f} | {rel:.2f} |")
-    text = "\n".join(lines)
-    return print_table(text, args.markdown)
+    return bench_output.report("\n".join(lines), args.markdown)
 
 
 def main() -> None:

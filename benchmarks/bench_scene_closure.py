@@ -28,16 +28,17 @@ Exit status 0 when every scene passes, 1 otherwise.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import tempfile
 import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-for _p in (ROOT, os.path.join(ROOT, "tests"), os.path.join(ROOT, "tests", "blender")):
+for _p in (ROOT, os.path.join(ROOT, "tests"), os.path.join(ROOT, "tests", "blender"), os.path.join(ROOT, "benchmarks")):
     if _p not in sys.path:
         sys.path.insert(0, _p)
+
+import bench_output  # noqa: E402
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -89,17 +90,10 @@ def run(argv: list[str] | None = None) -> int:
              f"capture {info['seconds_capture']:.1f} s, fit {info['seconds_fit']:.1f} s, renders "
              f"{sum(r['seconds'] for r in rows):.1f} s, total {total:.1f} s", "",
              tsc.format_table(rows)]
-    text = "\n".join(lines)
-    print(text)
-    if args.markdown:
-        with open(args.markdown, "w", encoding="utf-8") as f:
-            f.write(text + "\n")
-    if args.json:
-        doc = {"args": vars(args), "rows": rows, "seconds_total": total,
-               **{k: info[k] for k in ("n_configs", "seconds_capture", "seconds_fit", "holdout", "holdout_closure",
-                                       "max_light_theta_deg")}}
-        with open(args.json, "w", encoding="utf-8") as f:
-            json.dump(doc, f, indent=2, default=float)
+    doc = {"args": vars(args), "rows": rows, "seconds_total": total,
+           **{k: info[k] for k in ("n_configs", "seconds_capture", "seconds_fit", "holdout", "holdout_closure",
+                                   "max_light_theta_deg")}}
+    bench_output.report("\n".join(lines), args.markdown, args.json, doc)
     return 0 if all(tsc.accepted(r) for r in rows) else 1
 
 
