@@ -40,11 +40,7 @@ import dataclasses
 
 import numpy as np
 
-try:  # inside the extension package (Blender) or the test alias package
-    from ..trainer import lobes
-except ImportError:  # `osl` imported as a top-level package (repository root on sys.path)
-    from trainer import lobes
-
+from ._trainer import lobes
 from .osl_source import (
     COMMON_HELPERS,
     _activation_body,

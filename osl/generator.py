@@ -95,12 +95,8 @@ import math
 
 import numpy as np
 
-try:  # inside the extension package (Blender) or the test alias package
-    from ..trainer.decoder import DecoderWeights
-except ImportError:  # `osl` imported as a top-level package (repository root on sys.path)
-    from trainer.decoder import DecoderWeights
-
 from . import lights as light_model
+from ._trainer import DecoderWeights
 from .lights import (
     AREA_SHAPES,
     LIGHT_KINDS,

@@ -38,13 +38,7 @@ import math
 
 import numpy as np
 
-try:  # inside the extension package (Blender) or the test alias package
-    from ..trainer.decoder import normalize
-    from ..trainer.preprocess import inverse_log  # noqa: F401 (re-exported: the one inverse log)
-except ImportError:  # `osl` imported as a top-level package (repository root on sys.path)
-    from trainer.decoder import normalize
-    from trainer.preprocess import inverse_log  # noqa: F401
-
+from ._trainer import inverse_log, normalize  # noqa: F401 (inverse_log re-exported: the one inverse log)
 from .osl_source import _array, _f
 
 LIGHT_KINDS = ("sun", "point", "spot", "area")

@@ -11,12 +11,7 @@ import textwrap
 
 import numpy as np
 
-try:  # inside the extension package (Blender) or the test alias package
-    from ..trainer.decoder import ACTIVATIONS, LEAKY_SLOPE
-    from ..trainer.preprocess import LOG_EPS, LOG_MAX, LOG_MIN
-except ImportError:  # `osl` imported as a top-level package (repository root on sys.path)
-    from trainer.decoder import ACTIVATIONS, LEAKY_SLOPE
-    from trainer.preprocess import LOG_EPS, LOG_MAX, LOG_MIN
+from ._trainer import ACTIVATIONS, LEAKY_SLOPE, LOG_EPS, LOG_MAX, LOG_MIN
 
 
 def sanitize_identifier(name: str, prefix: str = "nbtf") -> str:
