@@ -67,6 +67,7 @@ from ..osl import lights as light_model
 from ..osl.generator import CLOSURE_ALBEDO_CAP, CLOSURE_COS_FLOOR
 from ..trainer.asset import compute_pca_grid, pca_grid_size
 from ..trainer.decoder import fade_limits
+from ..trainer.errors import UsageError
 from . import material_common as common
 from . import node_math, world_capture
 from .pca_grid import (  # noqa: F401 (the numpy twin, also pca_nodes' interface)
@@ -111,7 +112,7 @@ def basis_grid(asset, n: int | None = None) -> tuple[np.ndarray, int]:
             raise common.MaterialError(
                 f"asset {asset.name!r} holds no PCA grid atlas and resampling the basis here needs "
                 f"{exc.name or 'scipy'}, which this Python lacks: {REEXPORT_HINT}") from exc
-        except Exception as exc:  # noqa: BLE001 (interpolation needs a valid sampling)
+        except UsageError as exc:   # trainer.interpolate refuses a sampling it cannot interpolate; a bug propagates
             raise common.MaterialError(f"cannot resample the PCA basis: {exc}") from exc
     k = asset.pca_coeffs.shape[2]
     if grid.shape != (k + 1, n * n, n * n, 3):

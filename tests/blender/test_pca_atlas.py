@@ -131,6 +131,24 @@ def test_pca_nodes_basis_grid_prefers_the_stored_atlas(tmp_path):
     assert n5 == 5 and grid5.shape == (6, 25, 25, 3)
 
 
+def test_basis_grid_reports_a_sampling_it_cannot_interpolate_and_lets_a_bug_through(tmp_path, monkeypatch):
+    pca_nodes = bs.load("blender_addon.pca_nodes")
+    asset = bs.random_pca_asset(8, k=3, seed=61, name="no atlas")
+    asset.pca_grid = None
+
+    def refuse(_asset, _n):
+        raise bs.load("trainer.errors").UsageError("interpolation needs at least one configuration")
+    monkeypatch.setattr(pca_nodes, "resample_basis", refuse)
+    with pytest.raises(pca_nodes.common.MaterialError, match="cannot resample the PCA basis: interpolation needs"):
+        pca_nodes.basis_grid(asset)
+
+    def bug(_asset, _n):
+        raise TypeError("a bug in the resampler")
+    monkeypatch.setattr(pca_nodes, "resample_basis", bug)
+    with pytest.raises(TypeError, match="a bug in the resampler"):   # not dressed up as a user error
+        pca_nodes.basis_grid(asset)
+
+
 _CHILD = textwrap.dedent("""
     import sys
     sys.modules["scipy"] = None  # Blender ships no scipy: any `import scipy...` raises ImportError
