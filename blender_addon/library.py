@@ -97,36 +97,31 @@ def preview_pixels(rgb: np.ndarray, size: int = PREVIEW_SIZE) -> np.ndarray:
     return out
 
 
-def _material_images(material) -> list:
-    images, seen = [], set()
+def _material_nodes(material) -> list:
+    """Every node of ``material``'s tree and of the node groups in it (each group once), in tree order."""
+    seen = set()
 
     def walk(tree):
         if tree is None or tree.name_full in seen:
             return
         seen.add(tree.name_full)
         for node in tree.nodes:
-            if getattr(node, "image", None) is not None and node.image not in images:
-                images.append(node.image)
+            yield node
             if node.type == "GROUP":
-                walk(node.node_tree)
-    walk(material.node_tree)
+                yield from walk(node.node_tree)
+    return list(walk(material.node_tree))
+
+
+def _material_images(material) -> list:
+    images = []
+    for node in _material_nodes(material):
+        if getattr(node, "image", None) is not None and node.image not in images:
+            images.append(node.image)
     return images
 
 
 def _material_script_nodes(material) -> list:
-    nodes, seen = [], set()
-
-    def walk(tree):
-        if tree is None or tree.name_full in seen:
-            return
-        seen.add(tree.name_full)
-        for node in tree.nodes:
-            if node.type == "SCRIPT":
-                nodes.append(node)
-            if node.type == "GROUP":
-                walk(node.node_tree)
-    walk(material.node_tree)
-    return nodes
+    return [node for node in _material_nodes(material) if node.type == "SCRIPT"]
 
 
 def image_pixels(image) -> np.ndarray | None:

@@ -25,6 +25,7 @@ import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PACKAGE = "neural_btf"
+WO_TOP = np.array([0.0, 0.0, 1.0])   # the view of every pixel: the orthographic camera looks straight down
 
 
 def package():
@@ -173,11 +174,13 @@ def add_sun(scene, direction, strength: float = 1.0, color=(1.0, 1.0, 1.0), name
     return obj
 
 
-def build_under_sun(material_mod, asset, scene, plane, theta_deg: float, phi_deg: float, strength: float = 1.0):
-    """``asset``'s material built on ``plane``, lit by one sun from (theta, phi) degrees: (material, wi)."""
+def build_under_sun(material_mod, asset, scene, plane, theta_deg: float, phi_deg: float, strength: float = 1.0,
+                    **options):
+    """``asset``'s material built on ``plane`` (``options``: build_material's), lit by one sun from (theta, phi)
+    degrees: (material, wi)."""
     wi = direction(theta_deg, phi_deg)
     add_sun(scene, wi, strength=strength)
-    return material_mod.build_material(asset, plane), wi
+    return material_mod.build_material(asset, plane, **options), wi
 
 
 def point_sun(obj, direction) -> None:

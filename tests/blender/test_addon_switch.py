@@ -56,6 +56,14 @@ def _add_area(sc, size=0.5, power=20.0):
     return obj
 
 
+def _loaded_under_sun(scene, path, as_fallback=False):
+    """A sun over the plane and the asset ``path`` loaded (as the PCA fallback): the plane's material."""
+    sc, plane = scene
+    bs.add_sun(sc, bs.inverse_stereographic(0.1, 0.2))
+    assert bpy.ops.nbtf.load_asset(filepath=str(path), as_fallback=as_fallback) == {"FINISHED"}
+    return plane.active_material
+
+
 def _osl_text(mat) -> str:
     return mat.node_tree.nodes["NBTF Decoder"].script.as_string()
 
@@ -108,10 +116,8 @@ def test_representation_flips_the_switch_without_a_rebuild(scene, assets, tmp_pa
 
 def test_pca_without_a_pca_asset_is_refused(scene, assets):
     material = addon_env.submodule("blender_addon.material")
-    sc, plane = scene
-    neural, _pca, _small = assets
-    bs.add_sun(sc, bs.inverse_stereographic(0.1, 0.2))
-    assert bpy.ops.nbtf.load_asset(filepath=str(neural)) == {"FINISHED"}
+    plane = scene[1]
+    _loaded_under_sun(scene, assets[0])
     assert bpy.ops.nbtf.build_material() == {"FINISHED"}
     mat = plane.active_material
     assert mat["nbtf_representation"] == "neural" and material.SWITCH_PROP not in mat.keys()
@@ -135,11 +141,8 @@ def test_fallback_must_be_a_pca_asset_of_the_same_texels(scene, assets):
 
 
 def test_only_a_fallback_loaded_builds_the_pca_material(scene, assets):
-    sc, plane = scene
-    _neural, pca, _small = assets
-    bs.add_sun(sc, bs.inverse_stereographic(0.1, 0.2))
-    assert bpy.ops.nbtf.load_asset(filepath=str(pca), as_fallback=True) == {"FINISHED"}
-    s = plane.active_material.nbtf
+    plane = scene[1]
+    s = _loaded_under_sun(scene, assets[1], as_fallback=True).nbtf
     assert bpy.ops.nbtf.build_material.poll()
     expect_failure(bpy.ops.nbtf.build_material, "needs a neural asset")  # Representation is Neural OSL
     s.representation = "PCA"
@@ -187,9 +190,7 @@ def test_panel_shows_fallback_switch_area_samples_and_world(scene, assets):
     panels = addon_env.submodule("blender_addon.panels")
     sc, plane = scene
     neural, pca, _small = assets
-    bs.add_sun(sc, bs.inverse_stereographic(0.1, 0.2))
-    assert bpy.ops.nbtf.load_asset(filepath=str(neural)) == {"FINISHED"}
-    mat = plane.active_material
+    mat = _loaded_under_sun(scene, neural)
     mat.nbtf.representation = "PCA"
 
     def draw():

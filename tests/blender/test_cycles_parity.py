@@ -27,7 +27,6 @@ pytestmark = [pytest.mark.bpy, pytest.mark.skipif(not bs.have_bpy_osl(), reason=
 
 REL = 1e-3
 ABS = 1e-5
-WO_TOP = np.array([0.0, 0.0, 1.0])
 
 
 _render = bs.render_rgb
@@ -44,7 +43,7 @@ def test_sun_parity_across_light_directions(material, tmp_path, theta, phi):
     bs.add_sun(scene, wi, strength=3.0, color=(1.0, 0.5, 0.25))
     material.build_material(asset, plane, mode="key_lights")
     img = _render(scene, tmp_path)
-    ref = bs.reference(asset, wi, WO_TOP, 3.0 * np.array([1.0, 0.5, 0.25]))
+    ref = bs.reference(asset, wi, bs.WO_TOP, 3.0 * np.array([1.0, 0.5, 0.25]))
     assert np.all(ref[..., 0] > 0)  # the comparison is not vacuous
     _assert_close(img, ref)
 
@@ -53,11 +52,14 @@ def test_sun_parity_across_light_directions(material, tmp_path, theta, phi):
                                                          ((32, 32), "leaky_relu", True, 5)])
 def test_sun_parity_architectures_and_cosine(material, tmp_path, hidden, activation, cosine, k):
     asset = bs.random_asset(8, latent_dim=k, hidden=hidden, activation=activation, seed=4, cosine_included=cosine)
+    _assert_sun_parity(material, asset, tmp_path, 60.0, 75.0, 2.0)
+
+
+def _assert_sun_parity(material, asset, tmp_path, theta_deg, phi_deg, strength):
+    """``asset``'s key-light material under one white sun renders as the numpy reference decoder."""
     scene, plane, _ = bs.reset_scene(8)
-    wi = bs.direction(60.0, 75.0)
-    bs.add_sun(scene, wi, strength=2.0)
-    material.build_material(asset, plane, mode="key_lights")
-    _assert_close(_render(scene, tmp_path), bs.reference(asset, wi, WO_TOP, 2.0))
+    _mat, wi = bs.build_under_sun(material, asset, scene, plane, theta_deg, phi_deg, strength, mode="key_lights")
+    _assert_close(_render(scene, tmp_path), bs.reference(asset, wi, bs.WO_TOP, strength))
 
 
 def test_two_lights_sun_and_point(material, tmp_path):
@@ -73,7 +75,7 @@ def test_two_lights_sun_and_point(material, tmp_path):
     to_light = light_pos - p
     d2 = np.sum(to_light ** 2, axis=-1)
     e_point = 40.0 / (4 * math.pi * d2)
-    ref = bs.reference(asset, wi_sun, WO_TOP, 1.5) + bs.reference(asset, to_light, WO_TOP, e_point[..., None])
+    ref = bs.reference(asset, wi_sun, bs.WO_TOP, 1.5) + bs.reference(asset, to_light, bs.WO_TOP, e_point[..., None])
     _assert_close(img, ref, rel=5e-3)
 
 
@@ -92,7 +94,7 @@ def test_view_dependence_tilted_camera(material, tmp_path, theta_o, phi_o):
     ref = bs.reference(asset, wi, wo, 1.0)
     _assert_close(img, ref)
     # and the view matters: the top view gives a different value
-    assert not np.allclose(ref, bs.reference(asset, wi, WO_TOP, 1.0), rtol=1e-2)
+    assert not np.allclose(ref, bs.reference(asset, wi, bs.WO_TOP, 1.0), rtol=1e-2)
 
 
 def test_closure_mode_matches_for_the_key_light(material, tmp_path):
@@ -101,7 +103,7 @@ def test_closure_mode_matches_for_the_key_light(material, tmp_path):
     wi = bs.direction(50.0, -40.0)
     bs.add_sun(scene, wi, strength=2.0)
     material.build_material(asset, plane, mode="key_closure")
-    _assert_close(_render(scene, tmp_path), bs.reference(asset, wi, WO_TOP, 2.0), rel=2e-3)
+    _assert_close(_render(scene, tmp_path), bs.reference(asset, wi, bs.WO_TOP, 2.0), rel=2e-3)
 
 
 def test_extreme_lights_give_finite_non_negative_pixels(material, tmp_path):
@@ -135,7 +137,7 @@ def test_shadows_trace_blocks_the_light(material, tmp_path):
 
     asset = bs.random_asset(8, latent_dim=4, hidden=(32, 32), seed=10)
     scene, plane, _ = bs.reset_scene(8)
-    bs.add_sun(scene, WO_TOP, strength=1.0)
+    bs.add_sun(scene, bs.WO_TOP, strength=1.0)
     # A small blocker above the left half of the plane (x < 0), invisible to the camera.
     bpy.ops.mesh.primitive_plane_add(size=1.0, location=(-0.5, 0.0, 1.0))
     blocker = bpy.context.active_object
@@ -143,7 +145,7 @@ def test_shadows_trace_blocks_the_light(material, tmp_path):
     blocker.visible_camera = False
     material.build_material(asset, plane, shadows=True, mode="key_lights")
     img = _render(scene, tmp_path)
-    ref = bs.reference(asset, WO_TOP, WO_TOP, 1.0)
+    ref = bs.reference(asset, bs.WO_TOP, bs.WO_TOP, 1.0)
     assert np.all(img[:, :4] == 0.0)
     _assert_close(img[:, 4:], ref[:, 4:])
 
@@ -185,7 +187,7 @@ def test_rebuild_after_adding_a_light_models_it(material, tmp_path):
     bs.add_sun(scene, wi2, strength=0.5, name="SunB")
     mat = material.build_material(asset, plane, mode="key_lights")
     assert "Light1Direction" in mat.node_tree.nodes["NBTF Decoder"].inputs
-    ref = bs.reference(asset, wi1, WO_TOP, 1.0) + bs.reference(asset, wi2, WO_TOP, 0.5)
+    ref = bs.reference(asset, wi1, bs.WO_TOP, 1.0) + bs.reference(asset, wi2, bs.WO_TOP, 0.5)
     _assert_close(_render(scene, tmp_path), ref)
 
 
@@ -205,13 +207,13 @@ def test_drivers_follow_the_light(material, tmp_path):
     bpy.context.view_layer.update()
     np.testing.assert_allclose(tuple(node.inputs["Light0Direction"].default_value), wi, atol=1e-5)
     np.testing.assert_allclose(tuple(node.inputs["Light0Color"].default_value)[:3], (4.0, 4.0, 4.0), atol=1e-6)
-    _assert_close(_render(scene, tmp_path), bs.reference(asset, wi, WO_TOP, 4.0))
+    _assert_close(_render(scene, tmp_path), bs.reference(asset, wi, bs.WO_TOP, 4.0))
 
 
 def test_light_linking_excludes_modeled_lights(material):
     asset = bs.random_asset(8, latent_dim=4, hidden=(32, 32), seed=14)
     scene, plane, _ = bs.reset_scene(8)
-    sun = bs.add_sun(scene, WO_TOP)
+    sun = bs.add_sun(scene, bs.WO_TOP)
     material.build_material(asset, plane, mode="key_lights")
     coll = sun.light_linking.receiver_collection
     assert coll is not None and plane.name in coll.objects
@@ -236,14 +238,14 @@ def test_errors_leave_the_scene_unchanged(material, case):
     scene, plane, _ = bs.reset_scene(8)
     kwargs = {"mode": "key_lights"}
     if case != "no_lights":
-        bs.add_sun(scene, WO_TOP, name="SunA")
+        bs.add_sun(scene, bs.WO_TOP, name="SunA")
     if case == "simplify":
         scene.render.use_simplify = True
         scene.cycles.texture_limit_render = "512"
     elif case == "bad_asset":
         asset.latents = asset.latents[..., :3]  # the decoder expects 4
     elif case == "closure_two_lights":
-        bs.add_sun(scene, WO_TOP, name="SunB")
+        bs.add_sun(scene, bs.WO_TOP, name="SunB")
         kwargs["mode"] = "key_closure"
     elif case == "area_portal":
         data = bpy.data.lights.new("Area", "AREA")
@@ -283,7 +285,7 @@ def test_rotation_turns_texture_and_tangent_frame_together(material, tmp_path):
     t_axis = np.array([math.cos(r), -math.sin(r), 0.0])
     b_axis = np.array([math.sin(r), math.cos(r), 0.0])
     wi_local = np.array([wi @ t_axis, wi @ b_axis, wi[2]])
-    ref_texels = bs.reference(asset, wi_local, WO_TOP, 1.0)
+    ref_texels = bs.reference(asset, wi_local, bs.WO_TOP, 1.0)
     _assert_close(img, ref_texels[tr, tc])
     assert mat.node_tree.nodes["NBTF Decoder"].inputs["Rotation"].default_value == pytest.approx(r)
 
@@ -291,7 +293,7 @@ def test_rotation_turns_texture_and_tangent_frame_together(material, tmp_path):
 def test_real_world_scale_from_texel_size(material):
     asset = bs.random_asset(8, latent_dim=4, hidden=(32, 32), seed=17, texel_size_mm=0.5)
     scene, plane, _ = bs.reset_scene(8)  # a 2 m plane with UVs 0..1: 2 m per UV unit
-    bs.add_sun(scene, WO_TOP)
+    bs.add_sun(scene, bs.WO_TOP)
     mat = material.build_material(asset, plane, mode="key_lights")
     mapping = next(n for n in mat.node_tree.nodes if n.bl_idname == "ShaderNodeMapping")
     # one repeat of the map is 8 texels x 0.5 mm = 4 mm: 500 repeats per UV unit
@@ -316,11 +318,11 @@ def test_pca_node_group_matches_numpy(material, pca_nodes, tmp_path, k, mode):
     assert not any(nd.bl_idname == "ShaderNodeScript" for nd in mat.node_tree.nodes)
     img = _render(scene, tmp_path)
     grid = pca_nodes.resample_basis(asset, n)
-    ref = pca_nodes.grid_reference(asset, grid, n, wi, WO_TOP) * 2.0
+    ref = pca_nodes.grid_reference(asset, grid, n, wi, bs.WO_TOP) * 2.0
     _assert_close(img, ref, rel=2e-3 if mode == "key_closure" else REL)
     # at grid directions the node group equals the numpy PCA reconstruction
     ty, tx = np.meshgrid(np.arange(8), np.arange(8), indexing="ij")
-    numpy_pca = recon.reconstruct(asset, ty.ravel(), tx.ravel(), wi[None], WO_TOP[None]).reshape(8, 8, 3) * 2.0
+    numpy_pca = recon.reconstruct(asset, ty.ravel(), tx.ravel(), wi[None], bs.WO_TOP[None]).reshape(8, 8, 3) * 2.0
     _assert_close(img, numpy_pca, rel=2e-3)
     n_images = len(bpy.data.images)
     material.build_material(asset, plane, mode=mode, representation="pca")
@@ -341,8 +343,8 @@ def test_pca_grid_lookup_between_grid_points(material, pca_nodes, tmp_path):
     to_light = np.array([0.3, 0.2, 1.5]) - p
     e = 30.0 / (4 * math.pi * np.sum(to_light ** 2, axis=-1))
     wi_pt = to_light / np.linalg.norm(to_light, axis=-1, keepdims=True)
-    ref = pca_nodes.grid_reference(asset, grid, n, wi, WO_TOP) + pca_nodes.grid_reference(
-        asset, grid, n, wi_pt, WO_TOP) * e[..., None]
+    ref = pca_nodes.grid_reference(asset, grid, n, wi, bs.WO_TOP) + pca_nodes.grid_reference(
+        asset, grid, n, wi_pt, bs.WO_TOP) * e[..., None]
     _assert_close(img, ref, rel=5e-3)
 
 
@@ -350,27 +352,14 @@ def test_asset_written_and_read_back_renders_like_numpy(material, tmp_path):
     asset_mod = bs.load("trainer.asset")
     written = bs.random_asset(8, latent_dim=6, hidden=(32, 32), seed=22, name="roundtrip_asset")
     path = asset_mod.write_asset(written, tmp_path / "roundtrip_asset.nbtf")
-    asset = asset_mod.read_asset(path)
-    scene, plane, _ = bs.reset_scene(8)
-    wi = bs.direction(35.0, -60.0)
-    bs.add_sun(scene, wi, strength=1.0)
-    material.build_material(asset, plane, mode="key_lights")
-    _assert_close(_render(scene, tmp_path), bs.reference(asset, wi, WO_TOP, 1.0))
+    _assert_sun_parity(material, asset_mod.read_asset(path), tmp_path, 35.0, -60.0, 1.0)
 
 
 def test_spot_light_cone_and_blend(material, tmp_path):
-    import bpy
-
     asset = bs.random_asset(8, latent_dim=4, hidden=(32, 32), seed=23)
     scene, plane, _ = bs.reset_scene(8)
-    data = bpy.data.lights.new("Spot", "SPOT")
-    data.energy = 60.0
-    data.shadow_soft_size = 0.0
-    data.spot_size = math.radians(50.0)
-    data.spot_blend = 0.5
-    spot = bpy.data.objects.new("Spot", data)
-    scene.collection.objects.link(spot)
-    spot.location = (0.2, -0.1, 1.5)  # shines along its -Z: straight down
+    bs.add_light(scene, "SPOT", "Spot", (0.2, -0.1, 1.5), energy=60.0, shadow_soft_size=0.0,  # shines along its -Z
+                 spot_size=math.radians(50.0), spot_blend=0.5)
     material.build_material(asset, plane, mode="key_lights")
     img = _render(scene, tmp_path)
     to_light = np.array([0.2, -0.1, 1.5]) - bs.texel_centres(8, 8)
@@ -380,7 +369,7 @@ def test_spot_light_cone_and_blend(material, tmp_path):
     t = np.clip((cos_a - cos_half) / ((1 - cos_half) * 0.5), 0.0, 1.0)
     atten = np.where(cos_a > cos_half, t * t * (3 - 2 * t), 0.0)
     assert 0 < np.count_nonzero(atten) < 64 and np.any((atten > 0) & (atten < 1))
-    ref = bs.reference(asset, to_light, WO_TOP, (60.0 / (4 * math.pi * d2) * atten)[..., None])
+    ref = bs.reference(asset, to_light, bs.WO_TOP, (60.0 / (4 * math.pi * d2) * atten)[..., None])
     _assert_close(img, ref, rel=5e-3, abs_=1e-4)
 
 
@@ -401,7 +390,7 @@ def test_images_saved_to_a_folder(material, tmp_path):
     for name in material.image_names(asset):
         img = bpy.data.images[name]
         assert img.packed_file is None and os.path.isfile(bpy.path.abspath(img.filepath))
-    _assert_close(_render(scene, tmp_path), bs.reference(asset, wi, WO_TOP, 1.0))
+    _assert_close(_render(scene, tmp_path), bs.reference(asset, wi, bs.WO_TOP, 1.0))
     with pytest.raises(material.MaterialError):
         material.build_material(asset, plane, image_dir=tmp_path / "missing", mode="key_lights")
 

@@ -17,7 +17,6 @@ import pytest
 
 pytestmark = [pytest.mark.bpy, pytest.mark.skipif(not bs.have_bpy_osl(), reason="needs bpy with Cycles OSL")]
 
-WO_TOP = np.array([0.0, 0.0, 1.0])
 WI = bs.direction(55.0, 20.0)
 _assert_close = functools.partial(bs.assert_close, rel=2e-3, abs_=1e-5)
 
@@ -28,13 +27,13 @@ def _mirror_u(plane):
 
 
 def _neural_ref(asset, wi):
-    return bs.reference(asset, wi, WO_TOP, 1.0)
+    return bs.reference(asset, wi, bs.WO_TOP, 1.0)
 
 
 def _pca_ref(asset, wi):
     pca_nodes = bs.load("blender_addon.pca_nodes")
     grid, n = pca_nodes.basis_grid(asset)
-    return pca_nodes.grid_reference(asset, grid, n, wi, WO_TOP)
+    return pca_nodes.grid_reference(asset, grid, n, wi, bs.WO_TOP)
 
 
 def _setup(kind, material, case):

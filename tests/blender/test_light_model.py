@@ -27,7 +27,6 @@ from osl import lights, osl_source, world
 REL = 5e-3
 ABS = 1e-4
 ALBEDO = np.array([0.6, 0.45, 0.3])
-WO_TOP = np.array([0.0, 0.0, 1.0])
 UP = np.array([0.0, 0.0, 1.0])
 
 _assert_close = functools.partial(bs.assert_close, rel=REL, abs_=ABS)
@@ -204,7 +203,7 @@ def _prediction(neural, light_objs, texels, world_on: bool) -> np.ndarray:
         dirs, weights = world.world_directions_constant(WORLD_DIRECTIONS)
         for d, w in zip(dirs, weights):
             entries += lights.light_entries("sun", {"direction": d, "color": radiance * w}, texels, UP)
-    return sum(bs.reference(neural, to_light, WO_TOP, e) for to_light, e in entries)
+    return sum(bs.reference(neural, to_light, bs.WO_TOP, e) for to_light, e in entries)
 
 
 @pytest.mark.bpy

@@ -21,7 +21,6 @@ pytestmark = [pytest.mark.bpy, pytest.mark.skipif(not bs.have_bpy_osl(), reason=
 
 REL = 1e-3
 ABS = 1e-5
-WO_TOP = np.array([0.0, 0.0, 1.0])
 
 
 @pytest.fixture
@@ -48,7 +47,7 @@ def _add_area(scene, location, shape="SQUARE", size=0.6, size_y=0.3, power=50.0,
 def _area_irradiance(light, samples, texels):
     """[(to_light (H, W, 3), E (H, W, 3))] per sample point: the light model of the shader (osl.lights)."""
     kind, params = bs.light_params(light)
-    return bs.load("osl.lights").light_entries(kind, params, texels, WO_TOP, shape=light.data.shape.lower(),
+    return bs.load("osl.lights").light_entries(kind, params, texels, bs.WO_TOP, shape=light.data.shape.lower(),
                                                samples=samples)
 
 
@@ -81,7 +80,7 @@ def test_area_light_sample_points_match_numpy(material, tmp_path, shape, samples
     assert "Light0AxisU" in node.inputs and "Light0AreaNormal" in node.inputs
     img = _render(scene, tmp_path)
     texels = bs.texel_centres(8, 8)
-    ref = sum(bs.reference(asset, tl, WO_TOP, e) for tl, e in _area_irradiance(light, samples, texels))
+    ref = sum(bs.reference(asset, tl, bs.WO_TOP, e) for tl, e in _area_irradiance(light, samples, texels))
     assert np.all(ref[..., 0] > 0)
     _assert_close(img, ref, rel=2e-3, abs_=1e-4)
     # light linking: Cycles does not add the area light a second time
@@ -121,7 +120,7 @@ def test_area_light_pca_fallback_matches_numpy(material, tmp_path):
     img = _render(scene, tmp_path)
     grid, n = pca_nodes.basis_grid(asset)
     texels = bs.texel_centres(8, 8)
-    ref = sum(pca_nodes.grid_reference(asset, grid, n, tl, WO_TOP) * e
+    ref = sum(pca_nodes.grid_reference(asset, grid, n, tl, bs.WO_TOP) * e
               for tl, e in _area_irradiance(light, 2, texels))
     _assert_close(img, ref, rel=2e-3, abs_=1e-4)
 
@@ -171,7 +170,7 @@ def test_world_directions_constant_world_parity(material, world, tmp_path):
     img = _render(scene, tmp_path)
     dirs, weights = world.world_directions_constant(k)
     radiance = 1.5 * np.array([0.2, 0.3, 0.5])
-    ref = sum(bs.reference(asset, d, WO_TOP, radiance * w) for d, w in zip(dirs, weights))
+    ref = sum(bs.reference(asset, d, bs.WO_TOP, radiance * w) for d, w in zip(dirs, weights))
     assert np.all(ref > 0)
     _assert_close(img, ref)
 
@@ -188,8 +187,8 @@ def test_world_directions_with_a_sun_and_the_pca_fallback(material, world, tmp_p
     img = _render(scene, tmp_path)
     grid, n = pca_nodes.basis_grid(asset)
     dirs, weights = world.world_directions_constant(4)
-    ref = pca_nodes.grid_reference(asset, grid, n, wi, WO_TOP) * 2.0 + sum(
-        pca_nodes.grid_reference(asset, grid, n, d, WO_TOP) * 0.5 * w for d, w in zip(dirs, weights))
+    ref = pca_nodes.grid_reference(asset, grid, n, wi, bs.WO_TOP) * 2.0 + sum(
+        pca_nodes.grid_reference(asset, grid, n, d, bs.WO_TOP) * 0.5 * w for d, w in zip(dirs, weights))
     _assert_close(img, ref, rel=2e-3)
 
 
@@ -246,7 +245,7 @@ def test_world_directions_environment_texture_parity(material, world, tmp_path):
     img = _render(scene, tmp_path)
     dirs, weights, radiance = world.world_directions_image(rgb, 8)
     assert 1 <= len(dirs) <= 8
-    ref = sum(bs.reference(asset, d, WO_TOP, r * w) for d, w, r in zip(dirs, weights, radiance))
+    ref = sum(bs.reference(asset, d, bs.WO_TOP, r * w) for d, w, r in zip(dirs, weights, radiance))
     assert np.all(ref > 0)
     _assert_close(img, ref, rel=2e-3)
 
@@ -283,7 +282,7 @@ def test_world_directions_refusals(material):
 
     asset = bs.random_asset(8, latent_dim=4, hidden=(16,), seed=46)
     scene, plane, _ = bs.reset_scene(8)
-    bs.add_sun(scene, WO_TOP)
+    bs.add_sun(scene, bs.WO_TOP)
     with pytest.raises(material.MaterialError, match="key_lights"):
         material.build_material(asset, plane, mode="key_closure", world_directions=4)
     scene.world.node_tree.links.clear()     # a world whose output is not connected: black, refused
@@ -319,7 +318,7 @@ def test_both_representations_switch(material, tmp_path):
     assert mat["nbtf_representation"] == "both" and mat[material.SWITCH_PROP] == 0.0
     both0 = _render(scene, tmp_path, "both0")
     np.testing.assert_allclose(both0, single_neural, rtol=1e-5, atol=1e-7)
-    ref = bs.reference(neural, wi, WO_TOP, 1.5)
+    ref = bs.reference(neural, wi, bs.WO_TOP, 1.5)
     assert np.all(both0 > ref - 1e-4)  # the area light adds on top of the sun
 
     # the switch is the material's custom property, driving the Value node
@@ -331,7 +330,7 @@ def test_both_representations_switch(material, tmp_path):
     np.testing.assert_allclose(both1, single_pca, rtol=1e-5, atol=1e-7)
     grid, n = pca_nodes.basis_grid(pca)
     assert not np.allclose(both1, both0, rtol=1e-2)
-    assert np.all(both1 >= pca_nodes.grid_reference(pca, grid, n, wi, WO_TOP) * 1.5 * (1 - 1e-3) - 1e-5)
+    assert np.all(both1 >= pca_nodes.grid_reference(pca, grid, n, wi, bs.WO_TOP) * 1.5 * (1 - 1e-3) - 1e-5)
     material.set_representation(mat, 0.0)
     np.testing.assert_allclose(_render(scene, tmp_path, "both0b"), single_neural, rtol=1e-5, atol=1e-7)
 
@@ -363,7 +362,7 @@ def test_both_refusals_leave_the_scene_unchanged(material, case):
     neural = bs.random_asset(8, latent_dim=4, hidden=(16,), seed=48)
     pca = bs.random_pca_asset(4 if case == "grid_mismatch" else 8, k=4, seed=48)
     scene, plane, _ = bs.reset_scene(8)
-    bs.add_sun(scene, WO_TOP)
+    bs.add_sun(scene, bs.WO_TOP)
     kwargs = {"fallback_asset": pca}
     if case == "not_pca":
         kwargs["fallback_asset"] = bs.random_asset(8, latent_dim=4, hidden=(16,), seed=49)
@@ -386,7 +385,7 @@ def test_both_with_assets_of_the_same_name_keep_their_own_maps(material, tmp_pat
     wi = bs.inverse_stereographic(0.25, 0.25)
     bs.add_sun(scene, wi, strength=1.0)
     mat = material.build_material(neural, plane, fallback_asset=pca, mode="key_lights")
-    _assert_close(_render(scene, tmp_path, "n"), bs.reference(neural, wi, WO_TOP, 1.0))
+    _assert_close(_render(scene, tmp_path, "n"), bs.reference(neural, wi, bs.WO_TOP, 1.0))
     material.set_representation(mat, 1.0)
     grid, n = pca_nodes.basis_grid(pca)
-    _assert_close(_render(scene, tmp_path, "p"), pca_nodes.grid_reference(pca, grid, n, wi, WO_TOP), rel=2e-3)
+    _assert_close(_render(scene, tmp_path, "p"), pca_nodes.grid_reference(pca, grid, n, wi, bs.WO_TOP), rel=2e-3)

@@ -22,7 +22,6 @@ pytestmark = [pytest.mark.bpy, pytest.mark.skipif(not bs.have_bpy_osl(), reason=
 
 REL = 5e-3
 ABS = 1e-4
-WO_TOP = np.array([0.0, 0.0, 1.0])
 
 
 _render = bs.render_rgb
@@ -50,7 +49,7 @@ def _spot_expectation(pca_nodes, asset, spot, texels):
     d2 = np.sum(to_light ** 2, axis=-1)
     atten = bs.load("osl.lights").spot_attenuation(-to_light, axis, spot.data.spot_size, spot.data.spot_blend)
     e = spot.data.energy * np.array(tuple(spot.data.color)) * (atten / (4 * math.pi * d2))[..., None]
-    return pca_nodes.grid_reference(asset, grid, n, to_light, WO_TOP) * e, atten
+    return pca_nodes.grid_reference(asset, grid, n, to_light, bs.WO_TOP) * e, atten
 
 
 def test_spot_is_accepted_by_the_fallback(material, pca_nodes):
@@ -112,7 +111,7 @@ def test_pca_spot_matches_numpy(material, pca_nodes, tmp_path, blend, mode):
     _assert_close(img, ref)
     # the node group is the numpy PCA reconstruction (in whitened log space, trainer.reconstruct.whitened)
     # at the four grid light directions around the direction to the light, blended bilinearly, then inverted
-    # (WO_TOP is a grid direction: the view lookup is exact)
+    # (bs.WO_TOP is a grid direction: the view lookup is exact)
     _, n = pca_nodes.basis_grid(asset)
     to_light = m[:3, 3] - texels
     ty, tx = np.meshgrid(np.arange(8), np.arange(8), indexing="ij")
@@ -120,7 +119,7 @@ def test_pca_spot_matches_numpy(material, pca_nodes, tmp_path, blend, mode):
     for li, w in pca_nodes.bilinear_corners(to_light, n):
         wi_grid = pca_nodes.grid_directions(n)[li]
         y = y + w.reshape(-1, 1) * recon.whitened(asset, ty.ravel(), tx.ravel(), wi_grid.reshape(-1, 3),
-                                                  WO_TOP[None])
+                                                  bs.WO_TOP[None])
     numpy_pca = asset.whitening.inverse(y.reshape(8, 8, 1, 3))[:, :, 0].astype(np.float64)
     d2 = np.sum(to_light ** 2, axis=-1)
     e = 60.0 * np.array([1.0, 0.8, 0.6]) * (atten / (4 * math.pi * d2))[..., None]
@@ -145,8 +144,8 @@ def test_spot_and_point_and_sun_together(material, pca_nodes, tmp_path):
     e_point = 25.0 / (4 * math.pi * np.sum(to_point ** 2, axis=-1))
     ref_spot, atten = _spot_expectation(pca_nodes, asset, spot, texels)
     assert 0 < np.count_nonzero(atten) < 64
-    ref = (pca_nodes.grid_reference(asset, grid, n, wi, WO_TOP) * 1.5
-           + pca_nodes.grid_reference(asset, grid, n, to_point, WO_TOP) * e_point[..., None] + ref_spot)
+    ref = (pca_nodes.grid_reference(asset, grid, n, wi, bs.WO_TOP) * 1.5
+           + pca_nodes.grid_reference(asset, grid, n, to_point, bs.WO_TOP) * e_point[..., None] + ref_spot)
     _assert_close(img, ref)
 
 
@@ -164,7 +163,7 @@ def test_both_representations_under_a_spot(material, pca_nodes, tmp_path):
     assert 0 < np.count_nonzero(atten) < 64 and np.any((atten > 0) & (atten < 1))
     to_light = np.array(spot.matrix_world)[:3, 3] - texels
     e = 50.0 * atten / (4 * math.pi * np.sum(to_light ** 2, axis=-1))
-    _assert_close(_render(scene, tmp_path, "neural"), bs.reference(neural, to_light, WO_TOP, e[..., None]))
+    _assert_close(_render(scene, tmp_path, "neural"), bs.reference(neural, to_light, bs.WO_TOP, e[..., None]))
     material.set_representation(mat, 1.0)
     img = _render(scene, tmp_path, "pca")
     _assert_close(img, ref_pca)

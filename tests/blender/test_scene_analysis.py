@@ -282,8 +282,9 @@ def test_train_for_this_scene_fits_the_shot_and_suggests_the_preset(sa, focus, t
     subprocess.run([sys.executable, "-m", "trainer", "synth", str(src), "--size", "16", "--sampling",
                     "ubo2014:every=8"], cwd=addon_env.ROOT, check=True, capture_output=True)
     addon_env.register()
-    addon_env.enable_preferences(work_folder=str(tmp_path / "work"), trainer_python=sys.executable)
     scene, plane, cam, mat = _scene(8)                 # 16 texels over 8 pixels: level 1
+    # after the scene: its factory settings drop the add-on's preferences (and with them this interpreter)
+    addon_env.enable_preferences(work_folder=str(tmp_path / "work"), trainer_python=sys.executable)
     bs.add_sun(scene, bs.direction(30.0, 90.0))
     bpy.context.view_layer.objects.active = plane
     s = mat.nbtf
@@ -321,3 +322,44 @@ def test_train_for_this_scene_refuses_a_crop_and_a_camera_that_sees_nothing(sa, 
     with pytest.raises(RuntimeError, match="sees none"):
         bpy.ops.nbtf.train_for_scene(rays=8)
     assert s.focus_path == "" and s.training_state == "IDLE"
+
+
+def test_train_for_this_scene_chains_the_pca_fallback_of_the_shot(tmp_path):
+    """A neural Train for This Scene with PCA Fallback on: the focused neural fit, then the PCA fit of the same
+    shot (the same --focus file and preset, its own SCENE_CAMERA asset), as Train does for the uniform asset."""
+    from test_addon_operators import fake_interpreter, run_timers
+
+    asset_mod = bs.load("trainer.asset")
+    (tmp_path / "assets").mkdir()
+    neural = asset_mod.write_asset(bs.random_asset(8, latent_dim=4, hidden=(8,), seed=81, name="shot_neural"),
+                                   tmp_path / "assets" / "shot_neural.nbtf")
+    pca = asset_mod.write_asset(bs.random_pca_asset(8, k=4, seed=81, name="shot_pca"),
+                                tmp_path / "assets" / "shot_pca.nbtf")
+    log = tmp_path / "runs.txt"
+    addon_env.register()
+    scene, plane, cam, mat = _scene(8)
+    addon_env.enable_preferences(work_folder=str(tmp_path / "work"), trainer_python=fake_interpreter(tmp_path, f"""
+        import json, shutil, sys
+        argv = sys.argv[1:]
+        open({str(log)!r}, "a").write(json.dumps(argv) + "\\n")
+        method = argv[argv.index("--method") + 1]
+        shutil.copytree({str(neural)!r} if method == "neural" else {str(pca)!r}, argv[4], dirs_exist_ok=True)
+        print(json.dumps({{"event": "done", "asset": argv[4]}}), file=sys.stderr, flush=True)
+    """))
+    bs.add_sun(scene, bs.direction(30.0, 90.0))
+    bpy.context.view_layer.objects.active = plane
+    s = mat.nbtf
+    src = tmp_path / "src.btf"
+    src.write_bytes(b"x")   # the fake trainer never reads it
+    s.source_path, s.source_width, s.source_height = str(src), 16, 16
+    s.representation, s.train_fallback = "NEURAL", True
+    assert bpy.ops.nbtf.train_for_scene(rays=8) == {"FINISHED"}
+    assert s.status.startswith("Training for this scene (Fast: "), s.status
+    run_timers(mat)
+    runs = [json.loads(line) for line in log.read_text().splitlines()]
+    assert [r[r.index("--method") + 1] for r in runs] == ["neural", "pca"]
+    assert [r[4] for r in runs] == [str(tmp_path / "src_neural_fast_Scene_OrthoCam.nbtf"),
+                                    str(tmp_path / "src_pca_fast_Scene_OrthoCam.nbtf")]
+    assert all(r[r.index("--focus") + 1] == s.focus_path and r[r.index("--preset") + 1] == "fast" for r in runs)
+    assert s.asset_path == runs[0][4] and s.fallback_asset_path == runs[1][4], s.status
+    assert "and its PCA fallback" in s.status

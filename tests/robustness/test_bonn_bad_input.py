@@ -207,26 +207,24 @@ def test_angles_out_of_range(tmp_path, valid_files):
     expect_error(tmp_path, bad, "light direction(s) have theta outside")
 
 
-def test_bad_codes(tmp_path, valid_files):
-    data = valid_files["dfmf"]
-    lay = Layout(data)
-    expect_error(tmp_path, patch(data, lay.model, "i", 7), "unknown DFMF colour model 7")
-    expect_error(tmp_path, patch(data, lay.channel0, "B", 3), "scalar size 3")
-    expect_error(tmp_path, patch(data, lay.meta + 4, "I", 1), "meta block (version 1) declares")
-    expect_error(tmp_path, patch(data, lay.channel_count, "I", 4), "channel")
-    bdi = valid_files["bdi"]
-    blay = Layout(bdi)
-    expect_error(tmp_path, patch(bdi, blay.compression, "B", 5), "unknown BDI compression 5")
-    expect_error(tmp_path, patch(bdi, blay.chunk0, "I", 10), "BDI chunk 0 holds 10 bytes")
-    expect_error(tmp_path, patch(bdi, blay.lines, "I", 0), "scan lines per chunk is 0")
+# (file, Layout field, bytes past it, struct format, value written there, what the error says)
+BAD_CODES = [("dfmf", "model", 0, "i", 7, "unknown DFMF colour model 7"),
+             ("dfmf", "channel0", 0, "B", 3, "scalar size 3"),
+             ("dfmf", "meta", 4, "I", 1, "meta block (version 1) declares"),
+             ("dfmf", "channel_count", 0, "I", 4, "channel"),
+             ("bdi", "compression", 0, "B", 5, "unknown BDI compression 5"),
+             ("bdi", "chunk0", 0, "I", 10, "BDI chunk 0 holds 10 bytes"),
+             ("bdi", "lines", 0, "I", 0, "scan lines per chunk is 0")]
+ZERO_SIZES = [("dfmf", "n_views", 0, "I", 0, "view count is 0"),
+              ("dfmf", "n_lights0", 0, "I", 0, "light count of view 0 is 0"),
+              ("dfmf", "width", 0, "I", 0, "empty")]
 
 
-def test_zero_sizes(tmp_path, valid_files):
-    data = valid_files["dfmf"]
-    lay = Layout(data)
-    expect_error(tmp_path, patch(data, lay.n_views, "I", 0), "view count is 0")
-    expect_error(tmp_path, patch(data, lay.n_lights0, "I", 0), "light count of view 0 is 0")
-    expect_error(tmp_path, patch(data, lay.width, "I", 0), "empty")
+@pytest.mark.parametrize("key,field,past,fmt,value,match", BAD_CODES + ZERO_SIZES,
+                         ids=[f"{c[0]}-{c[1]}" for c in BAD_CODES + ZERO_SIZES])
+def test_bad_codes_and_zero_sizes(tmp_path, valid_files, key, field, past, fmt, value, match):
+    data = valid_files[key]
+    expect_error(tmp_path, patch(data, getattr(Layout(data), field) + past, fmt, value), match)
 
 
 def test_random_corruption_never_leaks_other_errors(tmp_path, valid_files):
