@@ -151,3 +151,25 @@ def test_preview_pixels_are_robust():
     assert px.shape == (16, 16, 4) and np.all(np.isfinite(px)) and px.min() >= 0 and px.max() <= 1
     assert np.all(px[..., 3] == 1)
     assert library.preview_pixels(np.ones((1, 1)), 4).shape == (4, 4, 4)
+
+
+def test_the_images_and_scripts_of_nested_node_groups_are_found_once():
+    """What Save to Library packs and embeds: the images and OSL script nodes of the material's tree and of the
+    node groups in it, a group used twice (or nested) walked once."""
+    library = addon_env.submodule("blender_addon.library")
+    bpy_scene.reset_scene(resolution=8)
+    top, inner = bpy.data.images.new("top", 2, 2), bpy.data.images.new("inner", 2, 2)
+    group = bpy.data.node_groups.new("NBTF inner", "ShaderNodeTree")
+    group.nodes.new("ShaderNodeTexImage").image = inner
+    group.nodes.new("ShaderNodeTexImage").image = top          # the same image twice: listed once
+    script = group.nodes.new("ShaderNodeScript")
+    outer = bpy.data.node_groups.new("NBTF outer", "ShaderNodeTree")
+    outer.nodes.new("ShaderNodeGroup").node_tree = group        # nested one level down
+    mat = bpy.data.materials.new("walked")
+    if mat.node_tree is None:   # Blender < 5: no node tree until use_nodes
+        mat.use_nodes = True
+    mat.node_tree.nodes.new("ShaderNodeTexImage").image = top
+    for tree in (outer, group):                                 # the inner group is also used directly
+        mat.node_tree.nodes.new("ShaderNodeGroup").node_tree = tree
+    assert library._material_images(mat) == [top, inner]
+    assert library._material_script_nodes(mat) == [script]
