@@ -1,5 +1,6 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
-"""The Neural BTF operators (thin: the work is in workflow.py, trainer/, runner.py, material.py, library.py).
+"""The Neural BTF operators (thin: the work is in workflow.py, training.py, trainer/, runner.py, material.py,
+library.py).
 
 idnames are part of the contract: nbtf.import_btf, nbtf.train, nbtf.cancel_training,
 nbtf.load_asset, nbtf.build_material, nbtf.update_lights, nbtf.remove_material, nbtf.save_to_library,

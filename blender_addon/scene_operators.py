@@ -1,6 +1,6 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
 """The scene operators ``nbtf.analyze_scene`` and ``nbtf.train_for_scene`` (thin: the work is in scene_analysis.py,
-trainer/focus.py and, in the trainer process, trainer/focus_fit.py).
+training.py (as Train's), trainer/focus.py and, in the trainer process, trainer/focus_fit.py).
 
 Analyze Scene samples what the active camera sees of the panel's material (at the current frame, or a few
 frames of the scene's range), writes the requirements file ``NAME_SCENE_CAMERA.focus.json`` (+ ``.npz``) next
