@@ -33,6 +33,7 @@ sys.path.insert(0, os.path.join(ROOT, "tests"))
 sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
 
 import bench_closure_render as bcr  # noqa: E402
+import bench_output  # noqa: E402
 import bench_render as br  # noqa: E402
 import bpy_scene as bs  # noqa: E402
 from lobe_assets import with_lobes  # noqa: E402
@@ -128,7 +129,7 @@ def run(argv: list[str] | None = None) -> int:
         lines.append(f"| {name} | {c:.3f} | {bcr._ratio(c, base):.2f} | {saved} |")
     spread = [max(b - a for a, b in times[n]) / max(min(b - a for a, b in times[n]), 1e-9) for n in mats]
     lines += ["", f"Spread: the slowest round's (t(S2) - t(S1)) is up to {max(spread):.2f} x the fastest's."]
-    return br.print_table("\n".join(lines), args.markdown)
+    return bench_output.report("\n".join(lines), args.markdown)
 
 
 if __name__ == "__main__":

@@ -222,7 +222,7 @@ def _prediction(neural, light_objs, texels, world_on: bool) -> np.ndarray:
 
 def _prediction_without_size(neural, kind, params, texels) -> np.ndarray:
     params = dict(params, radius=0.0, angle=0.0)
-    return sum(bs.reference(neural, to_light, WO_TOP, e)
+    return sum(bs.reference(neural, to_light, bs.WO_TOP, e)
                for to_light, e in lights.light_entries(kind, params, texels, UP))
 
 
