@@ -149,8 +149,9 @@ def test_max_steps_reaches_the_fit_options():
 @needs_torch
 def test_max_steps_gives_identical_assets_twice(rng):
     ds = btf(rng, h=4, w=4, spec="grid:8,8")
-    # a time cap that the step budget never reaches, but at which a time-budgeted run would stop
-    a, b = (fit_asset(ds, "neural", small_neural(max_steps=400, lobe_steps=300, max_minutes=1.0)) for _ in range(2))
+    # a time cap that the step budgets never reach, even on a loaded machine (the lobe fit gets a share of it,
+    # and a minute was seen to run out under a load of 5-10 on 2 cores)
+    a, b = (fit_asset(ds, "neural", small_neural(max_steps=400, lobe_steps=300, max_minutes=5.0)) for _ in range(2))
     fit = a.manifest["training"]["fit"]
     assert fit["steps"] == 400 and fit["stopped"] == "max_steps"
     assert fit["lobes"]["steps"] == 300 and fit["lobes"]["stopped"] == "max_steps"
