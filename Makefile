@@ -28,7 +28,7 @@ lint: setup
 bench: setup
 	$(PY) benchmarks/bench_dfmf_sampling.py
 	$(PY) benchmarks/bench_neural.py
-	$(PY) benchmarks/bench_render.py --resolution 64 --samples 4 36 --repeats 2
+	$(PY) benchmarks/bench_render.py --resolution 64 --samples 4 36 --rounds 3
 	$(PY) benchmarks/sweep.py --minutes 1.0
 
 # The installable extension zip, dist/neural_btf-VERSION.zip, built with Blender's own tool (the bpy module's

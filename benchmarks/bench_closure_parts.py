@@ -4,11 +4,9 @@
     python benchmarks/bench_closure_parts.py [--resolution 128] [--samples 4 132] [--rounds 3]
     blender -b --python benchmarks/bench_closure_parts.py -- [same options]
 
-Method as benchmarks/bench_render.py (a plane filling an orthographic frame, random latents from float
-images, one sun, process CPU time at two sample counts), with two changes for sub-microsecond
-differences on a shared machine: every variant is a material on the same plane, and the rounds
-interleave them (Principled, as built, each variant, again), so a burst of load hits all of them; the
-cost is ``(min t(S2) - min t(S1)) / ((S2 - S1) pixels)`` over the rounds (load only adds time).
+Method: benchmarks/render_cost.py, as every render cost the benchmarks quote (a plane filling an
+orthographic frame, random latents from float images, one sun, process CPU time at two sample counts,
+interleaved rounds, the minimum over them).
 
 Variants (none is a product option): ``OSL closures only`` is the as-built material without its Mix
 Shader and closure node group (what SVM renders); each further variant is that minus one thing:
@@ -34,8 +32,8 @@ sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
 
 import bench_closure_render as bcr  # noqa: E402
 import bench_output  # noqa: E402
-import bench_render as br  # noqa: E402
 import bpy_scene as bs  # noqa: E402
+import render_cost as rc  # noqa: E402
 from lobe_assets import with_lobes  # noqa: E402
 
 VARIANTS = ("as built", "OSL closures only", "no frame nodes", "no lobe decoder", "Lambert for the ramp",
@@ -72,7 +70,7 @@ def _edit_source(script, variant: str) -> None:
     bs.load("blender_addon.bpy_env").compile_script_node(script)
 
 
-def _variant(material, lobes_mod, plane, args, variant: str):
+def _variant(material, lobes_mod, plane, args, variant: str) -> None:
     asset = with_lobes(bs.random_asset(args.resolution, latent_dim=8, hidden=(64, 64, 64), seed=1,
                                        name=f"parts {variant}"), lobes_mod, seed=1, hidden=tuple(args.lobe_hidden),
                        ramps=args.ramps)
@@ -90,7 +88,6 @@ def _variant(material, lobes_mod, plane, args, variant: str):
             for link in list(script.inputs[name].links):
                 nt.links.remove(link)
     _edit_source(script, variant)
-    return mat
 
 
 def run(argv: list[str] | None = None) -> int:
@@ -99,36 +96,26 @@ def run(argv: list[str] | None = None) -> int:
     lobes_mod = bs.load("trainer.lobes")
     r, (s1, s2) = args.resolution, args.samples
     scene, plane = bcr._scene(r, 1, args.threads)
-    mats = {"Principled BSDF": br._principled(plane)}
+    obj = rc.plane_copy(scene, plane, "Principled BSDF")
+    rc.principled(obj)
+    variants = {"Principled BSDF": rc.Variant(obj, True)}
     for v in VARIANTS:
-        mats[v] = _variant(material, lobes_mod, plane, args, v)
-    times = {name: [] for name in mats}
-    for rnd in range(args.rounds):
-        for name, mat in mats.items():
-            plane.data.materials.clear()
-            plane.data.materials.append(mat)
-            br._time_render(scene, 1, 1)   # sync, compile, JIT
-            times[name].append((br._time_render(scene, s1, 1), br._time_render(scene, s2, 1)))
-        print(f"round {rnd + 1} / {args.rounds} done", file=sys.stderr, flush=True)
+        obj = rc.plane_copy(scene, plane, v)
+        _variant(material, lobes_mod, obj, args, v)
+        variants[v] = rc.Variant(obj, True)
+    plane.hide_render = True
+    costs = rc.measure(scene, variants, (s1, s2), args.rounds)
 
-    def cost(ts):
-        return max(min(t[1] for t in ts) - min(t[0] for t in ts), 0.0) / ((s2 - s1) * r * r) * 1e6
-
-    base = cost(times["Principled BSDF"])
-    built = cost(times["as built"])
+    base, built, closures = costs["Principled BSDF"], costs["as built"], costs["OSL closures only"]
     lines = [f"Closure mode's parts, {r} x {r} px, samples {s1} -> {s2}, {args.threads} threads, OSL, one sun, "
-             f"lobe decoder {'x'.join(map(str, args.lobe_hidden))}, {args.ramps} ramp(s) + GGX; min over "
-             f"{args.rounds} interleaved rounds", "",
+             f"lobe decoder {'x'.join(map(str, args.lobe_hidden))}, {args.ramps} ramp(s) + GGX", "",
              "| material | us / sample | x Principled | saved (us) |", "|---|---:|---:|---:|"]
-    closures = cost(times["OSL closures only"])
-    for name in mats:
-        c = cost(times[name])
+    for name, c in costs.items():
         saved = ("" if name in ("Principled BSDF", "as built") else
-                 f"{built - c:.2f} against as built" if name == "OSL closures only" else
-                 f"{closures - c:.2f} against OSL closures only")
-        lines.append(f"| {name} | {c:.3f} | {bcr._ratio(c, base):.2f} | {saved} |")
-    spread = [max(b - a for a, b in times[n]) / max(min(b - a for a, b in times[n]), 1e-9) for n in mats]
-    lines += ["", f"Spread: the slowest round's (t(S2) - t(S1)) is up to {max(spread):.2f} x the fastest's."]
+                 f"{built.us - c.us:.2f} against as built" if name == "OSL closures only" else
+                 f"{closures.us - c.us:.2f} against OSL closures only")
+        lines.append(f"| {name} | {c.us:.3f} | {c.ratio(base):.2f} | {saved} |")
+    lines += ["", rc.spread_note(costs, args.rounds)]
     return bench_output.report("\n".join(lines), args.markdown)
 
 

@@ -1,12 +1,12 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
 """Render cost of closure mode against a Principled BSDF and the exact key-light (emission) mode, by light count.
 
-    python benchmarks/bench_closure_render.py [--resolution 64] [--samples 2 6] [--lights 1 4 16]
+    python benchmarks/bench_closure_render.py [--resolution 64] [--samples 4 36] [--rounds 3] [--lights 1 4 16]
     blender -b --python benchmarks/bench_closure_render.py -- [same options]
 
-Method as benchmarks/bench_render.py: a plane filling an orthographic frame,
-random latents from float image textures (OSL cannot fold them), the process
-CPU time at two sample counts, ``(t(S2) - t(S1)) / ((S2 - S1) * pixels)``.
+Method: benchmarks/render_cost.py (a plane filling an orthographic frame,
+random latents from float image textures, so OSL cannot fold them; process
+CPU time at two sample counts, interleaved rounds, the minimum over them).
 The OSL columns render under OSL; the SVM columns render the same closure
 material with OSL off (its closure node group: what GPU Cycles runs) against
 a Principled BSDF under SVM. At each light count (suns in distinct
@@ -27,15 +27,15 @@ sys.path.insert(0, os.path.join(ROOT, "tests"))
 sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
 
 import bench_output  # noqa: E402
-import bench_render as br  # noqa: E402
 import bpy_scene as bs  # noqa: E402
+import render_cost as rc  # noqa: E402
 from lobe_assets import with_lobes  # noqa: E402
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--resolution", type=int, default=64)
-    p.add_argument("--samples", type=int, nargs=2, default=(2, 6), metavar=("S1", "S2"))
+    p.add_argument("--samples", type=int, nargs=2, default=(4, 36), metavar=("S1", "S2"))
     p.add_argument("--lights", type=int, nargs="+", default=(1, 4, 16))
     p.add_argument("--latents", type=int, default=8)
     p.add_argument("--lobe-hidden", type=int, nargs="+", default=(32, 32),
@@ -44,7 +44,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--key-hidden", type=int, nargs="+", default=(64, 64, 64),
                    help="the exact key-light decoder (default: the Balanced preset, 3 x 64)")
     p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--repeats", type=int, default=1)
+    p.add_argument("--rounds", type=int, default=3, help="interleaved rounds (benchmarks/render_cost.py)")
     p.add_argument("--markdown")
     return p
 
@@ -71,36 +71,33 @@ def run(argv: list[str] | None = None) -> int:
     material = bs.load("blender_addon.material")
     lobes_mod = bs.load("trainer.lobes")
     r = args.resolution
-    s1, s2 = args.samples
-    pixels = r * r
-    table = []
+    table, spreads = [], []
     for n in args.lights:
         scene, plane = _scene(r, n, args.threads)
-        br._principled(plane)
-        base = br._per_sample(scene, s1, s2, args.repeats, pixels) * 1e6
-
-        scene, plane = _scene(r, n, args.threads)
+        base_plane = rc.plane_copy(scene, plane, "principled")
+        rc.principled(base_plane)
+        closure_plane = rc.plane_copy(scene, plane, "closure")
         asset = with_lobes(bs.random_asset(r, latent_dim=args.latents, hidden=tuple(args.key_hidden), seed=1,
                                            name="bench closure"), lobes_mod, seed=1,
                            hidden=tuple(args.lobe_hidden), ramps=args.ramps)
-        material.build_material(asset, plane, mode="closure")
-        closure = br._per_sample(scene, s1, s2, args.repeats, pixels) * 1e6
-        scene.cycles.shading_system = False          # the same material: its closure node group (SVM)
-        nodes = br._per_sample(scene, s1, s2, args.repeats, pixels) * 1e6
-
-        scene, plane = _scene(r, n, args.threads)
-        scene.cycles.shading_system = False
-        br._principled(plane)
-        base_svm = br._per_sample(scene, s1, s2, args.repeats, pixels) * 1e6
-
-        scene, plane = _scene(r, n, args.threads)
+        material.build_material(asset, closure_plane, mode="closure")
+        key_plane = rc.plane_copy(scene, plane, "key lights")
         asset = bs.random_asset(r, latent_dim=args.latents, hidden=tuple(args.key_hidden), seed=1,
                                 name="bench key")
-        material.build_material(asset, plane, mode="key_lights")
-        key = br._per_sample(scene, s1, s2, args.repeats, pixels) * 1e6
-        table.append((n, base, closure, key, base_svm, nodes))
-        print(f"{n} lights: principled {base:.3f}, closure {closure:.3f}, key lights {key:.3f}; SVM: principled "
-              f"{base_svm:.3f}, node group {nodes:.3f} us/sample", file=sys.stderr)
+        material.build_material(asset, key_plane, mode="key_lights")
+        plane.hide_render = True
+        variants = {"principled": rc.Variant(base_plane, True), "closure": rc.Variant(closure_plane, True),
+                    "key": rc.Variant(key_plane, True),
+                    "principled svm": rc.Variant(base_plane, False),
+                    "node group": rc.Variant(closure_plane, False)}   # the same material: its node group (SVM)
+        c = rc.measure(scene, variants, tuple(args.samples), args.rounds)
+        spreads.append(max(v.spread for v in c.values()))
+        table.append((n, c["principled"].us, c["closure"].us, c["key"].us, c["principled svm"].us,
+                      c["node group"].us))
+        print(f"{n} lights: principled {c['principled'].us:.3f}, closure {c['closure'].us:.3f}, key lights "
+              f"{c['key'].us:.3f}; SVM: principled {c['principled svm'].us:.3f}, node group "
+              f"{c['node group'].us:.3f} us/sample", file=sys.stderr)
+    s1, s2 = args.samples
 
     lob = "x".join(str(h) for h in args.lobe_hidden)
     key = "x".join(str(h) for h in args.key_hidden)
@@ -116,6 +113,8 @@ def run(argv: list[str] | None = None) -> int:
     lines.append("")
     lines.append(f"Growth from {first[0]} to {last[0]} lights: closure mode x{_ratio(last[2], first[2]):.2f}, "
                  f"exact key lights x{_ratio(last[3], first[3]):.2f}, Principled x{_ratio(last[1], first[1]):.2f}")
+    lines.append(f"Min over {args.rounds} interleaved rounds (benchmarks/render_cost.py); one round alone was up "
+                 f"to {max(spreads):.2f} x another.")
     return bench_output.report("\n".join(lines), args.markdown)
 
 

@@ -70,13 +70,13 @@ def train(key: str, preset: dict, src: pathlib.Path, folder: pathlib.Path, runne
             "stopped": "/".join(str(s) for s in stopped)}
 
 
-def render_cost(preset: dict, samples, repeats: int) -> dict:
+def render_cost(preset: dict, samples, rounds: int) -> dict:
     """closure mode and exact key lights against Principled, one sun (bench_closure_render.py's 1-light row)."""
     with tempfile.TemporaryDirectory() as tmp:
         md = pathlib.Path(tmp) / "render.md"
         w = str(preset["lobe_width"])
         cmd = [sys.executable, str(ROOT / "benchmarks" / "bench_closure_render.py"), "--lights", "1",
-               "--samples", *map(str, samples), "--repeats", str(repeats),
+               "--samples", *map(str, samples), "--rounds", str(rounds),
                "--lobe-hidden", *[w] * int(preset["lobe_layers"]), "--ramps", str(preset["lobe_ramps"]),
                "--key-hidden", *[str(preset["width"])] * int(preset["layers"]), "--latents", str(preset["latent"]),
                "--markdown", str(md)]
@@ -99,7 +99,7 @@ def main(argv=None) -> int:
     p.add_argument("--no-train", action="store_true")
     p.add_argument("--no-render", action="store_true")
     p.add_argument("--samples", type=int, nargs=2, default=(4, 36))
-    p.add_argument("--repeats", type=int, default=2)
+    p.add_argument("--rounds", type=int, default=3, help="render cost: interleaved rounds (render_cost.py)")
     p.add_argument("--cap-minutes", type=float, default=None,
                    help="raise the presets' --max-minutes safety cap (a loaded machine); the step budgets stay")
     p.add_argument("--markdown")
@@ -121,13 +121,13 @@ def main(argv=None) -> int:
         if not args.no_train:
             row.update(train(key.upper(), preset, src, folder, runner, args.cap_minutes))
         if not args.no_render:
-            row.update(render_cost(preset, args.samples, args.repeats))
+            row.update(render_cost(preset, args.samples, args.rounds))
         rows.append(row)
         print(json.dumps(row), file=sys.stderr, flush=True)
     lines = [f"Presets with their own budgets ({available_cores()} cores): default fabric "
              f"({FABRIC[1]} x {FABRIC[1]}, {FABRIC[2]}), {presets.HOLDOUT:.0%} held out, seed 0; render cost: "
              f"bench_closure_render.py, 1 sun, samples {args.samples[0]} -> {args.samples[1]}, "
-             f"{args.repeats} repeats; load average {load_before:.1f} before, {os.getloadavg()[0]:.1f} after"
+             f"{args.rounds} interleaved rounds; load average {load_before:.1f} before, {os.getloadavg()[0]:.1f} after"
              + (f"; safety cap raised to {args.cap_minutes:g} min" if args.cap_minutes else ""), "",
              "| preset | steps (neural + lobes) | train s | stopped by | held-out PSNR dB | closure mode dB | "
              "relative RMSE | stored bytes | compression | closure x Principled | key lights x Principled | "

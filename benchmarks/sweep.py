@@ -31,6 +31,7 @@ import time
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
+sys.path.insert(0, str(ROOT / "benchmarks"))
 
 NEURAL = [  # (label, latent, layers, width)
     ("N(4) 2x32", 4, 2, 32),
@@ -50,8 +51,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sampling", default="ubo2014:every=3")
     p.add_argument("--minutes", type=float, default=1.5, help="training budget per neural entry")
     p.add_argument("--holdout", type=float, default=0.2)
-    p.add_argument("--render-res", type=int, default=48, help="benchmark plane pixels per side")
-    p.add_argument("--samples", type=int, nargs=2, default=(2, 10))
+    p.add_argument("--render-res", type=int, default=64, help="benchmark plane pixels per side")
+    p.add_argument("--samples", type=int, nargs=2, default=(4, 36))
+    p.add_argument("--rounds", type=int, default=3, help="render cost: interleaved rounds (render_cost.py)")
     p.add_argument("--out", default="sweep_out")
     p.add_argument("--quick", action="store_true", help="two neural entries, two PCA ranks, short budgets")
     p.add_argument("--no-render", action="store_true")
@@ -103,41 +105,39 @@ def fit_all(args, out: pathlib.Path) -> list[dict]:
 
 
 def render_costs(args, rows: list[dict]) -> dict:
-    """Per-sample render cost of each asset's real material, and of Principled in OSL and SVM."""
+    """Per-sample render cost of each asset's real material, and of Principled in OSL and SVM, measured as
+    every benchmark measures it (render_cost.py: interleaved rounds, the minimum over them, its spread)."""
     import bench_render as br
     import bpy_scene as bs
+    import render_cost as rc
 
     material = bs.load("blender_addon.material")
     asset_mod = bs.load("trainer.asset")
-    r = args.render_res
-    s1, s2 = args.samples
-
-    def scene_with(osl: bool):
-        scene, plane, _ = bs.reset_scene(r)
-        scene.render.threads = 2
-        scene.cycles.shading_system = osl
-        bs.add_sun(scene, bs.direction(40.0, 30.0), strength=2.0)
-        return scene, plane
-
-    base = {}
-    for osl in (True, False):
-        scene, plane = scene_with(osl)
-        br._principled(plane)
-        base["OSL" if osl else "SVM"] = br._per_sample(scene, s1, s2, 1, r * r) * 1e6
+    scene, plane = br.bench_scene(args.render_res, 2)
+    variants = {}
+    obj = rc.plane_copy(scene, plane, "principled")
+    rc.principled(obj)
+    variants["OSL"], variants["SVM"] = rc.Variant(obj, True), rc.Variant(obj, False)
     for row in rows:
-        osl = row["method"] in ("neural", "closure")
-        scene, plane = scene_with(osl)
+        obj = rc.plane_copy(scene, plane, row["label"])
         asset = asset_mod.read_asset(row["asset"])
         # the asset's own maps, tiled over the plane: the inputs vary per pixel, as in a real render
         if row["method"] == "closure":
-            material.build_material(asset, plane, uv_scale=1.0, mode="closure")
+            material.build_material(asset, obj, uv_scale=1.0, mode="closure")
         else:
-            material.build_material(asset, plane, representation=row["method"], uv_scale=1.0, mode="key_lights")
-        row["shading"] = "OSL" if osl else "SVM"
-        row["render_us_per_sample"] = br._per_sample(scene, s1, s2, 1, r * r) * 1e6
-        row["render_vs_principled"] = row["render_us_per_sample"] / max(base[row["shading"]], 1e-9)
-        print(f"rendered {row['label']}: {row['render_us_per_sample']:.2f} us/sample", file=sys.stderr, flush=True)
-    return base
+            material.build_material(asset, obj, representation=row["method"], uv_scale=1.0, mode="key_lights")
+        row["shading"] = "OSL" if row["method"] in ("neural", "closure") else "SVM"
+        variants[row["label"]] = rc.Variant(obj, row["shading"] == "OSL")
+    plane.hide_render = True
+    costs = rc.measure(scene, variants, tuple(args.samples), args.rounds)
+    for row in rows:
+        c = costs[row["label"]]
+        row["render_us_per_sample"] = c.us
+        row["render_vs_principled"] = c.ratio(costs[row["shading"]])
+        row["render_spread"] = c.spread
+        print(f"rendered {row['label']}: {c.us:.2f} us/sample", file=sys.stderr, flush=True)
+    return {"OSL": costs["OSL"].us, "SVM": costs["SVM"].us,
+            "note": rc.spread_note(costs, args.rounds)}
 
 
 def pareto(rows: list[dict], cost_key: str) -> None:
@@ -152,7 +152,9 @@ def table(rows: list[dict], base: dict | None, args) -> str:
              f"{int(args.holdout * 100)} % of configurations held out; neural budget {args.minutes:g} min each; "
              f"2 CPU cores.", ""]
     if base:
-        lines.append(f"Principled BSDF: {base['OSL']:.3f} us/sample (OSL), {base['SVM']:.3f} us/sample (SVM).")
+        lines.append(f"Principled BSDF: {base['OSL']:.3f} us/sample (OSL), {base['SVM']:.3f} us/sample (SVM), "
+                     f"{args.render_res} x {args.render_res} px, samples {args.samples[0]} -> {args.samples[1]}. "
+                     + base["note"])
         lines.append("")
     lines += ["| representation | coefficients | bytes on disk | compression | train s | held-out RMSE | PSNR dB "
               "| render us/sample | x Principled | Pareto (render) | Pareto (storage) |",
