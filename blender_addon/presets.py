@@ -21,7 +21,7 @@ measured is None, and the tooltip says so instead of quoting one:
   Fabric: 32 x 32 texels, ubo2014:every=3, seed 0): the held-out PSNR of the exact key-light decoder and
   of closure mode from the asset's manifest (``summary``), and the fit's wall-clock seconds;
 * ``closure_x_principled``, ``key_x_principled``: ``benchmarks/bench_closure_render.py --lights 1
-  --samples 4 36 --repeats 2 --lobe-hidden W W --ramps R --key-hidden ...`` with the preset's decoders,
+  --samples 4 36 --rounds 3 --lobe-hidden W W --ramps R --key-hidden ...`` with the preset's decoders,
   render cost per camera sample against a Principled BSDF in the same run (OSL, one sun, 2 threads);
   these vary about +-30 % between runs.
 
