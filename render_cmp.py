@@ -152,8 +152,8 @@ def validate(args) -> dict:
     if not (args.env >= 0.0 and math.isfinite(args.env)) or not 1 <= args.env_directions <= 64:
         raise CmpError("--env must be >= 0 and --env-directions between 1 and 64")
     res = parse_resolution(args.resolution)
-    asset_mod = addon_module("trainer.asset")
-    errors_mod = addon_module("trainer.errors")
+    asset_mod = addon_module("trainer.core.asset")
+    errors_mod = addon_module("trainer.core.errors")
     assets = []
     for a in args.asset:
         try:
@@ -191,8 +191,8 @@ def check_writable(folder: pathlib.Path, what: str) -> None:
 def load_source(src: str | None, orientation: str | None = None) -> dict:
     formats = addon_module("trainer.formats")
     synth = addon_module("trainer.synth")
-    errors_mod = addon_module("trainer.errors")
-    sampling_mod = addon_module("trainer.sampling")
+    errors_mod = addon_module("trainer.core.errors")
+    sampling_mod = addon_module("trainer.core.sampling")
     try:
         if src is None:
             d = DEFAULT_SOURCE
@@ -202,7 +202,7 @@ def load_source(src: str | None, orientation: str | None = None) -> dict:
     except errors_mod.NBTFError as exc:
         raise CmpError(str(exc)) from None
     try:
-        truth = addon_module("trainer.ground_truth").load_ground_truth(src, ds.sampling)
+        truth = addon_module("trainer.synth.ground_truth").load_ground_truth(src, ds.sampling)
     except errors_mod.NBTFError as exc:
         raise CmpError(str(exc)) from None
     return {"dataset": ds, "ground_truth": truth, "label": ds.source, "path": pathlib.Path(src).resolve()}
@@ -235,9 +235,9 @@ def fit_specs(args, methods: list[str]) -> list[dict]:
 
 def source_identity(source: dict) -> dict:
     """The cache folder of a source: a readable name and a hash of its content fingerprint (a sample of its
-    values, its shape and sampling: ``trainer.asset.source_fingerprint``) and, for a file or folder, the
+    values, its shape and sampling: ``trainer.core.asset.source_fingerprint``) and, for a file or folder, the
     names, sizes and modification times of its files."""
-    fp = addon_module("trainer.asset").source_fingerprint(source["dataset"], n_samples=1024)
+    fp = addon_module("trainer.core.asset").source_fingerprint(source["dataset"], n_samples=1024)
     h = hashlib.sha256(fp["sha256"].encode("ascii"))
     path = source.get("path")
     if path is None:
@@ -287,8 +287,8 @@ def _cached_asset(path: pathlib.Path):
     if not path.exists():
         return None
     try:
-        return addon_module("trainer.asset").read_asset(path)
-    except addon_module("trainer.errors").NBTFError as exc:
+        return addon_module("trainer.core.asset").read_asset(path)
+    except addon_module("trainer.core.errors").NBTFError as exc:
         say(f"cached asset {path} cannot be used ({exc}): fitting it again")
         trash = pathlib.Path(tempfile.mkdtemp(prefix=".tmp-broken-", dir=path.parent))
         os.replace(path, trash / path.name)
@@ -307,9 +307,9 @@ def _publish(tmp: pathlib.Path, dest: pathlib.Path) -> None:
 
 def _stream(what: str, cmd: list[str], log: pathlib.Path, failed_log: pathlib.Path) -> None:
     """Run a trainer command, its output streaming to stderr (progress compacted, a line at least every
-    10 s: ``trainer.demo.stream``); on failure its log is kept as ``failed_log``, named in the error."""
-    demo = addon_module("trainer.demo")
-    errors_mod = addon_module("trainer.errors")
+    10 s: ``trainer.commands.demo.stream``); on failure its log is kept as ``failed_log``, named in the error."""
+    demo = addon_module("trainer.commands.demo")
+    errors_mod = addon_module("trainer.core.errors")
     try:
         demo.stream(cmd, log, show=say, cwd=ROOT)
     except errors_mod.NBTFError as exc:
@@ -325,7 +325,7 @@ def _default_source_on_disk(sdir: pathlib.Path, python: str) -> pathlib.Path:
     """The embedded fabric written as an image folder for the trainer (once per cache folder)."""
     folder = sdir / "source"
     path = folder / "fabric_btf"
-    if path.is_dir() and addon_module("trainer.ground_truth").sidecar_path(path).is_file():
+    if path.is_dir() and addon_module("trainer.synth.ground_truth").sidecar_path(path).is_file():
         return path
     tmp = pathlib.Path(tempfile.mkdtemp(prefix=".tmp-source-", dir=sdir))
     try:
@@ -353,7 +353,7 @@ def ensure_assets(cfg, args) -> list[dict]:
         _remove_stale_tmp(sdir)
         info = {"source": cfg["source"]["label"], "path": str(cfg["source"]["path"] or "(embedded default)"),
                 "fingerprint": ident["fingerprint"], "fits": {s["folder"]: s["args"] for s in specs}}
-        addon_module("trainer.atomic").atomic_write_text(sdir / "source.json", json.dumps(info, indent=2) + "\n")
+        addon_module("trainer.core.atomic").atomic_write_text(sdir / "source.json", json.dumps(info, indent=2) + "\n")
     except OSError as exc:
         raise CmpError(f"{sdir}: cache folder cannot be written: {exc.strerror or exc}") from None
     records, found = [], {}
@@ -676,7 +676,7 @@ def reference_image(aov, lights: list[tuple[np.ndarray, np.ndarray]], truth, dat
     # texel (0, 0) is the top-left of the map; UV v = 1 is the top of an image in Blender
     tx = np.clip((u * dataset.width).astype(int), 0, dataset.width - 1)
     ty = np.clip(((1.0 - v) * dataset.height).astype(int), 0, dataset.height - 1)
-    interp = None if truth is not None else addon_module("trainer.interpolate").Interpolator(dataset.sampling)
+    interp = None if truth is not None else addon_module("trainer.core.interpolate").Interpolator(dataset.sampling)
     total = np.zeros((int(sel.sum()), 3))
     for direction, irradiance in lights:
         wi = to_tangent(np.broadcast_to(np.asarray(direction, np.float64), wo.shape), tsel, bsel, nsel)
@@ -715,7 +715,7 @@ def rmse(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:
 
 
 def write_report(out: pathlib.Path, report: dict) -> None:
-    atomic = addon_module("trainer.atomic")   # a kill never leaves a half report
+    atomic = addon_module("trainer.core.atomic")   # a kill never leaves a half report
     atomic.atomic_write_text(out / "report.json", json.dumps(report, indent=2))
     env = report.get("env")
     env_text = (f", constant white environment {env['strength']} (BTF materials: {env['directions']} directions; "

@@ -66,8 +66,8 @@ def _sources(args, tmp):
         import numpy as np
         import principled_btf as pb
 
+        from trainer.core.sampling import parse_spec
         from trainer.formats import open_btf
-        from trainer.sampling import parse_spec
 
         rng = np.random.default_rng(0)
         albedo = rng.uniform(0.05, 0.9, (args.size // 2, args.size // 2, 3))
@@ -78,10 +78,10 @@ def _sources(args, tmp):
 
 def run(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    from trainer.cli_fit import FitOptions, fit_asset
-    from trainer.evaluate import evaluate_asset
-    from trainer.lobes_torch import LobeConfig, fit_lobes
-    from trainer.prepare import prepare, split_configs
+    from trainer.commands.cli_fit import FitOptions, fit_asset
+    from trainer.fitting.evaluate import evaluate_asset
+    from trainer.fitting.prepare import prepare, split_configs
+    from trainer.training.lobes_torch import LobeConfig, fit_lobes
 
     rows = []
     with tempfile.TemporaryDirectory() as tmp:

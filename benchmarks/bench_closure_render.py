@@ -68,7 +68,7 @@ def _scene(r: int, n_lights: int, threads: int):
 def run(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     material = bs.load("blender_addon.material")
-    lobes_mod = bs.load("trainer.lobes")
+    lobes_mod = bs.load("trainer.core.lobes")
     r = args.resolution
     s1, s2 = args.samples
     pixels = r * r

@@ -24,8 +24,8 @@ import numpy as np
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
+from trainer.core.sampling import AngularSampling  # noqa: E402
 from trainer.formats.bonn import read_bonn, write_dfmf_factors  # noqa: E402
-from trainer.sampling import AngularSampling  # noqa: E402
 
 
 def synth_factors(sampling: AngularSampling, h: int, w: int, rank: int, seed: int = 0):

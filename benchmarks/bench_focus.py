@@ -15,12 +15,12 @@ pixels), so the shot sees part of the sample, from views of about 45-65 degrees,
 * ``principled``: a BTF captured from a Cycles Principled BSDF (roughness 0.4, sheen 0.5, a base-colour
   texture of smooth colour noise; tests/principled_btf.py).
 
-Fits (``trainer.cli_fit.fit_asset``, ``fit``'s defaults: the paper's decoder 4 x 106, k = 8, closure
+Fits (``trainer.commands.cli_fit.fit_asset``, ``fit``'s defaults: the paper's decoder 4 x 106, k = 8, closure
 mode's lobe decoder 2 x 32, 5 % held out), each with step budgets so that the figures do not depend on the
 machine's speed or load: uniform (``--steps`` + ``--lobe-steps``), focused (the same budget, each
 ``--floors`` value), focused with half the budget; PCA (k = 8) uniform and focused.
 
-Errors (``trainer.focus_fit.shot_metrics``), relative RMSE in linear RGB against the source block-averaged to
+Errors (``trainer.fitting.focus_fit.shot_metrics``), relative RMSE in linear RGB against the source block-averaged to
 the shot's level (the honest filtered appearance at the shot's pixel size), texels weighted by the shot's
 screen share, a uniform fit's texels averaged over the same blocks:
 
@@ -78,7 +78,7 @@ def make_shot(path: str, height: int, width: int, n_configs: int, resolution: in
     from mathutils import Vector  # noqa: PLC0415
 
     sa = bs.load("blender_addon.scene_analysis")
-    focus = bs.load("trainer.focus")
+    focus = bs.load("trainer.core.focus")
     scene, plane, _ortho = bs.reset_scene(resolution)
     mat = bs.mapped_material(plane, (0.5, 0.5), name="NBTF focus shot")
     cam_data = bpy.data.cameras.new("ShotCam")
@@ -94,23 +94,23 @@ def make_shot(path: str, height: int, width: int, n_configs: int, resolution: in
     req = sa.analyze_scene(scene, mat, grid=(height, width), rays=rays, lights=[sun],
                            asset_info={"name": None, "source_shape": [height, width, n_configs, 3]})
     focus.write_requirements(req, path)
-    from trainer.focus import read_requirements  # noqa: PLC0415  (the trainer's own Requirements class)
+    from trainer.core.focus import read_requirements  # noqa: PLC0415  (the trainer's own Requirements class)
     return read_requirements(path)
 
 
 # -- the sources -------------------------------------------------------------------------------------
 def make_source(kind: str, size: int, spec: str):
     """The source as a Dataset in memory (no files)."""
-    from trainer.sampling import parse_spec  # noqa: PLC0415
+    from trainer.core.sampling import parse_spec  # noqa: PLC0415
 
     if kind == "fabric":
-        from trainer.dataset import DenseDataset  # noqa: PLC0415
+        from trainer.core.dataset import DenseDataset  # noqa: PLC0415
         from trainer.synth import make_synthetic  # noqa: PLC0415
         syn = make_synthetic("fabric", size, parse_spec(spec), seed=0)
         return DenseDataset(syn.to_array(), syn.sampling, syn.info)    # evaluated once, not at every read
     import principled_btf as pb  # noqa: PLC0415
 
-    from trainer.dataset import DatasetInfo, DenseDataset  # noqa: PLC0415
+    from trainer.core.dataset import DatasetInfo, DenseDataset  # noqa: PLC0415
     rng = np.random.default_rng(3)
     albedo = 0.1 + 0.8 * np.kron(rng.random((size // 8, size // 8, 3)), np.ones((8, 8, 1)))  # 8 x 8 patches
     sampling = parse_spec(spec)
@@ -120,7 +120,7 @@ def make_source(kind: str, size: int, spec: str):
 
 # -- the fits ----------------------------------------------------------------------------------------
 def fit(dataset, method: str, steps: int, lobe_steps: int, focus_file: str | None = None, floor: float | None = None):
-    from trainer.cli_fit import FitOptions, fit_asset  # noqa: PLC0415
+    from trainer.commands.cli_fit import FitOptions, fit_asset  # noqa: PLC0415
 
     opts = FitOptions(max_minutes=600.0, max_steps=steps, lobe_steps=lobe_steps, focus=focus_file, focus_floor=floor,
                       neural={"progress": False, "early_stopping_patience": None}, lobe={"progress": False},
@@ -131,14 +131,14 @@ def fit(dataset, method: str, steps: int, lobe_steps: int, focus_file: str | Non
 
 
 def measure(asset, dataset, plan, closure=False) -> dict:
-    from trainer.focus_fit import shot_metrics  # noqa: PLC0415
+    from trainer.fitting.focus_fit import shot_metrics  # noqa: PLC0415
     return shot_metrics(asset, dataset, plan, closure=closure)
 
 
 def run(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from trainer.focus_fit import plan_focus  # noqa: PLC0415
-    from trainer.threads import configure_torch_threads  # noqa: PLC0415
+    from trainer.fitting.focus_fit import plan_focus  # noqa: PLC0415
+    from trainer.training.threads import configure_torch_threads  # noqa: PLC0415
 
     configure_torch_threads(None)
     tmp = tempfile.TemporaryDirectory(prefix="nbtf_bench_focus_") if args.workdir is None else None

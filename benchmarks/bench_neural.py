@@ -5,8 +5,8 @@
 
 Setting (the issue's target): synthetic fabric (``trainer.synth``), 64 x 64
 texels, UBO2014 151 x 151 sampling, 20 % of the configurations held out
-(``trainer.prepare.split_configs``), whitened with the training statistics.
-Falls back to smooth random data if ``trainer.synth``/``trainer.prepare`` are missing.
+(``trainer.fitting.prepare.split_configs``), whitened with the training statistics.
+Falls back to smooth random data if ``trainer.synth``/``trainer.fitting.prepare`` are missing.
 
 Printed (a table, and ``--json`` for one JSON document on stdout):
 - fp32 GEMM rate of this machine in the same run: ``torch.mm`` of 2048 x 2048
@@ -18,10 +18,10 @@ Printed (a table, and ``--json`` for one JSON document on stdout):
   (from the validation history, a fixed subset of held-out samples) and at the
   end (on a fixed subset of ``--eval-samples`` held-out samples), against PCA(8)
   with barycentric interpolation of the basis over the training configurations
-  (``trainer.interpolate``), on the same samples;
+  (``trainer.core.interpolate``), on the same samples;
 - peak memory (``ru_maxrss``) against the dataset's float32 size (target <= 2x);
 - compression ratio of Neural(8) and PCA(8) (input H*W*C*3 over stored
-  coefficients, counted as ``trainer.asset.coefficient_counts``: shared part
+  coefficients, counted as ``trainer.core.asset.coefficient_counts``: shared part
   plus k + 6 values per texel).
 
 ``--compare-modes`` trains the auto-decoder and the encoder for the same time
@@ -47,9 +47,9 @@ if ROOT not in sys.path:
 
 import torch  # noqa: E402
 
-from trainer.models import Decoder  # noqa: E402
-from trainer.neural import NeuralConfig, fit_neural  # noqa: E402
-from trainer.threads import configure_torch_threads  # noqa: E402
+from trainer.training.models import Decoder  # noqa: E402
+from trainer.training.neural import NeuralConfig, fit_neural  # noqa: E402
+from trainer.training.threads import configure_torch_threads  # noqa: E402
 
 
 def gemm_gflops(n: int = 2048, repeats: int = 4, precision: str = "fp32") -> float:
@@ -95,8 +95,8 @@ class Data:
         self.kind = "synthetic"
         self.cached = False
         try:
-            from trainer.prepare import prepare, split_configs
-            from trainer.sampling import parse_spec
+            from trainer.core.sampling import parse_spec
+            from trainer.fitting.prepare import prepare, split_configs
             from trainer.synth import make_synthetic
         except ImportError:
             self._fallback(args)
@@ -107,7 +107,7 @@ class Data:
         self.dataset_bytes = ds.nbytes_expanded
         tr, ho = split_configs(ds.n_configs, args.holdout, seed=0)
         self.train_idx, self.hold_idx = tr, ho
-        from trainer.preprocess import Whitening
+        from trainer.core.preprocess import Whitening
         t = time.perf_counter()
         key = f"{args.material}_{args.size}_{args.sampling.replace(':', '_').replace('=', '')}_{args.holdout:g}"
         cache = os.path.join(args.cache, key + ".npz") if args.cache else None
@@ -134,7 +134,7 @@ class Data:
         self.description = f"synthetic {args.material} {args.size}x{args.size}, {args.sampling}"
 
     def _fallback(self, args):
-        from trainer.sampling import parse_spec
+        from trainer.core.sampling import parse_spec
         self.kind = "random-smooth"
         s = parse_spec(args.sampling)
         rng = np.random.default_rng(0)
@@ -178,7 +178,7 @@ class HeldOutSubset:
     def rmse(self, pred_whitened: np.ndarray) -> dict:
         out = {"rmse_whitened": float(np.sqrt(np.mean((pred_whitened - self.whitened) ** 2)))}
         if self.linear is not None and self.data.whitening is not None:
-            from trainer.preprocess import Whitening
+            from trainer.core.preprocess import Whitening
             W = self.data.train.shape[1]
             ty, tx = self.t // W, self.t % W
             wh = Whitening(self.data.whitening.mean[ty, tx], self.data.whitening.std[ty, tx])
@@ -188,8 +188,8 @@ class HeldOutSubset:
 
 
 def pca_baseline(data: Data, sub: HeldOutSubset, k: int) -> dict:
-    from trainer.interpolate import Interpolator
-    from trainer.pca import fit_pca
+    from trainer.core.interpolate import Interpolator
+    from trainer.fitting.pca import fit_pca
     t = time.perf_counter()
     model = fit_pca(data.train, k, seed=0)
     fit_s = time.perf_counter() - t
@@ -208,7 +208,7 @@ def pca_baseline(data: Data, sub: HeldOutSubset, k: int) -> dict:
 
 
 def neural_eval(result, data: Data, sub: HeldOutSubset) -> dict:
-    from trainer.models import direction_features
+    from trainer.training.models import direction_features
     dec = Decoder.from_weights(result.decoder)
     H, W, k = result.latents.shape
     lat = torch.from_numpy(result.latents.reshape(-1, k))
@@ -265,7 +265,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--minutes", type=float, default=10.0, help="training time budget per run")
     p.add_argument("--size", type=int, default=64, help="texels per side")
-    p.add_argument("--sampling", default="ubo2014", help="sampling spec (trainer.sampling.parse_spec)")
+    p.add_argument("--sampling", default="ubo2014", help="sampling spec (trainer.core.sampling.parse_spec)")
     p.add_argument("--material", default="fabric")
     p.add_argument("--holdout", type=float, default=0.2)
     p.add_argument("--k", type=int, default=8)

@@ -34,8 +34,8 @@ FABRIC = ("fabric", 32, "ubo2014:every=3")   # blender_addon.operators SYNTHETIC
 
 def default_fabric(folder: pathlib.Path) -> pathlib.Path:
     """The add-on's embedded fabric (operators.synthetic_source), written once into ``folder``."""
+    from trainer.core.sampling import parse_spec
     from trainer.formats import write_btf
-    from trainer.sampling import parse_spec
     from trainer.synth import make_synthetic
 
     material, size, spec = FABRIC
@@ -105,7 +105,7 @@ def main(argv=None) -> int:
     from bpy_scene import load
     presets = load("blender_addon.presets")
     runner = load("blender_addon.runner")
-    from trainer.threads import available_cores
+    from trainer.training.threads import available_cores
 
     folder = pathlib.Path(args.out or tempfile.mkdtemp(prefix="bench_presets-"))
     folder.mkdir(parents=True, exist_ok=True)

@@ -7,7 +7,7 @@
 The benchmark twin of tests/blender/test_scene_closure.py (read its docstring for the
 method): a BTF captured from a Cycles Principled BSDF (roughness 0.4, sheen
 0.5, an ``--size`` x ``--size`` base-colour texture of distinct colours) over
-``--sampling``, fitted by ``trainer.cli_fit.fit_asset`` with the ``fit``
+``--sampling``, fitted by ``trainer.commands.cli_fit.fit_asset`` with the ``fit``
 command's defaults (the paper's decoder 4 x 106, k = 8, then the lobe decoder
 with ``lobe_share`` 0.3 of ``--minutes``; 10 % of the configurations held out
 for the held-out RMSEs), loaded and built through the add-on's operators

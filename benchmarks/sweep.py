@@ -59,9 +59,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def fit_all(args, out: pathlib.Path) -> list[dict]:
-    from trainer.asset import bytes_on_disk, write_asset
-    from trainer.cli_fit import FitOptions, fit_asset
-    from trainer.sampling import parse_spec
+    from trainer.commands.cli_fit import FitOptions, fit_asset
+    from trainer.core.asset import bytes_on_disk, write_asset
+    from trainer.core.sampling import parse_spec
     from trainer.synth import make_synthetic
 
     ds = make_synthetic("fabric", args.size, parse_spec(args.sampling), seed=0)
@@ -108,7 +108,7 @@ def render_costs(args, rows: list[dict]) -> dict:
     import bpy_scene as bs
 
     material = bs.load("blender_addon.material")
-    asset_mod = bs.load("trainer.asset")
+    asset_mod = bs.load("trainer.core.asset")
     r = args.render_res
     s1, s2 = args.samples
 
@@ -224,7 +224,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     out = pathlib.Path(args.out).resolve()
     out.mkdir(parents=True, exist_ok=True)
-    from trainer.threads import configure_torch_threads
+    from trainer.training.threads import configure_torch_threads
     configure_torch_threads(None)
     rows = fit_all(args, out)
     base = None if args.no_render else render_costs(args, rows)

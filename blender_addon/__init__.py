@@ -6,7 +6,7 @@ Import scheme (one, used everywhere):
 * The repository root is the extension package (``bl_ext.<repo>.neural_btf`` inside
   Blender). ``trainer/`` and ``osl/`` are its sub-packages and never import bpy;
   ``blender_addon/`` modules import them with relative imports only
-  (``from ..osl import generator``, ``from ..trainer.decoder import ...``) and
+  (``from ..osl import generator``, ``from ..trainer.core.decoder import ...``) and
   never edit ``sys.path`` for their own modules.
 * ``osl.generator`` imports ``..trainer`` relatively and falls back to a top-level
   ``trainer`` import, so pure-Python tests can ``import osl.generator`` with the

@@ -20,7 +20,7 @@ import tempfile
 
 import bpy
 
-from ..trainer.errors import NBTFError
+from ..trainer.core.errors import NBTFError
 
 
 class OSLCompileError(NBTFError):

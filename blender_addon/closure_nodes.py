@@ -1,10 +1,10 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
 """The closure node group: closure mode without OSL (GPU Cycles, Cycles with OSL off, EEVEE).
 
-It reads the asset's closure tables (``trainer.closure_tables``: closure mode's
+It reads the asset's closure tables (``trainer.core.closure_tables``: closure mode's
 lobe parameters as ``m(x) + sum_k c_k(x) B_k(wo)``) and feeds Cycles' SVM
 closures, a Diffuse BSDF per diffuse_ramp lobe and a GGX Glossy BSDF, which
-the renderer lights like any other material. ``trainer.closure_tables.reflectance``
+the renderer lights like any other material. ``trainer.core.closure_tables.reflectance``
 is its numpy twin.
 
 Images (float, Non-Color, channel-packed alpha):
@@ -30,7 +30,7 @@ from __future__ import annotations
 import bpy
 import numpy as np
 
-from ..trainer.closure_tables import ClosureTables
+from ..trainer.core.closure_tables import ClosureTables
 from . import material_common as common
 from .node_math import Nodes, frame_nodes
 
@@ -107,7 +107,7 @@ def build_group(asset, interpolation: str, created: list, image_dir=None):
     for sock, stype in (("Vector", "NodeSocketVector"), ("Tangent", "NodeSocketVector"),
                         ("Bitangent", "NodeSocketVector"), ("Rotation", "NodeSocketFloat")):
         ng.interface.new_socket(sock, in_out="INPUT", socket_type=stype)
-    from ..trainer.decoder import fade_limits  # noqa: PLC0415
+    from ..trainer.core.decoder import fade_limits  # noqa: PLC0415
 
     _fill_group(ng, tables, mean_imgs, coeff_imgs, atlas, interpolation, fade_limits(asset.sampling)[1])
     return ng

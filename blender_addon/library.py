@@ -27,7 +27,7 @@ import tempfile
 import bpy
 import numpy as np
 
-from ..trainer.atomic import atomic_path, atomic_write_text
+from ..trainer.core.atomic import atomic_path, atomic_write_text
 from . import bpy_env, tile_mapping
 from .library_files import (  # noqa: F401 (also library's interface)
     ASSET_TAG,

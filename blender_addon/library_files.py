@@ -17,7 +17,7 @@ import zipfile
 
 import bpy
 
-from ..trainer.errors import NBTFError
+from ..trainer.core.errors import NBTFError
 
 LIBRARY_NAME = "Neural BTF"
 ASSET_TAG = "Neural BTF"
@@ -125,7 +125,7 @@ def _asset_dir(path: str) -> pathlib.Path:
 def embed_assets(target, settings) -> list[str]:
     """Zip the settings' asset folder (and PCA fallback folder) into ``target``'s ``EMBED_PROPS``; return what
     was embedded. A folder that is gone is fine if ``target`` already carries its copy (a library material)."""
-    from ..trainer.asset import asset_files  # noqa: PLC0415
+    from ..trainer.core.asset import asset_files  # noqa: PLC0415
 
     done = []
     for fallback, key in EMBED_PROPS.items():
@@ -159,7 +159,7 @@ def embedded_asset(material, fallback: bool = False):
     """The asset (or PCA fallback) ``material`` carries (Save to Library embeds it), or None if it carries none.
 
     Raises LibraryError naming the material if the copy is not a readable asset."""
-    from ..trainer.asset import read_asset  # noqa: PLC0415
+    from ..trainer.core.asset import read_asset  # noqa: PLC0415
 
     data = material.get(EMBED_PROPS[fallback]) if material is not None else None
     if data is None:

@@ -88,8 +88,8 @@ import bpy
 
 from ..osl import closure_shader, generator
 from ..osl import lights as light_model
-from ..trainer.decoder import fade_limits
-from ..trainer.errors import NBTFError
+from ..trainer.core.decoder import fade_limits
+from ..trainer.core.errors import NBTFError
 from . import bpy_env, closure_nodes, pca_nodes
 from .material_common import (  # noqa: F401 (also material's interface: the add-on, tests and benchmarks use them)
     BACKEND_NODE,

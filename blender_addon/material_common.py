@@ -16,7 +16,7 @@ import numpy as np
 
 from ..osl import generator
 from ..osl import lights as light_model
-from ..trainer.errors import NBTFError
+from ..trainer.core.errors import NBTFError
 
 PREFIX = "NBTF"
 RECEIVER_PREFIX = "NBTF receivers"
@@ -51,7 +51,7 @@ def albedo_image_name(asset, pca: bool = False) -> str:
 
 def ambient_albedo(asset, ambient_strength: float):
     """The texel albedo map (H, W, 3) the ambient term uses: stored in the asset (``fit``), else computed
-    here (``trainer.albedo``, seconds for 32 x 32 texels) when the ambient is on; None when it is off and
+    here (``trainer.core.albedo``, seconds for 32 x 32 texels) when the ambient is on; None when it is off and
     the asset has none (the ambient then adds nothing: rebuild with ambient_strength > 0)."""
     stored = getattr(asset, "albedo", None)
     if stored is not None:
@@ -60,7 +60,7 @@ def ambient_albedo(asset, ambient_strength: float):
         return None
     cached = asset.__dict__.get("_albedo")
     if cached is None:
-        from ..trainer.albedo import directional_albedo  # noqa: PLC0415
+        from ..trainer.core.albedo import directional_albedo  # noqa: PLC0415
 
         cached = asset.__dict__["_albedo"] = directional_albedo(asset)
     return cached

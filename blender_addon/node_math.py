@@ -2,7 +2,7 @@
 """Math-node twins of the numpy models, for the node groups (SVM: GPU Cycles and EEVEE): a small node
 builder (:class:`Nodes`), the OSL shaders' tangent frame (:func:`frame_nodes`), the light model of
 ``osl.lights`` (:func:`light_entries`, the distance rule :func:`inverse_square`, the spot cone
-:func:`spot_attenuation`) and ``trainer.preprocess.inverse_log`` (:func:`inverse_log`), all written with the
+:func:`spot_attenuation`) and ``trainer.core.preprocess.inverse_log`` (:func:`inverse_log`), all written with the
 constants of those modules. The node group models radius 0 and a sun angle of 0 (it has their sockets but
 no horizon-clipped cone: ``osl.lights.cone_horizon`` is the shader's alone).
 
@@ -16,7 +16,7 @@ import math
 import numpy as np
 
 from ..osl import lights as light_model
-from ..trainer.preprocess import LOG_EPS, LOG_MAX, LOG_MIN
+from ..trainer.core.preprocess import LOG_EPS, LOG_MAX, LOG_MIN
 
 
 class Nodes:
@@ -146,7 +146,7 @@ def light_entries(nb, kind: str, socks: dict, pos, offsets=None) -> list:
 
 
 def inverse_log(nb, z):
-    """``trainer.preprocess.inverse_log`` per channel of the de-whitened vector ``z``: clamp to
+    """``trainer.core.preprocess.inverse_log`` per channel of the de-whitened vector ``z``: clamp to
     ``[LOG_MIN, LOG_MAX]``, exp, minus ``LOG_EPS``, at least 0 (a vector output)."""
     chans = []
     for c in nb.separate(z):

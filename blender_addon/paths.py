@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import os
 
-from ..trainer.errors import NBTFError
+from ..trainer.core.errors import NBTFError
 
 WORK_SUBFOLDER = "neural_btf"      # next to the .blend
 HOME_FOLDER = "Neural BTF"         # in the home folder, for an unsaved file

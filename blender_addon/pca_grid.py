@@ -7,9 +7,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..trainer.asset import PCA_GRID_N, pca_grid_directions
-from ..trainer.decoder import fade_limits, horizon_fade, horizon_mask, stereographic
-from ..trainer.preprocess import Whitening
+from ..trainer.core.asset import PCA_GRID_N, pca_grid_directions
+from ..trainer.core.decoder import fade_limits, horizon_fade, horizon_mask, stereographic
+from ..trainer.core.preprocess import Whitening
 
 DEFAULT_GRID = PCA_GRID_N  # 9, odd: the grid holds the normal direction exactly
 # Cycles' SVM stack (255 floats) bounds the group: in Blender 5.0.1 every image texture node holds about 3

@@ -7,11 +7,11 @@ Representation:
   Closest, Non-Color, packed; plus the whitening ``stats_mean`` / ``stats_std``.
 * The PCA mean and basis on a regular ``n x n`` grid in the stereographic
   disc for the light direction and the same grid for the view direction
-  (``trainer.asset.pca_grid_directions``; grid points outside the unit disc
+  (``trainer.core.asset.pca_grid_directions``; grid points outside the unit disc
   are projected onto the horizon). The grid is computed at export time:
-  ``trainer.asset.write_asset`` stores it as the array ``grid`` of
+  ``trainer.core.asset.write_asset`` stores it as the array ``grid`` of
   ``pca_basis.npz`` (``Asset.pca_grid``), because resampling needs scipy
-  (``trainer.interpolate``), which Blender does not ship. :func:`basis_grid`
+  (``trainer.core.interpolate``), which Blender does not ship. :func:`basis_grid`
   uses the stored grid; without one it resamples with scipy where that is
   importable and otherwise raises ``MaterialError`` asking to re-export the
   asset. Stored as one float atlas
@@ -42,7 +42,7 @@ Representation:
   see ``benchmarks/check_eevee_pca.py``), where Cycles interpolates exactly.
   :func:`grid_reference` is the numpy twin of the node group (its
   ``view_bilinear`` as the group's), and at grid directions it equals the numpy
-  PCA reconstruction (``trainer.reconstruct``).
+  PCA reconstruction (``trainer.core.reconstruct``).
 
 Lighting modes (like the OSL shader; see ``osl.generator``): ``key_lights``
 (sun, point, spot and area lights (through the same sample points as the
@@ -65,8 +65,8 @@ import numpy as np
 
 from ..osl import lights as light_model
 from ..osl.generator import CLOSURE_ALBEDO_CAP, CLOSURE_COS_FLOOR
-from ..trainer.asset import compute_pca_grid, pca_grid_size
-from ..trainer.decoder import fade_limits
+from ..trainer.core.asset import compute_pca_grid, pca_grid_size
+from ..trainer.core.decoder import fade_limits
 from . import material_common as common
 from . import node_math, world_capture
 from .pca_grid import (  # noqa: F401 (the numpy twin, also pca_nodes' interface)
@@ -85,7 +85,7 @@ from .pca_grid import (  # noqa: F401 (the numpy twin, also pca_nodes' interface
 
 PCA_KINDS = ("sun", "point", "spot", "area")
 REEXPORT_HINT = ("re-export the asset with the trainer of this version (python -m trainer fit ..., or "
-                 "trainer.asset.write_asset, which stores the PCA grid atlas in pca_basis.npz) to render the "
+                 "trainer.core.asset.write_asset, which stores the PCA grid atlas in pca_basis.npz) to render the "
                  "PCA fallback in Blender")
 
 
@@ -222,7 +222,7 @@ def _build_group(asset, lights, mode, uv_scale, uv_map, rotation, images, atlas_
         return [(i0, nb.math("SUBTRACT", 1.0, frac)), (i1, frac)]
 
     def fade(z, lim):
-        """trainer.decoder.smooth_fade: t = clamp(z / lim, 0, 1), t^2 (3 - 2 t)."""
+        """trainer.core.decoder.smooth_fade: t = clamp(z / lim, 0, 1), t^2 (3 - 2 t)."""
         node = nb.new("ShaderNodeMath", operation="DIVIDE", use_clamp=True)
         nb.feed(node.inputs[0], z)
         node.inputs[1].default_value = float(lim)
@@ -259,10 +259,10 @@ def _build_group(asset, lights, mode, uv_scale, uv_map, rotation, images, atlas_
                 col = read if col is None else nb.vmath("ADD", col, read)
             term = col if j == 0 else nb.vmath("SCALE", col, scale=coeffs[j - 1])
             acc = term if acc is None else nb.vmath("ADD", acc, term)
-        # de-whiten and inverse log, per channel, as trainer.preprocess.inverse_log
+        # de-whiten and inverse log, per channel, as trainer.core.preprocess.inverse_log
         value = node_math.inverse_log(nb, nb.vmath("ADD", nb.vmath("MULTIPLY", acc, stats["std"]), stats["mean"]))
         mask = nb.math("MULTIPLY", nb.math("GREATER_THAN", wi_z, 0.0), nb.math("GREATER_THAN", wo_z, 0.0))
-        # beyond the sampled range, smoothly to 0 at the horizon (trainer.decoder.horizon_fade)
+        # beyond the sampled range, smoothly to 0 at the horizon (trainer.core.decoder.horizon_fade)
         mask = nb.math("MULTIPLY", mask, nb.math("MULTIPLY", fade(wi_z, fade_cos[0]), view_fade))
         value = nb.vmath("SCALE", value, scale=mask)
         f_cos = value if asset.cosine_included else nb.vmath("SCALE", value, scale=nb.math("MAXIMUM", wi_z, 0.0))

@@ -35,8 +35,8 @@ panel read it.
 
 from __future__ import annotations
 
-from ..trainer.architecture import DEFAULT_HOLDOUT
-from ..trainer.architecture import PRESETS as TRAINER_PRESETS
+from ..trainer.core.architecture import DEFAULT_HOLDOUT
+from ..trainer.core.architecture import PRESETS as TRAINER_PRESETS
 
 HOLDOUT = DEFAULT_HOLDOUT   # fit's default validation split, which every preset keeps
 
@@ -54,7 +54,7 @@ MEASURED: dict[str, dict] = {
                  "closure_x_principled": 5.67, "key_x_principled": 15.68},
 }
 
-# The panel's presets: the trainer's (architecture and budgets, trainer/architecture.py: `fit --preset NAME`)
+# The panel's presets: the trainer's (architecture and budgets, trainer/core/architecture.py: `fit --preset NAME`)
 # with their measured figures; ``name`` is what the runner passes to fit.
 PRESETS: dict[str, dict] = {
     name.upper(): {"name": name, "label": p.label, **p.fit_options(), **MEASURED[name.upper()]}
@@ -118,7 +118,7 @@ SUGGEST_PIXELS = (("FAST", 64 * 64), ("BALANCED", 512 * 512))
 
 def screen_pixels(req) -> float:
     """Pixels of the shot that show the material, per frame: the share of the analysis rays that hit it times
-    the render's pixels (a requirements file of trainer.focus: ``hits``, ``scene`` resolution, rays, frames)."""
+    the render's pixels (a requirements file of trainer.core.focus: ``hits``, ``scene`` resolution, rays, frames)."""
     scene = getattr(req, "scene", None) or {}
     rays = int(scene.get("rays_per_side") or 0)
     frames = max(len(scene.get("frames") or [0]), 1)

@@ -33,8 +33,8 @@ import time
 from collections import deque
 from dataclasses import dataclass, field
 
-from ..trainer.errors import NBTFError
-from ..trainer.progress import parse_event
+from ..trainer.core.errors import NBTFError
+from ..trainer.core.progress import parse_event
 
 EXIT_USER_ERROR = 2  # the trainer CLI's exit status for a reported user error
 
@@ -62,7 +62,7 @@ def fit_command(python: str, src: str | os.PathLike, out: str | os.PathLike, pre
     """Argument list of ``python -m trainer fit SRC OUT ...`` for a preset and per-material options.
 
     ``preset``: one of presets.PRESETS (its ``name`` goes to ``fit --preset NAME``: the trainer holds the
-    architecture and the step budgets, trainer/architecture.py), or a dict of ``latent``, ``layers``,
+    architecture and the step budgets, trainer/core/architecture.py), or a dict of ``latent``, ``layers``,
     ``width``, ``lobe_layers``, ``lobe_width``, ``lobe_ramps``, ``max_steps``, ``lobe_steps``, ``holdout``,
     ``max_minutes`` passed one by one. ``options`` may override any of those (passed as options, which
     override the preset) and add ``method`` ("neural" | "pca"), ``crop`` (x, y, w, h), ``focus`` (a
@@ -147,7 +147,7 @@ def resolve_interpreter(python: str) -> str:
 
 
 # -- the protocol -------------------------------------------------------------------------------
-parse_line = parse_event   # the JSON event of a protocol line, or None for human text (trainer/progress.py)
+parse_line = parse_event   # the JSON event of a protocol line, or None for human text (trainer/core/progress.py)
 
 
 def _finite(v) -> float | None:

@@ -1,8 +1,8 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
-"""Scene analysis: what the camera sees of a Neural BTF material -> the requirements (``trainer.focus``).
+"""Scene analysis: what the camera sees of a Neural BTF material -> the requirements (``trainer.core.focus``).
 
 ``analyze_scene(scene, material, objects=None, camera=None, frames=None, rays=64, grid=None, lights=None,
-world_directions=0, shadows=True, margin=2, quantile=0.1) -> trainer.focus.Requirements``
+world_directions=0, shadows=True, margin=2, quantile=0.1) -> trainer.core.focus.Requirements``
 
 Method (docs/focus.md): at each frame, ``rays x rays`` camera rays through the centres of an even grid over the
 camera frame (``Camera.view_frame``: sensor fit, shift and aspect included), ``Scene.ray_cast`` on the evaluated
@@ -40,8 +40,8 @@ import os
 import bpy
 import numpy as np
 
-from ..trainer import focus
-from ..trainer.errors import NBTFError
+from ..trainer.core import focus
+from ..trainer.core.errors import NBTFError
 from . import material as material_mod
 
 DEFAULT_RAYS = 64

@@ -1,6 +1,6 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
 """The scene operators ``nbtf.analyze_scene`` and ``nbtf.train_for_scene`` (thin: the work is in scene_analysis.py,
-trainer/focus.py and, in the trainer process, trainer/focus_fit.py).
+trainer/core/focus.py and, in the trainer process, trainer/fitting/focus_fit.py).
 
 Analyze Scene samples what the active camera sees of the panel's material (at the current frame, or a few
 frames of the scene's range), writes the requirements file ``NAME_SCENE_CAMERA.focus.json`` (+ ``.npz``) next
@@ -18,7 +18,7 @@ import pathlib
 
 import bpy
 
-from ..trainer import focus
+from ..trainer.core import focus
 from . import operators, paths, preferences, presets, properties, runner, scene_analysis, timers
 from .bpy_env import poll_requirements
 

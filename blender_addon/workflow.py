@@ -14,7 +14,7 @@ import pathlib
 
 import bpy
 
-from ..trainer.errors import NBTFError
+from ..trainer.core.errors import NBTFError
 from . import bpy_env, build_notes, library, paths, preferences, properties
 from . import material as material_mod
 from .material_common import MaterialError
@@ -53,8 +53,8 @@ def fail(op, message: str, settings=None) -> set[str]:
 
 def describe_source(path: str) -> dict:
     """Metadata of a BTF source via the trainer's numpy readers; raises the reader's NBTFError."""
+    from ..trainer.core.summary import human_bytes  # noqa: PLC0415
     from ..trainer.formats import detect_format, open_btf  # noqa: PLC0415
-    from ..trainer.summary import human_bytes  # noqa: PLC0415
     fmt = detect_format(path)
     ds = open_btf(path)
     s = ds.sampling
@@ -86,8 +86,8 @@ def synthetic_folder(context) -> str:
 
 def synthetic_source(material: str, folder: str) -> str:
     """A synthetic BTF as a Bonn DFMF file (numpy only, ~1 s), written once and reused."""
+    from ..trainer.core.sampling import parse_spec  # noqa: PLC0415
     from ..trainer.formats import write_btf  # noqa: PLC0415
-    from ..trainer.sampling import parse_spec  # noqa: PLC0415
     from ..trainer.synth import make_synthetic  # noqa: PLC0415
     path = os.path.join(folder, f"synthetic_{material}_{SYNTHETIC_SIZE}.btf")
     if os.path.isfile(path) and _texel_size_of(path) != SYNTHETIC_TEXEL_MM:
@@ -96,7 +96,7 @@ def synthetic_source(material: str, folder: str) -> str:
         os.makedirs(folder, exist_ok=True)
         ds = make_synthetic(material, SYNTHETIC_SIZE, parse_spec(SYNTHETIC_SAMPLING), seed=0,
                             texel_size_mm=SYNTHETIC_TEXEL_MM)
-        write_btf(ds, path, "dfmf")   # atomic (trainer.atomic): a kill never leaves a half sample
+        write_btf(ds, path, "dfmf")   # atomic (trainer.core.atomic): a kill never leaves a half sample
     return path
 
 
@@ -109,7 +109,7 @@ def _texel_size_of(path: str):
 
 
 def read_asset(path: str):
-    from ..trainer.asset import read_asset as _read  # noqa: PLC0415
+    from ..trainer.core.asset import read_asset as _read  # noqa: PLC0415
     return _read(asset_folder(path))
 
 
@@ -138,7 +138,7 @@ def describe_asset_into(settings, path: str):
     settings.asset_summary = f"{asset.method}, k = {k}, {asset.width} x {asset.height} texels"
     if asset.method == "neural":
         settings.asset_summary += ", closures" if asset.lobe_decoder is not None else ", no closures"
-    from ..trainer.asset import summary_line  # noqa: PLC0415
+    from ..trainer.core.asset import summary_line  # noqa: PLC0415
     settings.asset_numbers = summary_line(asset)   # "1.2 MiB stored, 38 x smaller, held-out 31.2 dB"
     if asset.texel_size_mm:
         settings.texel_size_mm = asset.texel_size_mm

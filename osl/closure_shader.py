@@ -1,9 +1,9 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
 """Lobe decoder weights -> the OSL shader of closure mode (pure Python, no bpy).
 
-The shader implements ``trainer.lobes.evaluate`` up to the closures: it runs
+The shader implements ``trainer.core.lobes.evaluate`` up to the closures: it runs
 the lobe decoder once per shading point, applies the head
-(``trainer.lobes.lobe_params``) and returns the closures themselves, which
+(``trainer.core.lobes.lobe_params``) and returns the closures themselves, which
 Cycles evaluates for every light sample, world sample and bounce, with its own
 shadows, MIS, passes and light groups. No light is read: no drivers, no light
 linking, no ``trace``.
@@ -41,9 +41,9 @@ import dataclasses
 import numpy as np
 
 try:  # inside the extension package (Blender) or the test alias package
-    from ..trainer import lobes
+    from ..trainer.core import lobes
 except ImportError:  # `osl` imported as a top-level package (repository root on sys.path)
-    from trainer import lobes
+    from trainer.core import lobes
 
 from .osl_source import (
     COMMON_HELPERS,
@@ -67,7 +67,7 @@ GGX_ETA = 1.5   # unused by Cycles' plain "ggx" reflection (no Fresnel), but the
 class ClosureShaderOptions:
     shader_name: str = "nbtf_closures"
     asset_name: str = ""
-    # cosine of the most grazing sampled view (trainer.decoder.fade_limits): the closures fade to 0 at the
+    # cosine of the most grazing sampled view (trainer.core.decoder.fade_limits): the closures fade to 0 at the
     # view horizon beyond it, where the lobe decoder has seen no data; 0 = no fade
     view_fade: float = 0.0
 
@@ -237,7 +237,7 @@ def generate_closure_shader(dec: lobes.LobeDecoderWeights, options: ClosureShade
         result += tint * microfacet("ggx", mw, tw, ax, ay, {_f(GGX_ETA)}, 0);
     }}""")
     body.append("    }")
-    if options.view_fade > 0.0:   # beyond the sampled views: smoothly to 0 at the horizon (trainer.lobes.evaluate)
+    if options.view_fade > 0.0:   # beyond the sampled views: smoothly to 0 at the horizon (trainer.core.lobes.evaluate)
         body.append(f"    BSDF = nbtf_fade(woz, {_f(options.view_fade)}) * result;")
     else:
         body.append("    BSDF = result;")

@@ -1,8 +1,8 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
 """Decoder weights -> a self-contained OSL shader for a Cycles Script node (pure Python, no bpy).
 
-The shader implements ``trainer.decoder.evaluate`` followed by
-``trainer.preprocess.inverse_log`` (de-whitening with the per-texel
+The shader implements ``trainer.core.decoder.evaluate`` followed by
+``trainer.core.preprocess.inverse_log`` (de-whitening with the per-texel
 statistics), for exactly the lights it is generated for.
 
 Sockets (PascalCase; every parameter has a default and ``help`` metadata):
@@ -51,7 +51,7 @@ Sockets (PascalCase; every parameter has a default and ``help`` metadata):
   of the key light beyond the albedo cap only).
 * ``AmbientStrength`` and ``Albedo`` (key_lights only): the ambient term
   ``AmbientStrength * a * diffuse(n)`` with ``a = clamp(Albedo, 0, 1)``, the
-  texel's arithmetic directional albedo (``trainer.albedo``: the integral of
+  texel's arithmetic directional albedo (``trainer.core.albedo``: the integral of
   f_cos over the light hemisphere, averaged over views, stored at export; the
   material binds the NBTF albedo map).
 * Output ``BSDF`` (closure).
@@ -80,7 +80,7 @@ Modes:
   and no separate ambient term (an ambient emission counted the world twice).
 
 Numerics: directions are normalized with a guard (a zero vector stays zero,
-as ``trainer.decoder.normalize``); the decoder output is de-whitened, NaN
+as ``trainer.core.decoder.normalize``); the decoder output is de-whitened, NaN
 mapped to ``LOG_MIN`` and clamped to ``[LOG_MIN, LOG_MAX]`` before ``exp``
 exactly as ``inverse_log``; zero below the horizon (light or view); the final
 colours are made finite and non-negative before they leave the shader.
@@ -96,9 +96,9 @@ import math
 import numpy as np
 
 try:  # inside the extension package (Blender) or the test alias package
-    from ..trainer.decoder import DecoderWeights
+    from ..trainer.core.decoder import DecoderWeights
 except ImportError:  # `osl` imported as a top-level package (repository root on sys.path)
-    from trainer.decoder import DecoderWeights
+    from trainer.core.decoder import DecoderWeights
 
 from . import lights as light_model
 from .lights import (
@@ -170,7 +170,7 @@ class GeneratorOptions:
     asset_name: str = ""
     shadow_offset: float = 1e-3
     ambient_strength: float = 0.0
-    # cosines below which the response fades to 0 at the horizon (trainer.decoder.horizon_fade):
+    # cosines below which the response fades to 0 at the horizon (trainer.core.decoder.horizon_fade):
     # the asset's most grazing sampled light and view; (0, 0): no fade
     fade_cos: tuple[float, float] = (0.0, 0.0)
 
@@ -222,7 +222,7 @@ def generate_osl(decoder: DecoderWeights, lights: list[LightSpec], options: Gene
         params.append(_param(f"float AmbientStrength = {_f(options.ambient_strength)}",
                              "Weight of the ambient term: Albedo x diffuse, lit by the world and indirect light"))
         params.append(_param("color Albedo = color(0.0)",
-                             "The texel's arithmetic directional albedo (trainer.albedo; the NBTF albedo map)"))
+                             "The texel's arithmetic directional albedo (trainer.core.albedo; the NBTF albedo map)"))
     for i, light in enumerate(lights):
         socks = light_sockets(i, light.kind)
         who = sanitize_text(f"{light.kind} light {light.name}".strip(), 60)

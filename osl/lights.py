@@ -27,7 +27,7 @@ horizon), and a clamp would emit ``C / (4 pi D2_MIN)``, i.e. ``MAX_RADIANCE`` af
 white pixel for a light sitting on the surface. With a radius ``dd >= r^2``: the rule only acts on
 radius 0. (Before, the shader dropped such a light and the node group clamped it.)
 
-``inverse_log`` is ``trainer.preprocess.inverse_log`` (re-exported here); its OSL text is
+``inverse_log`` is ``trainer.core.preprocess.inverse_log`` (re-exported here); its OSL text is
 ``osl.osl_source.INVERSE_LOG`` and its nodes ``blender_addon.node_math.inverse_log``, both written with
 the same ``LOG_*`` constants.
 """
@@ -39,11 +39,11 @@ import math
 import numpy as np
 
 try:  # inside the extension package (Blender) or the test alias package
-    from ..trainer.decoder import normalize
-    from ..trainer.preprocess import inverse_log  # noqa: F401 (re-exported: the one inverse log)
+    from ..trainer.core.decoder import normalize
+    from ..trainer.core.preprocess import inverse_log  # noqa: F401 (re-exported: the one inverse log)
 except ImportError:  # `osl` imported as a top-level package (repository root on sys.path)
-    from trainer.decoder import normalize
-    from trainer.preprocess import inverse_log  # noqa: F401
+    from trainer.core.decoder import normalize
+    from trainer.core.preprocess import inverse_log  # noqa: F401
 
 from .osl_source import _array, _f
 

@@ -12,11 +12,11 @@ import textwrap
 import numpy as np
 
 try:  # inside the extension package (Blender) or the test alias package
-    from ..trainer.decoder import ACTIVATIONS, LEAKY_SLOPE
-    from ..trainer.preprocess import LOG_EPS, LOG_MAX, LOG_MIN
+    from ..trainer.core.decoder import ACTIVATIONS, LEAKY_SLOPE
+    from ..trainer.core.preprocess import LOG_EPS, LOG_MAX, LOG_MIN
 except ImportError:  # `osl` imported as a top-level package (repository root on sys.path)
-    from trainer.decoder import ACTIVATIONS, LEAKY_SLOPE
-    from trainer.preprocess import LOG_EPS, LOG_MAX, LOG_MIN
+    from trainer.core.decoder import ACTIVATIONS, LEAKY_SLOPE
+    from trainer.core.preprocess import LOG_EPS, LOG_MAX, LOG_MIN
 
 
 def sanitize_identifier(name: str, prefix: str = "nbtf") -> str:
@@ -133,7 +133,7 @@ float nbtf_finite(float x, float hi)
     return clamp(x, 0.0, hi);
 }
 
-/* trainer.decoder.smooth_fade: 1 at and above the cosine lim, smoothstep to 0 at the horizon. */
+/* trainer.core.decoder.smooth_fade: 1 at and above the cosine lim, smoothstep to 0 at the horizon. */
 float nbtf_fade(float c, float lim)
 {
     float t = clamp(c / lim, 0.0, 1.0);
@@ -166,13 +166,13 @@ vector nbtf_tangent(vector n, vector tangent, vector dpdu)
 
 
 def decoder_helpers() -> str:
-    """The key-light shader's own helpers: ``trainer.preprocess.inverse_log`` of one de-whitened channel,
+    """The key-light shader's own helpers: ``trainer.core.preprocess.inverse_log`` of one de-whitened channel,
     written with its constants, and a finite colour clamp (after :data:`COMMON_HELPERS`)."""
     return DECODER_HELPERS % {"log_min": _f(LOG_MIN), "log_max": _f(LOG_MAX), "log_eps": _f(LOG_EPS)}
 
 
 DECODER_HELPERS = """
-/* trainer.preprocess.inverse_log of one de-whitened channel: NaN -> LOG_MIN, clamp, exp, minus LOG_EPS, >= 0. */
+/* trainer.core.preprocess.inverse_log of one de-whitened channel: NaN -> LOG_MIN, clamp, exp, minus LOG_EPS, >= 0. */
 float nbtf_inverse_log(float z)
 {
     float v = isnan(z) ? %(log_min)s : z;

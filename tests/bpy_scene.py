@@ -256,9 +256,9 @@ def assert_close(img, ref, rel: float, abs_: float) -> None:
 
 def random_decoder(latent_dim: int, hidden: list[int], activation: str = "relu", seed: int = 0,
                    weight_scale: float = 1.0, cls=None):
-    """A random DecoderWeights (He-like scale), from ``neural_btf.trainer.decoder`` unless ``cls`` is given."""
+    """A random DecoderWeights (He-like scale), from ``neural_btf.trainer.core.decoder`` unless ``cls`` is given."""
     if cls is None:
-        cls = load("trainer.decoder").DecoderWeights
+        cls = load("trainer.core.decoder").DecoderWeights
     rng = np.random.default_rng(seed)
     dims = [latent_dim + 4] + list(hidden) + [3]
     ws = [(weight_scale * rng.normal(0.0, 1.0 / np.sqrt(dims[i]), (dims[i + 1], dims[i]))).astype(np.float32)
@@ -272,9 +272,9 @@ def random_asset(height: int = 8, width: int | None = None, latent_dim: int = 6,
                  uniform: bool = False, texel_size_mm: float | None = None, weight_scale: float = 1.0):
     """A neural ``Asset`` with random decoder, latents and whitening (uniform: the same for every texel)."""
     width = width or height
-    asset_mod = load("trainer.asset")
-    Whitening = load("trainer.preprocess").Whitening
-    AngularSampling = load("trainer.sampling").AngularSampling
+    asset_mod = load("trainer.core.asset")
+    Whitening = load("trainer.core.preprocess").Whitening
+    AngularSampling = load("trainer.core.sampling").AngularSampling
     rng = np.random.default_rng(seed + 1000)
     shape = (1, 1) if uniform else (height, width)
     lat = rng.normal(0.0, 1.0, shape + (latent_dim,)).astype(np.float32)
@@ -285,7 +285,7 @@ def random_asset(height: int = 8, width: int | None = None, latent_dim: int = 6,
         mean = np.broadcast_to(mean, (height, width, 3)).copy()
         std = np.broadcast_to(std, (height, width, 3)).copy()
     # the normal and a light and view at 89 degrees: the decoder stands for a capture of the whole hemisphere
-    # (the key-light modes fade beyond the most grazing sampled direction: trainer.decoder.horizon_fade)
+    # (the key-light modes fade beyond the most grazing sampled direction: trainer.core.decoder.horizon_fade)
     sampling = AngularSampling.explicit_degrees([(0.0, 0.0, 0.0, 0.0), (89.0, 0.0, 89.0, 0.0)])
     dec = random_decoder(latent_dim, list(hidden), activation, seed, weight_scale)
     return asset_mod.Asset(name, "neural", height, width, sampling, cosine_included, texel_size_mm,
@@ -294,8 +294,8 @@ def random_asset(height: int = 8, width: int | None = None, latent_dim: int = 6,
 
 def reference(asset, wi, wo, irradiance) -> np.ndarray:
     """numpy f_cos * E per texel: (H, W, 3). ``wi``/``wo``: (3,) or (H, W, 3) tangent-space; E scalar or (H, W[, 3])."""
-    dec_mod = load("trainer.decoder")
-    pre = load("trainer.preprocess")
+    dec_mod = load("trainer.core.decoder")
+    pre = load("trainer.core.preprocess")
     H, W, k = asset.latents.shape
     wi = np.broadcast_to(np.asarray(wi, dtype=np.float64), (H, W, 3)).reshape(-1, 3)
     wo = np.broadcast_to(np.asarray(wo, dtype=np.float64), (H, W, 3)).reshape(-1, 3)
@@ -329,9 +329,9 @@ def direction(theta_deg: float, phi_deg: float) -> np.ndarray:
 def random_pca_asset(height: int = 8, k: int = 8, seed: int = 0, cosine_included: bool = True,
                      name: str = "pca asset"):
     """A PCA ``Asset`` on a small product sampling with random basis, mean, coefficients and whitening."""
-    asset_mod = load("trainer.asset")
-    Whitening = load("trainer.preprocess").Whitening
-    AngularSampling = load("trainer.sampling").AngularSampling
+    asset_mod = load("trainer.core.asset")
+    Whitening = load("trainer.core.preprocess").Whitening
+    AngularSampling = load("trainer.core.sampling").AngularSampling
     rng = np.random.default_rng(seed + 2000)
     lt = np.radians([0.0, 30.0, 30.0, 30.0, 60.0, 60.0, 60.0, 60.0, 80.0, 80.0, 80.0])
     lp = np.radians([0.0, 0.0, 120.0, 240.0, 45.0, 135.0, 225.0, 315.0, 0.0, 120.0, 240.0])

@@ -9,7 +9,7 @@ import numpy as np
 
 def random_lobe_decoder(lobes_mod, latent_dim: int = 6, hidden=(16, 16), ramps: int = 3, specular: bool = True,
                         activation: str = "relu", seed: int = 0, scale: float = 0.6):
-    """A LobeDecoderWeights of ``lobes_mod`` (``trainer.lobes`` of the package the caller uses)."""
+    """A LobeDecoderWeights of ``lobes_mod`` (``trainer.core.lobes`` of the package the caller uses)."""
     rng = np.random.default_rng(seed)
     layout = lobes_mod.LobeLayout(ramps, specular)
     widths = [latent_dim + 2, *hidden, layout.n_outputs]

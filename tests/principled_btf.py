@@ -182,7 +182,7 @@ def principled_values(sampling, base_colors=((1.0, 1.0, 1.0), (0.0, 0.0, 0.0)), 
                       seed: int = 0, osl: bool = False, workdir=None, **params) -> np.ndarray:
     """f_cos of uniform Principled materials at every configuration: float64 (n_configs, n_colors, 3).
 
-    ``sampling``: a ``trainer.sampling.AngularSampling`` (tangent-space directions);
+    ``sampling``: a ``trainer.core.sampling.AngularSampling`` (tangent-space directions);
     ``base_colors``: linear RGB triples (or greys); ``params``: ``PRINCIPLED_INPUTS`` keywords.
     Light or view at or below the horizon: 0. Resets the bpy scene. ``osl``: render with OSL
     instead of SVM (the same values to 2e-7 relative, measured; SVM is ~6x faster here).
@@ -296,7 +296,7 @@ def capture_principled(out_dir, albedo: np.ndarray, sampling, *, roughness: floa
     float EXR per configuration, ``cosine_included = True``) and returns its path; read it
     with ``trainer.formats.open_btf(out_dir)``. Resets the bpy scene.
     """
-    from trainer.dataset import DatasetInfo, DenseDataset  # noqa: PLC0415
+    from trainer.core.dataset import DatasetInfo, DenseDataset  # noqa: PLC0415
     from trainer.formats.images import write_image_folder  # noqa: PLC0415
 
     params = {"roughness": roughness, "sheen_weight": sheen_weight, "sheen_roughness": sheen_roughness,
@@ -370,7 +370,7 @@ def assign(obj, mat) -> None:
 
 
 if __name__ == "__main__":  # capture speed: python tests/principled_btf.py [SPEC]
-    from trainer.sampling import parse_spec  # noqa: PLC0415
+    from trainer.core.sampling import parse_spec  # noqa: PLC0415
 
     spec = sys.argv[1] if len(sys.argv) > 1 else "ubo2014:every=6"
     smp = parse_spec(spec)

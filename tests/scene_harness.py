@@ -98,7 +98,7 @@ def hdr_pixels(height: int = HDR_SIZE[0], width: int = HDR_SIZE[1]) -> np.ndarra
 
 def make_hdr(path) -> str:
     """Write ``hdr_pixels()`` as a float RGBA EXR at ``path``; returns the path."""
-    from trainer import exr  # noqa: PLC0415
+    from trainer.core import exr  # noqa: PLC0415
 
     exr.write_rgba(path, hdr_pixels())
     return os.fspath(path)

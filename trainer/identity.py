@@ -3,8 +3,8 @@ top-level packages themselves.
 
 Inside Blender the repository root is the extension (``bl_ext.<repo>.neural_btf``) and every module has one
 name. Outside it (the tests, ``python render_cmp.py``), the add-on's relative imports need the root imported
-as a package too, and the same files would then load twice: ``trainer.asset`` and
-``neural_btf.trainer.asset``, two ``Asset`` classes that ``isinstance`` tells apart. ``extension_package``
+as a package too, and the same files would then load twice: ``trainer.core.asset`` and
+``neural_btf.trainer.core.asset``, two ``Asset`` classes that ``isinstance`` tells apart. ``extension_package``
 registers the root as the package ``name`` and aliases ``name.trainer...`` and ``name.osl...`` to the
 top-level modules (imported once, under their own names), so an object made by either side is the same class.
 Pure stdlib.

@@ -28,10 +28,10 @@ def pytest_collection_modifyitems(config, items):
 
 @pytest.fixture(scope="module")
 def mods():
-    """(blender_addon.material, trainer.lobes) of the extension package, for the closure-mode bpy tests."""
+    """(blender_addon.material, trainer.core.lobes) of the extension package, for the closure-mode bpy tests."""
     import bpy_scene as bs
 
-    return bs.load("blender_addon.material"), bs.load("trainer.lobes")
+    return bs.load("blender_addon.material"), bs.load("trainer.core.lobes")
 
 
 @pytest.fixture

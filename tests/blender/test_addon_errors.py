@@ -22,7 +22,7 @@ def build_setup(monkeypatch):
 
 
 def test_the_family():
-    errors = addon_env.submodule("trainer.errors")
+    errors = addon_env.submodule("trainer.core.errors")
     for module, name in (("material_common", "MaterialError"), ("bpy_env", "OSLCompileError"),
                          ("scene_analysis", "AnalysisError"), ("paths", "PathError"), ("library", "LibraryError")):
         assert issubclass(getattr(addon_env.submodule(f"blender_addon.{module}"), name), errors.NBTFError), name

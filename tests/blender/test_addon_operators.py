@@ -85,7 +85,7 @@ def run_timers(material, timeout_s=30.0):
 # -- import_btf ---------------------------------------------------------------------------------
 def test_import_btf_reads_metadata(scene, btf_source, monkeypatch):
     """Import reads the header only (the UI never waits on the texels): no texel value is read."""
-    dataset = addon_env.submodule("trainer.dataset")
+    dataset = addon_env.submodule("trainer.core.dataset")
     formats = addon_env.submodule("trainer.formats")
     formats.open_btf(btf_source)          # every reader's Dataset class is defined (imported) by now
 
@@ -230,7 +230,7 @@ def test_train_success_updates_progress_and_asset(scene, btf_source, neural_asse
     argv = log.read_text().split("\n")
     assert argv[:3] == ["-m", "trainer", "fit"] and argv[3] == str(btf_source)
     assert argv[argv.index("--crop") + 1] == "0,0,4,4" and "--progress-jsonl" in argv
-    # the Balanced preset, by name: the trainer holds its architecture and budgets (trainer/architecture.py)
+    # the Balanced preset, by name: the trainer holds its architecture and budgets (trainer/core/architecture.py)
     assert argv[argv.index("--preset") + 1] == "balanced"
 
 
@@ -252,9 +252,10 @@ def test_cancel_training(scene, btf_source, tmp_path):
     assert not bpy.ops.nbtf.cancel_training.poll()
 
 
-@pytest.mark.skipif("--progress-jsonl" not in (ROOT / "trainer" / "cli_fit.py").read_text(errors="replace")
-                    if (ROOT / "trainer" / "cli_fit.py").exists() else True,
-                    reason="needs `python -m trainer fit --progress-jsonl` (the lead adds it to trainer/cli_fit.py)")
+@pytest.mark.skipif("--progress-jsonl" not in (ROOT / "trainer" / "commands" / "cli_fit.py").read_text(errors="replace")
+                    if (ROOT / "trainer" / "commands" / "cli_fit.py").exists() else True,
+                    reason="needs `python -m trainer fit --progress-jsonl` "
+                           "(the lead adds it to trainer/commands/cli_fit.py)")
 def test_train_with_the_real_trainer(scene, btf_source):
     mat = _imported(scene, btf_source)
     mat.nbtf.preset = "FAST"
@@ -528,7 +529,7 @@ def test_train_refuses_a_bad_crop_or_a_vanished_source(scene, btf_source, tmp_pa
 def test_train_command_line_is_accepted_by_the_real_trainer(scene, btf_source, tmp_path):
     """The operator's `fit` arguments run the real `python -m trainer fit` (PCA, Fast preset, a crop).
 
-    A wrapper drops --progress-jsonl while trainer/cli_fit.py does not know it yet; the runner then
+    A wrapper drops --progress-jsonl while trainer/commands/cli_fit.py does not know it yet; the runner then
     finds the asset at the expected path.
     """
     mat = _imported(scene, btf_source)
@@ -538,7 +539,7 @@ def test_train_command_line_is_accepted_by_the_real_trainer(scene, btf_source, t
     mat.nbtf.crop_x, mat.nbtf.crop_y, mat.nbtf.crop_width, mat.nbtf.crop_height = 2, 2, 6, 6
     addon_env.enable_preferences(trainer_python=fake_interpreter(tmp_path, f"""
         import os, subprocess, sys
-        supported = "--progress-jsonl" in open(os.path.join("trainer", "cli_fit.py")).read()
+        supported = "--progress-jsonl" in open(os.path.join("trainer", "commands", "cli_fit.py")).read()
         args = [a for a in sys.argv[1:] if supported or a != "--progress-jsonl"]
         sys.exit(subprocess.call([{sys.executable!r}, *args]))
     """))

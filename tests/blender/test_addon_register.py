@@ -276,6 +276,8 @@ def test_extension_zip_builds_with_blenders_tool(tmp_path):
     names = zipfile.ZipFile(zips[0]).namelist()
     for required in ("__init__.py", "blender_manifest.toml", "blender_addon/registration.py",
                      "blender_addon/runner.py", "trainer/__init__.py", "trainer/formats/__init__.py",
+                     "trainer/identity.py", "trainer/core/asset.py", "trainer/fitting/pca.py",
+                     "trainer/training/neural.py", "trainer/commands/cli.py", "trainer/synth/ground_truth.py",
                      "blender_addon/trainer_setup.py", "trainer/requirements.txt"):
         assert required in names, required
     assert any(n.startswith("osl/") for n in names)

@@ -1,6 +1,6 @@
 """The add-on's Neural / PCA switch, area-light samples and world directions, through the operators.
 
-A neural asset and a PCA fallback of the same 8 x 8 texels (random, written with trainer.asset, no
+A neural asset and a PCA fallback of the same 8 x 8 texels (random, written with trainer.core.asset, no
 training) on one material: Build Material holds both, and the Representation property flips the
 material's switch (``nbtf_pca`` and the Value node) without a rebuild; a tiny render follows. Every
 refusal is reported and leaves the scene unchanged.
@@ -23,7 +23,7 @@ pytestmark = [pytest.mark.bpy, pytest.mark.skipif(not bs.have_bpy_osl(), reason=
 @pytest.fixture(scope="module")
 def assets(tmp_path_factory):
     """(neural, pca, small pca) asset folders: the first two share the 8 x 8 texel grid."""
-    asset_mod = addon_env.submodule("trainer.asset")
+    asset_mod = addon_env.submodule("trainer.core.asset")
     root = tmp_path_factory.mktemp("switch")
     out = []
     for name, asset in (("switch_neural", bs.random_asset(8, latent_dim=4, hidden=(16,), seed=51,

@@ -1,6 +1,6 @@
 """The ambient of the exact key-light modes (issue 12, item 5).
 
-* key_lights: the ambient diffuse uses each texel's arithmetic directional albedo (``trainer.albedo``),
+* key_lights: the ambient diffuse uses each texel's arithmetic directional albedo (``trainer.core.albedo``),
   not ``pi * exp(mean log)``, a geometric mean far below it for a peaky BTF;
 * key_closure: no ambient emission on top of the key closure, which Cycles already lights with the world
   (it glowed at 0.999 where 0.499 is right);
@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from test_key_light_settings import lambert_neural_asset as lambert_asset  # value = albedo / pi
 
-albedo_mod = bs.load("trainer.albedo")
+albedo_mod = bs.load("trainer.core.albedo")
 
 
 
@@ -33,7 +33,7 @@ def test_a_lambertian_has_its_albedo():
 def test_quadrature_agrees_with_an_independent_monte_carlo_estimate():
     asset = bs.random_asset(4, latent_dim=4, hidden=(16, 16), seed=7)
     rho = albedo_mod.directional_albedo(asset)
-    rec, dec = bs.load("trainer.reconstruct"), bs.load("trainer.decoder")
+    rec, dec = bs.load("trainer.core.reconstruct"), bs.load("trainer.core.decoder")
     rng = np.random.default_rng(0)
     n = 40000
     wi = rng.normal(size=(n, 3))
@@ -51,9 +51,9 @@ def test_quadrature_agrees_with_an_independent_monte_carlo_estimate():
 def test_satin_arithmetic_albedo_against_the_old_geometric_mean():
     """The issue's numbers: on the synthetic satin, the geometric mean of the log values gave (0.44, 0.047,
     0.082) where the albedo is (0.56, 0.27, 0.29)."""
-    synth = bs.load("trainer.synth").make_synthetic("satin", 8, bs.load("trainer.sampling").parse_spec(
+    synth = bs.load("trainer.synth").make_synthetic("satin", 8, bs.load("trainer.core.sampling").parse_spec(
         "ubo2014:every=3"), seed=0)
-    pre = bs.load("trainer.preprocess")
+    pre = bs.load("trainer.core.preprocess")
 
     class Texels:   # the closed-form truth as the model to integrate
         height, width, sampling, cosine_included = synth.height, synth.width, synth.sampling, True
@@ -170,7 +170,7 @@ def test_key_closure_caps_the_albedo_and_emits_the_rest(material, tmp_path):
 
 # -- stored at export ---------------------------------------------------------------------------------------------
 def test_fit_stores_the_albedo_and_the_asset_round_trips_it(tmp_path):
-    asset_mod, cli_fit = bs.load("trainer.asset"), bs.load("trainer.cli_fit")
+    asset_mod, cli_fit = bs.load("trainer.core.asset"), bs.load("trainer.commands.cli_fit")
     asset = bs.random_asset(4, latent_dim=4, hidden=(8,), seed=9)
     assert asset.albedo is None
     assert cli_fit._write_and_report(asset, tmp_path / "a.nbtf", False, None, False) == 0

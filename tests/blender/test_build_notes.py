@@ -58,9 +58,10 @@ def test_build_in_the_factory_scene_reports_the_engine(tmp_path):
     import bpy_scene as bs
     from lobe_assets import with_lobes
 
-    asset = with_lobes(bs.random_asset(8, latent_dim=4, hidden=(8,), seed=3, name="notes"), bs.load("trainer.lobes"),
+    asset = with_lobes(bs.random_asset(8, latent_dim=4, hidden=(8,), seed=3, name="notes"),
+                       bs.load("trainer.core.lobes"),
                        seed=3)
-    path = bs.load("trainer.asset").write_asset(asset, tmp_path / "notes.nbtf")
+    path = bs.load("trainer.core.asset").write_asset(asset, tmp_path / "notes.nbtf")
     bpy.ops.wm.read_factory_settings(use_empty=False)
     addon_env.register()
     addon_env.enable_preferences()

@@ -2,7 +2,7 @@
 
 Scene (tests/bpy_scene.py): 8 x 8 texels on a 2 m plane, an orthographic
 camera, 1 sample, a sun of angle 0, black world, no bounces. A pixel is then
-``E * f_cos(texel, wi, wo)`` with ``f_cos`` from ``trainer.lobes.evaluate``
+``E * f_cos(texel, wi, wo)`` with ``f_cos`` from ``trainer.core.lobes.evaluate``
 (Cycles evaluates the closures; the closure twins are tested on their own in
 test_closure_parity.py). Tolerance 2e-3 relative: float32 OSL and Cycles'
 own float32 closure code against float64 numpy.

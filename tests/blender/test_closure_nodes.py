@@ -2,7 +2,7 @@
 picks its back end by itself.
 
 Scene (tests/bpy_scene.py): 8 x 8 texels on a 2 m plane, an orthographic camera, 1 sample, a sun of angle 0,
-black world, no bounces. Under SVM a pixel is ``E * f_cos`` of ``trainer.closure_tables.reflectance`` (the
+black world, no bounces. Under SVM a pixel is ``E * f_cos`` of ``trainer.core.closure_tables.reflectance`` (the
 tables read bilinearly, Cycles' Diffuse and GGX Glossy closures; their numpy twins are tested against Cycles
 in test_closure_parity.py). Tolerance 2e-3 relative, as for the OSL shader.
 """
@@ -26,7 +26,7 @@ _assert_close = functools.partial(bs.assert_close, rel=REL, abs_=ABS)
 
 @pytest.fixture(scope="module")
 def tables_mod():
-    return bs.load("trainer.closure_tables")
+    return bs.load("trainer.core.closure_tables")
 
 
 def lobe_asset(mods, seed=3, uniform=False, **kw):
@@ -185,7 +185,7 @@ def test_panel_representation_switches_the_closure_material_live(mods, tables_mo
 
     material, _ = mods
     asset = lobe_asset(mods, seed=9)
-    path = bs.load("trainer.asset").write_asset(asset, tmp_path / "ops.nbtf")
+    path = bs.load("trainer.core.asset").write_asset(asset, tmp_path / "ops.nbtf")
     scene, plane, _ = bs.reset_scene(8)
     wi = bs.direction(30.0, 40.0)
     bs.add_sun(scene, wi, strength=1.0)

@@ -1,4 +1,4 @@
-"""Cycles renders of single OSL closures equal their numpy twins (trainer/closures.py).
+"""Cycles renders of single OSL closures equal their numpy twins (trainer/core/closures.py).
 
 Scene (tests/bpy_scene.py): a large plane (ng = +z), an orthographic camera (tilted with
 bs.tilt_camera, view direction ``wo`` constant over the frame), one sun of angle 0 towards
@@ -22,7 +22,7 @@ import bpy_scene as bs
 import numpy as np
 import pytest
 
-from trainer import closures as cl
+from trainer.core import closures as cl
 
 pytestmark = [pytest.mark.bpy, pytest.mark.skipif(not bs.have_bpy_osl(), reason="needs bpy with Cycles OSL")]
 

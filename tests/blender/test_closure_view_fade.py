@@ -1,7 +1,7 @@
 """Closure mode at grazing views (issue 12, item 6: "the extremes, every mode").
 
 Captures stop short of the horizon, yet the material is seen up to 90 degrees. The closure shader and the
-closure node group multiply their closures by ``trainer.decoder.smooth_fade(wo_z, cos of the most grazing
+closure node group multiply their closures by ``trainer.core.decoder.smooth_fade(wo_z, cos of the most grazing
 sampled view)``: 1 inside the sampled range, smoothly 0 at the horizon, as the exact key-light modes do.
 (The light side needs no fade here: Cycles' closures carry the light cosine.) An asset whose views stop at
 60 degrees, seen at 45 (inside: untouched), 75 (inside the fade) and 89.5 degrees (nearly 0), against the
@@ -23,7 +23,7 @@ VIEW_LIMIT_DEG = 60.0
 
 
 def grazing_asset(mods):
-    AngularSampling = bs.load("trainer.sampling").AngularSampling
+    AngularSampling = bs.load("trainer.core.sampling").AngularSampling
     asset = bs.random_asset(8, latent_dim=6, hidden=(16, 16), seed=6, uniform=True)
     asset.sampling = AngularSampling.explicit_degrees([(0.0, 0.0, 0.0, 0.0),
                                                        (89.0, 0.0, VIEW_LIMIT_DEG, 0.0)])
@@ -34,7 +34,7 @@ def grazing_asset(mods):
 @pytest.mark.parametrize("back_end", ["osl", "nodes"])
 def test_closures_fade_to_zero_at_the_view_horizon(mods, tmp_path, theta_o, back_end):
     material, lobes = mods
-    ct = bs.load("trainer.closure_tables")
+    ct = bs.load("trainer.core.closure_tables")
     asset = grazing_asset(mods)
     scene, plane, wo = bs.tilted_view_scene(theta_o, 30.0)
     wi = bs.direction(40.0, 120.0)
@@ -53,7 +53,7 @@ def test_closures_fade_to_zero_at_the_view_horizon(mods, tmp_path, theta_o, back
     else:
         faded = ct.reflectance(asset.closure_tables, wi, wo, texels=np.array([0]), view_fade=limit)[0]
         plain = ct.reflectance(asset.closure_tables, wi, wo, texels=np.array([0]))[0]
-    fade = bs.load("trainer.decoder").smooth_fade(wo[2], limit)
+    fade = bs.load("trainer.core.decoder").smooth_fade(wo[2], limit)
     got = img.reshape(-1, 3).mean(axis=0)
     print(f"\n[{back_end} {theta_o}] fade {fade:.4f}: render {got}, faded twin {faded}, unfaded {plain}")
     if theta_o < 89.0:   # at 89.5 degrees the fade is steep, and Cycles bends the normal: only "nearly 0"

@@ -305,7 +305,7 @@ def test_real_world_scale_from_texel_size(material):
 def test_pca_node_group_matches_numpy(material, pca_nodes, tmp_path, k, mode):
     import bpy
 
-    recon = bs.load("trainer.reconstruct")
+    recon = bs.load("trainer.core.reconstruct")
     asset = bs.random_pca_asset(8, k=k, seed=k)
     scene, plane, _ = bs.reset_scene(8)
     scene.cycles.shading_system = False  # SVM: the fallback must not need OSL
@@ -347,7 +347,7 @@ def test_pca_grid_lookup_between_grid_points(material, pca_nodes, tmp_path):
 
 
 def test_asset_written_and_read_back_renders_like_numpy(material, tmp_path):
-    asset_mod = bs.load("trainer.asset")
+    asset_mod = bs.load("trainer.core.asset")
     written = bs.random_asset(8, latent_dim=6, hidden=(32, 32), seed=22, name="roundtrip_asset")
     path = asset_mod.write_asset(written, tmp_path / "roundtrip_asset.nbtf")
     asset = asset_mod.read_asset(path)

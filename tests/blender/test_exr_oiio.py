@@ -14,7 +14,7 @@ import sys
 import numpy as np
 import pytest
 
-from trainer import exr
+from trainer.core import exr
 
 
 def blender_site_packages() -> str:
@@ -62,7 +62,7 @@ def test_backend_choice_without_openexr_is_oiio(tmp_path):
     # a fresh interpreter where OpenEXR cannot be imported but Blender's site-packages is on the path
     site = blender_site_packages()
     code = (f"import sys; sys.modules['OpenEXR'] = None; sys.path.insert(0, {site!r}); "
-            "from trainer import exr; print(exr.backend())")
+            "from trainer.core import exr; print(exr.backend())")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
                        cwd=os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))),
                        env={k: v for k, v in os.environ.items() if k != "NBTF_EXR_BACKEND"})

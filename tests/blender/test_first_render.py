@@ -19,8 +19,8 @@ def test_factory_cube_is_not_black_in_any_engine_setting(tmp_path):
     from lobe_assets import with_lobes
 
     asset = with_lobes(bs.random_asset(8, latent_dim=6, hidden=(16, 16), seed=3, name="first render"),
-                       bs.load("trainer.lobes"), seed=3, ramps=1)
-    path = bs.load("trainer.asset").write_asset(asset, tmp_path / "first.nbtf")
+                       bs.load("trainer.core.lobes"), seed=3, ramps=1)
+    path = bs.load("trainer.core.asset").write_asset(asset, tmp_path / "first.nbtf")
     r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "check_factory_cube.py"), str(path)],
                        cwd=ROOT, capture_output=True, text=True, timeout=600)
     print(r.stdout[-1500:])

@@ -2,7 +2,7 @@
 
 Captures stop short of the horizon (UBO2014 at 75 degrees), so a decoder or a PCA basis evaluated at 89.9
 degrees extrapolates (f_cos 0.0065 at the top view and 0.94 at an 85-degree view measured before, where the
-truth is about 2e-7 and 0). ``trainer.decoder.horizon_fade`` multiplies f_cos by a smoothstep in the light's
+truth is about 2e-7 and 0). ``trainer.core.decoder.horizon_fade`` multiplies f_cos by a smoothstep in the light's
 and the view's cosine from the most grazing sampled direction down to 0; the OSL emission shader and the
 PCA group apply it (their parity tests compare with references that include it).
 """
@@ -15,7 +15,7 @@ import bpy_scene as bs
 import numpy as np
 import pytest
 
-from trainer import decoder as dec_mod
+from trainer.core import decoder as dec_mod
 
 pytestmark = [pytest.mark.bpy, pytest.mark.skipif(not bs.have_bpy_osl(), reason="needs bpy with Cycles OSL")]
 
@@ -33,7 +33,7 @@ def _ubo_like(asset_kind: str, uniform: bool = False):
     """A neural asset whose sampling stops at 75 degrees (light and view), or a PCA one (80 and 60)."""
     if asset_kind == "neural":
         asset = bs.random_asset(8, latent_dim=6, hidden=(32, 32), seed=21, uniform=uniform)
-        asset.sampling = bs.load("trainer.sampling").AngularSampling.explicit_degrees(
+        asset.sampling = bs.load("trainer.core.sampling").AngularSampling.explicit_degrees(
             [(0.0, 0.0, 0.0, 0.0), (75.0, 0.0, 75.0, 90.0)])
         return asset
     return bs.random_pca_asset(8, k=4, seed=21)    # lights up to 80 degrees, views up to 60

@@ -27,7 +27,7 @@ KEY_CASES = ("sun_exposure", "temperature", "area_unnormalized", "hidden_light",
 
 
 def lambert_neural_asset(albedo=ALBEDO, size: int = 8):
-    eps = bs.load("trainer.preprocess").LOG_EPS
+    eps = bs.load("trainer.core.preprocess").LOG_EPS
     asset = bs.random_asset(size, latent_dim=4, hidden=(8,), seed=5, uniform=True, cosine_included=False)
     asset.whitening.mean[...] = np.log(np.asarray(albedo) / math.pi + eps)
     asset.whitening.std[...] = 1.0

@@ -31,8 +31,8 @@ def asset_dir(tmp_path_factory):
     """A closure-capable neural asset folder (random decoder and lobes, 100 mm texels) and a PCA twin."""
     base = tmp_path_factory.mktemp("adapt_asset")
     asset = with_lobes(bs.random_asset(8, latent_dim=6, hidden=(16, 16), seed=5, name="tweed",
-                                       texel_size_mm=TEXEL_MM), bs.load("trainer.lobes"), seed=5, ramps=1)
-    write = bs.load("trainer.asset").write_asset
+                                       texel_size_mm=TEXEL_MM), bs.load("trainer.core.lobes"), seed=5, ramps=1)
+    write = bs.load("trainer.core.asset").write_asset
     pca = bs.random_pca_asset(8, k=4, seed=2)
     pca.name, pca.texel_size_mm = "tweed pca", TEXEL_MM
     return write(asset, base / "tweed.nbtf"), write(pca, base / "tweed_pca.nbtf")
@@ -246,7 +246,7 @@ def test_preview_is_a_rendered_shader_ball(asset_dir, library_dir):
 @pytest.mark.parametrize("kind", ["closure", "emission", "pca", "both"])
 def test_tile_size_changes_the_mapping_at_once(asset_dir, kind):
     material = addon_env.submodule("blender_addon.material")
-    read = addon_env.submodule("trainer.asset").read_asset
+    read = addon_env.submodule("trainer.core.asset").read_asset
     addon_env.register()
     scene, plane, _cam = bs.reset_scene(resolution=8)
     sun = bs.add_sun(scene, (0.5, 0.0, 0.866), strength=2.0)
@@ -272,7 +272,7 @@ def test_tile_size_changes_the_mapping_at_once(asset_dir, kind):
 
 def test_tile_size_changes_the_render_like_a_build_at_that_size(asset_dir, tmp_path):
     material = addon_env.submodule("blender_addon.material")
-    read = addon_env.submodule("trainer.asset").read_asset
+    read = addon_env.submodule("trainer.core.asset").read_asset
     addon_env.register()
     scene, plane, _cam = bs.reset_scene(resolution=16)
     bs.add_sun(scene, (0.5, 0.0, 0.866), strength=2.0)

@@ -115,7 +115,7 @@ def test_a_closure_rebuild_releases_the_users_collection_too(material):
     sun = bs.add_sun(scene, (0.0, 0.0, 1.0))
     users = bpy.data.collections.new("My receivers")
     sun.light_linking.receiver_collection = users
-    asset = with_lobes(bs.random_asset(8, latent_dim=4, hidden=(8,), seed=3), bs.load("trainer.lobes"), seed=3)
+    asset = with_lobes(bs.random_asset(8, latent_dim=4, hidden=(8,), seed=3), bs.load("trainer.core.lobes"), seed=3)
     material.build_material(asset, plane, mode="key_lights")
     assert excluded(sun, plane)
     material.build_material(asset, plane, mode=material.CLOSURE_MODE)

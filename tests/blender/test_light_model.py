@@ -93,7 +93,7 @@ def test_osl_text_and_node_group_take_the_model_constants():
         assert osl_source._f(value) in src
     assert f"float da[{lights.SPOT_RADIUS_SAMPLES ** 2}]" in src
     gen = osl_source.decoder_helpers()
-    assert osl_source._f(bs.load("trainer.preprocess").LOG_EPS) in gen
+    assert osl_source._f(bs.load("trainer.core.preprocess").LOG_EPS) in gen
 
 
 # -- OSL: the helper source, compiled on its own ----------------------------------------------------
@@ -133,7 +133,7 @@ def test_light_helpers_compile_with_cycles_oslc():
 
 def _lambert_assets(size: int = 8):
     """A neural and a PCA asset of the same Lambertian BTF, f = ALBEDO / pi, the cosine not included."""
-    pre, asset_mod = bs.load("trainer.preprocess"), bs.load("trainer.asset")
+    pre, asset_mod = bs.load("trainer.core.preprocess"), bs.load("trainer.core.asset")
     neural = bs.random_asset(size, latent_dim=4, hidden=(8,), seed=5, uniform=True, cosine_included=False,
                              name="lambert neural")
     mean = np.broadcast_to(np.log(ALBEDO / math.pi + pre.LOG_EPS), (size, size, 3)).astype(np.float32)

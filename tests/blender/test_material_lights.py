@@ -54,8 +54,8 @@ def _area_irradiance(light, samples, texels):
 
 def _diffuse_like_asset(albedo=0.6):
     """A neural asset whose BTF is Lambertian: zero decoder, cosine not included, value = albedo / pi."""
-    pre = bs.load("trainer.preprocess")
-    dec_mod = bs.load("trainer.decoder")
+    pre = bs.load("trainer.core.preprocess")
+    dec_mod = bs.load("trainer.core.decoder")
     asset = bs.random_asset(8, latent_dim=4, hidden=(16,), seed=40, cosine_included=False, uniform=True)
     dec = asset.decoder
     asset.decoder = dec_mod.DecoderWeights(dec.latent_dim, [np.zeros_like(w) for w in dec.weights],

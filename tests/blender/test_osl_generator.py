@@ -10,7 +10,7 @@ import pytest
 
 from osl import generator, lights, osl_source, world
 from osl.generator import GeneratorOptions, LightSpec, generate_osl
-from trainer.decoder import DecoderWeights
+from trainer.core.decoder import DecoderWeights
 
 ARCHS = [(8, (32, 32), "relu"), (8, (64, 64, 64), "leaky_relu"), (8, (106, 106, 106, 106), "tanh"),
          (3, (16,), "relu"), (13, (32, 32), "tanh")]

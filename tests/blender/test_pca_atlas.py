@@ -17,7 +17,7 @@ TESTS = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))   # the help
 
 
 def _asset_mod():
-    return bs.load("trainer.asset")
+    return bs.load("trainer.core.asset")
 
 
 def _write_pca(tmp_path, name="atlas", seed=60, k=5):
@@ -56,7 +56,7 @@ def test_write_asset_stores_the_grid_and_read_asset_loads_it(tmp_path):
     np.testing.assert_array_equal(back.pca_grid, want)
     np.testing.assert_array_equal(asset.pca_grid, want)  # the written asset carries it too
     # the grid is the interpolated PCA mean and basis at the grid directions
-    recon = bs.load("trainer.reconstruct")
+    recon = bs.load("trainer.core.reconstruct")
     dirs = asset_mod.pca_grid_directions(n)
     mean, basis = recon.pca_at_directions(asset, dirs[[40]], dirs[[12]])
     np.testing.assert_allclose(want[0, 40, 12], mean[0], rtol=1e-6, atol=1e-7)
@@ -71,8 +71,8 @@ def test_the_writer_computes_nothing_and_the_fit_computes_the_grid(tmp_path):
     assert asset.pca_grid is None
     back = asset_mod.read_asset(path)
     assert back.pca_grid is None and back.manifest["files"]["pca_basis"]["arrays"] == ["basis", "mean"]
-    dataset = bs.load("trainer.dataset")
-    cli_fit = bs.load("trainer.cli_fit")
+    dataset = bs.load("trainer.core.dataset")
+    cli_fit = bs.load("trainer.commands.cli_fit")
     rng = np.random.default_rng(65)
     values = rng.uniform(0.1, 1.0, (4, 4, asset.sampling.n_configs, 3)).astype(np.float32)
     ds = dataset.DenseDataset(values, asset.sampling, dataset.DatasetInfo(source="test", cosine_included=True))
@@ -143,7 +143,7 @@ _CHILD = textwrap.dedent("""
         raise SystemExit("scipy still importable")
     except ImportError:
         pass
-    asset_mod = bs.load("trainer.asset")
+    asset_mod = bs.load("trainer.core.asset")
     material = bs.load("blender_addon.material")
     result = {{}}
     scene, plane, _ = bs.reset_scene(8)

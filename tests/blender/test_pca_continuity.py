@@ -36,7 +36,7 @@ A, B, M = 0.3, -0.3, math.log(0.25)
 
 def _smooth_asset(pca_nodes, n: int = 9):
     """k = 1, uniform texels; the stored grid: log f = M + A s_x + B s_x^2 of the light grid direction."""
-    dec = bs.load("trainer.decoder")
+    dec = bs.load("trainer.core.decoder")
     asset = bs.random_pca_asset(8, k=1, seed=90, cosine_included=False, name="smooth pca")
     asset.pca_coeffs[:] = 1.0
     asset.whitening.mean[:] = M

@@ -71,7 +71,7 @@ def test_spot_is_accepted_by_the_fallback(material, pca_nodes):
 
 @pytest.mark.parametrize("blend,mode", [(0.5, "key_lights"), (0.0, "key_lights"), (0.3, "key_closure")])
 def test_pca_spot_matches_numpy(material, pca_nodes, tmp_path, blend, mode):
-    recon = bs.load("trainer.reconstruct")
+    recon = bs.load("trainer.core.reconstruct")
     asset = bs.random_pca_asset(8, k=4, seed=71)
     scene, plane, _ = bs.reset_scene(8)
     scene.cycles.shading_system = False  # SVM: the fallback must not need OSL
@@ -110,7 +110,7 @@ def test_pca_spot_matches_numpy(material, pca_nodes, tmp_path, blend, mode):
         assert np.any((atten > 0) & (atten < 1))
     assert np.any(ref[atten > 0] > 0)
     _assert_close(img, ref)
-    # the node group is the numpy PCA reconstruction (in whitened log space, trainer.reconstruct.whitened)
+    # the node group is the numpy PCA reconstruction (in whitened log space, trainer.core.reconstruct.whitened)
     # at the four grid light directions around the direction to the light, blended bilinearly, then inverted
     # (WO_TOP is a grid direction: the view lookup is exact)
     _, n = pca_nodes.basis_grid(asset)

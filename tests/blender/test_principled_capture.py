@@ -45,7 +45,7 @@ def sh():
 
 
 def _sampling(rows):
-    from trainer.sampling import AngularSampling  # noqa: PLC0415
+    from trainer.core.sampling import AngularSampling  # noqa: PLC0415
 
     return AngularSampling.explicit_degrees(rows)
 
@@ -81,7 +81,7 @@ def test_capture_equals_single_plane_renders(pb, tmp_path):
 
 
 def test_principled_is_linear_in_base_colour(pb):
-    from trainer.sampling import parse_spec  # noqa: PLC0415
+    from trainer.core.sampling import parse_spec  # noqa: PLC0415
 
     smp = parse_spec("grid:7,6")
     for params in ({"roughness": 0.5}, PARAMS):
@@ -107,8 +107,8 @@ def test_below_horizon_is_zero(pb, tmp_path):
 
 
 def test_image_folder_round_trip(pb, tmp_path):
+    from trainer.core.sampling import parse_spec  # noqa: PLC0415
     from trainer.formats import open_btf  # noqa: PLC0415
-    from trainer.sampling import parse_spec  # noqa: PLC0415
 
     rng = np.random.default_rng(5)
     albedo = rng.uniform(0.0, 1.0, (4, 5, 3))

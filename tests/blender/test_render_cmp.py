@@ -204,13 +204,13 @@ def prefill_default_cache(cache: pathlib.Path, argv: list[str]) -> list[pathlib.
     folder = cache / rc.source_identity(rc.load_source(None))["folder"]
     size = rc.DEFAULT_SOURCE["size"]
     made = {"neural": with_lobes(bs.random_asset(size, latent_dim=args.fit_latent, hidden=(16, 16), seed=5),
-                                 bs.load("trainer.lobes"), seed=5),
+                                 bs.load("trainer.core.lobes"), seed=5),
             "pca": bs.random_pca_asset(size, k=args.fit_latent, seed=5)}
     paths = []
     for spec in rc.fit_specs(args, list(rc.METHODS)):
         path = folder / spec["folder"] / f"{spec['label']}.nbtf"
         path.parent.mkdir(parents=True)
-        bs.load("trainer.asset").write_asset(made[spec["kind"]], path)
+        bs.load("trainer.core.asset").write_asset(made[spec["kind"]], path)
         paths.append(path)
     return paths
 
@@ -255,7 +255,7 @@ def test_first_use_fits_are_cached_and_a_changed_source_refits(small, tmp_path):
     r = cmp()
     assert r.returncode == 0, r.stderr[-3000:]
     assert "[fit 1/2] fitting pca8" in r.stderr and "[fit 2/2] fitting neural8" in r.stderr
-    # the trainer's own lines and its progress events (trainer.demo.format_progress) stream through
+    # the trainer's own lines and its progress events (trainer.commands.demo.format_progress) stream through
     assert "trainer fit" in r.stderr and "step 2/2, PSNR" in r.stderr, r.stderr[-3000:]
     rep = json.loads((tmp_path / "out" / "report.json").read_text())
     assert rep["modes"] == ALL_MODES and all(x["status"] == "done" for x in rep["renders"]), rep["renders"]

@@ -28,7 +28,7 @@ def sa():
 
 @pytest.fixture(scope="module")
 def focus():
-    return bs.load("trainer.focus")
+    return bs.load("trainer.core.focus")
 
 
 def _scene(resolution=32, scale=(1.0, 1.0), rotation=0.0):

@@ -3,7 +3,7 @@
 The closure-mode issue's scene test: a BTF captured from a Cycles Principled
 BSDF (roughness 0.4, sheen 0.5, an 8 x 8 base-colour texture of distinct
 colours; tests/principled_btf.py) is fitted by the trainer
-(``trainer.cli_fit.fit_asset``: the paper's decoder, then the lobe decoder on
+(``trainer.commands.cli_fit.fit_asset``: the paper's decoder, then the lobe decoder on
 its latents), written with ``write_asset``, loaded and built through the
 add-on's operators (``nbtf.load_asset``, ``nbtf.build_material``, default
 settings: closure mode) on the UV sphere of tests/scene_harness.py, and
@@ -97,10 +97,10 @@ def fit_principled_asset(workdir, *, size: int, spec: str, texel_size_mm: float,
     """
     import principled_btf as pb  # noqa: PLC0415
 
-    from trainer.asset import write_asset  # noqa: PLC0415
-    from trainer.cli_fit import FitOptions, fit_asset  # noqa: PLC0415
+    from trainer.commands.cli_fit import FitOptions, fit_asset  # noqa: PLC0415
+    from trainer.core.asset import write_asset  # noqa: PLC0415
+    from trainer.core.sampling import parse_spec  # noqa: PLC0415
     from trainer.formats import open_btf  # noqa: PLC0415
-    from trainer.sampling import parse_spec  # noqa: PLC0415
 
     principled = dict(PRINCIPLED if principled is None else principled)
     workdir = os.fspath(workdir)

@@ -577,7 +577,7 @@ def test_a_training_that_fails_for_want_of_torch_points_to_set_up_trainer():
     addon_env.register()
     runner, timers = addon_env.submodule("blender_addon.runner"), addon_env.submodule("blender_addon.timers")
     mat = bpy.data.materials.new("no torch")
-    st = runner.RunnerState(state=runner.FAILED, error="--method neural needs torch and trainer.neural: "
+    st = runner.RunnerState(state=runner.FAILED, error="--method neural needs torch and trainer.training.neural: "
                                                        "No module named 'torch'")
     timers.apply_state(mat.nbtf, st)
     assert mat.nbtf.status_level == "ERROR" and "No module named 'torch'" in mat.nbtf.status

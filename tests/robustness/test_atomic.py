@@ -1,4 +1,4 @@
-"""trainer.atomic: a write that fails or is killed (SIGKILL) leaves the old file or folder, never a half one."""
+"""trainer.core.atomic: a write that fails or is killed (SIGKILL) leaves the old file or folder, never a half one."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import time
 
 import pytest
 
-from trainer import atomic
+from trainer.core import atomic
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 SIZE = 4 << 20   # bytes per version of the big file
@@ -103,7 +103,7 @@ def test_a_stale_temporary_is_removed_a_fresh_one_kept(tmp_path):
 _FILE_CHILD = textwrap.dedent("""
     import sys
     sys.path.insert(0, {root!r})
-    from trainer import atomic
+    from trainer.core import atomic
     i = 0
     while True:
         with atomic.atomic_file({path!r}) as f:
@@ -118,7 +118,7 @@ _FILE_CHILD = textwrap.dedent("""
 _DIR_CHILD = textwrap.dedent("""
     import sys
     sys.path.insert(0, {root!r})
-    from trainer import atomic
+    from trainer.core import atomic
     i = 0
     while True:
         with atomic.atomic_dir({path!r}, overwrite=True, is_complete=lambda d: (d / "done").is_file()) as tmp:

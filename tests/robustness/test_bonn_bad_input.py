@@ -9,10 +9,10 @@ import tracemalloc
 import numpy as np
 import pytest
 
-from trainer.dataset import DenseDataset
-from trainer.errors import BTFFormatError
+from trainer.core.dataset import DenseDataset
+from trainer.core.errors import BTFFormatError
+from trainer.core.sampling import AngularSampling
 from trainer.formats.bonn import read_bonn, write_bdi, write_dfmf
-from trainer.sampling import AngularSampling
 
 U32_MAX = 0xFFFFFFFF
 

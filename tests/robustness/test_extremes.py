@@ -1,7 +1,7 @@
 """Numerical extremes: grazing and below-horizon directions, degenerate texels, half-float latent limits,
 decoders of width 2 and 512, through every evaluation path.
 
-Paths: the numpy reference (``trainer.reconstruct``: neural and PCA), the torch module (``trainer.models``
+Paths: the numpy reference (``trainer.core.reconstruct``: neural and PCA), the torch module (``trainer.training.models``
 ``Decoder.decode``, then the same de-whitening and horizon mask), the OSL decoder rendered by Cycles and
 the PCA node group rendered by Cycles (SVM). Every path must return finite, non-negative values, exactly
 0 when light or view is below the horizon (z < 0; theta = 90 degrees computed as cos(pi/2) = 6e-17 > 0
@@ -30,12 +30,12 @@ import os
 import numpy as np
 import pytest
 
-from trainer.asset import Asset, read_asset, write_asset
-from trainer.dataset import DatasetInfo, DenseDataset
-from trainer.decoder import DecoderWeights, evaluate, horizon_mask
-from trainer.preprocess import LOG_MAX, Whitening
-from trainer.reconstruct import reconstruct
-from trainer.sampling import parse_spec
+from trainer.core.asset import Asset, read_asset, write_asset
+from trainer.core.dataset import DatasetInfo, DenseDataset
+from trainer.core.decoder import DecoderWeights, evaluate, horizon_mask
+from trainer.core.preprocess import LOG_MAX, Whitening
+from trainer.core.reconstruct import reconstruct
+from trainer.core.sampling import parse_spec
 
 THETAS = (0.0, 45.0, 80.0, 89.0, 89.99, 90.0, 90.01, 180.0)
 HALF_MAX = 65504.0
@@ -109,9 +109,9 @@ def check_values(x: np.ndarray, wi: np.ndarray, wo: np.ndarray, what: str) -> No
 
 
 def torch_path(asset: Asset, ty, tx, wi, wo) -> tuple[np.ndarray, np.ndarray]:
-    """(whitened output, linear value) from trainer.models.Decoder (float32) + numpy de-whitening and mask."""
+    """(whitened output, linear value) from trainer.training.models.Decoder (float32) + numpy de-whitening and mask."""
     torch = pytest.importorskip("torch")
-    from trainer.models import Decoder
+    from trainer.training.models import Decoder
     mod = Decoder.from_weights(asset.decoder)
     with torch.no_grad():
         y = mod.decode(torch.as_tensor(asset.latents[ty, tx]), torch.as_tensor(wi, dtype=torch.float32),
@@ -283,7 +283,7 @@ def test_degenerate_texels_through_fit_and_reconstruction(tmp_path, method):
     if method == "neural":
         torch = pytest.importorskip("torch")
         threads = torch.get_num_threads()
-    from trainer.cli_fit import FitOptions, fit_asset
+    from trainer.commands.cli_fit import FitOptions, fit_asset
     ds, rows = degenerate_dataset()
     opts = FitOptions(latent=2, layers=1, width=8, seed=0, quiet=True, max_minutes=1.0,
                       neural={"max_steps": 40, "batch_size": 256, "progress": False, "threads": 1})
@@ -304,7 +304,7 @@ def test_degenerate_texels_through_fit_and_reconstruction(tmp_path, method):
 
 def test_all_black_and_all_saturated_sources():
     """A source that is entirely one value: PCA of an all-zero whitened matrix, and a decoder fit to zeros."""
-    from trainer.cli_fit import FitOptions, fit_asset
+    from trainer.commands.cli_fit import FitOptions, fit_asset
     s = parse_spec("grid:3,2")
     for v in (0.0, 1e4, 1e-8):
         ds = DenseDataset(np.full((2, 2, s.n_configs, 3), v, np.float32), s, DatasetInfo(cosine_included=True))

@@ -35,8 +35,8 @@ RESUME_ATOL = 1e-5
 
 def run_fit(src, out, ck, seed: int, steps: int) -> dict:
     """The fit under test: the CLI's ``fit_asset`` + ``write_asset`` with a step budget and frequent checkpoints."""
-    from trainer.asset import write_asset
-    from trainer.cli_fit import FitOptions, fit_asset
+    from trainer.commands.cli_fit import FitOptions, fit_asset
+    from trainer.core.asset import write_asset
     from trainer.formats import open_btf
     opts = FitOptions(latent=4, layers=2, width=24, seed=seed, checkpoint=str(ck), quiet=True, max_minutes=60.0,
                       neural={"max_steps": steps, "checkpoint_every_s": 0.25, "progress": False, "threads": 1,
@@ -61,9 +61,9 @@ def env() -> dict:
 
 def make_source(folder: pathlib.Path, h: int = 6, w: int = 6, seed: int = 0) -> pathlib.Path:
     """A tiny image-folder BTF (EXR) with a smooth, learnable signal."""
-    from trainer.dataset import DatasetInfo, DenseDataset
+    from trainer.core.dataset import DatasetInfo, DenseDataset
+    from trainer.core.sampling import parse_spec
     from trainer.formats import write_btf
-    from trainer.sampling import parse_spec
     s = parse_spec("grid:4,3")
     rng = np.random.default_rng(seed)
     alb = rng.uniform(0.1, 0.8, (h, w, 1, 3))
@@ -156,7 +156,7 @@ def _checkpoint_step(ck) -> int | None:
 
 
 def compare_assets(a_path, b_path) -> dict:
-    from trainer.asset import read_asset
+    from trainer.core.asset import read_asset
     a, b = read_asset(a_path), read_asset(b_path)
     d_lat = float(np.max(np.abs(a.latents - b.latents)))
     d_w = max(float(np.max(np.abs(wa - wb))) for wa, wb in zip(a.decoder.weights + a.decoder.biases,
@@ -194,9 +194,9 @@ def test_cli_fit_with_checkpoint_resumes(tmp_path, source):
     """The real CLI resumes from a checkpoint: one is made here with the CLI's own defaults (only
     max_steps differs, which a resume may change), then ``fit --checkpoint`` continues from it."""
     torch = pytest.importorskip("torch")
-    from trainer.cli_fit import FitOptions, fit_asset
+    from trainer.commands.cli_fit import FitOptions, fit_asset
     from trainer.formats import open_btf
-    from trainer.neural import NeuralConfig
+    from trainer.training.neural import NeuralConfig
     ck = tmp_path / "cli.ckpt"
     before = torch.get_num_threads()
     try:
@@ -212,7 +212,7 @@ def test_cli_fit_with_checkpoint_resumes(tmp_path, source):
     assert NeuralConfig().max_minutes > 0
     r = subprocess.run(cmd, capture_output=True, text=True, env=env(), cwd=ROOT, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
-    from trainer.asset import read_asset
+    from trainer.core.asset import read_asset
     fit = read_asset(tmp_path / "b.nbtf").manifest["training"]["fit"]
     assert fit["resumed"] is True and fit["steps"] >= 5
 
@@ -220,10 +220,10 @@ def test_cli_fit_with_checkpoint_resumes(tmp_path, source):
 # -- kill -9 during write_asset -------------------------------------------------------------------------
 WRITE_DRIVER = r'''
 import sys, numpy as np
-from trainer.asset import Asset, write_asset
-from trainer.decoder import DecoderWeights
-from trainer.preprocess import Whitening
-from trainer.sampling import parse_spec
+from trainer.core.asset import Asset, write_asset
+from trainer.core.decoder import DecoderWeights
+from trainer.core.preprocess import Whitening
+from trainer.core.sampling import parse_spec
 dest, size, seed, overwrite = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), sys.argv[4] == "1"
 rng = np.random.default_rng(seed)
 k = 12
@@ -260,8 +260,8 @@ def kill_during_write(tmp: pathlib.Path, n: int, size: int, rng, overwrite: bool
     * a kill leaves at most one new ``.NAME.tmp-*`` folder, a write that finished leaves none, and
       nothing else appears beside the destination.
     """
-    from trainer.asset import read_asset, recover_leftovers
-    from trainer.errors import AssetError
+    from trainer.core.asset import read_asset, recover_leftovers
+    from trainer.core.errors import AssetError
     driver = tmp / "write_driver.py"
     driver.write_text(WRITE_DRIVER)
     dest = tmp / "big.nbtf"
@@ -353,8 +353,8 @@ def kill_during_write(tmp: pathlib.Path, n: int, size: int, rng, overwrite: bool
 
 def _check_cleanup(tmp: pathlib.Path, monkeypatch, overwrite: bool) -> None:
     """What the kills left, the next write's ``recover_leftovers`` removes once it is stale; the asset stays."""
-    import trainer.asset as asset_mod
-    import trainer.asset_io as asset_io
+    import trainer.core.asset as asset_mod
+    import trainer.core.asset_io as asset_io
     monkeypatch.setattr(asset_io, "STALE_TMP_SECONDS", -1.0)   # every temp folder counts as stale now
     asset_mod.recover_leftovers(tmp / "big.nbtf")
     assert not _leftovers(tmp, "tmp") and not _leftovers(tmp, "old")

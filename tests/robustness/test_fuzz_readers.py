@@ -30,11 +30,11 @@ import zipfile
 import numpy as np
 import pytest
 
-from trainer.dataset import DenseDataset
-from trainer.errors import AssetError, BTFFormatError
+from trainer.core.dataset import DenseDataset
+from trainer.core.errors import AssetError, BTFFormatError
+from trainer.core.sampling import AngularSampling
 from trainer.formats import open_btf
 from trainer.formats.bonn import write_bdi, write_dfmf
-from trainer.sampling import AngularSampling
 
 TIME_BOUND_S = 2.0
 MEMORY_BOUND = 64 * 2 ** 20
@@ -96,7 +96,7 @@ def image_folder_files() -> dict[str, bytes]:
     """btf.json + two 3 x 2 EXR images, as {relative name: bytes}."""
     import tempfile
 
-    from trainer import exr
+    from trainer.core import exr
     files = {}
     samples = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -128,10 +128,10 @@ def asset_files() -> dict[str, bytes]:
     """A tiny neural asset folder (k = 5: two latent EXRs, whitening EXRs, decoder.npz, manifest.json)."""
     import tempfile
 
-    from trainer.asset import Asset, write_asset
-    from trainer.decoder import DecoderWeights
-    from trainer.preprocess import Whitening
-    from trainer.sampling import parse_spec
+    from trainer.core.asset import Asset, write_asset
+    from trainer.core.decoder import DecoderWeights
+    from trainer.core.preprocess import Whitening
+    from trainer.core.sampling import parse_spec
     rng = np.random.default_rng(9)
     k = 5
     ws = [rng.normal(0, 0.3, (8, k + 4)).astype(np.float32), rng.normal(0, 0.3, (3, 8)).astype(np.float32)]
@@ -226,8 +226,8 @@ def exercise(path) -> None:
     """Open and read: the whole tensor if small, else corner texels and random values. An asset folder
     (``*.nbtf``): read_asset, then reconstruct a few values (finite, >= 0)."""
     if str(path).endswith(".nbtf"):
-        from trainer.asset import read_asset
-        from trainer.reconstruct import reconstruct
+        from trainer.core.asset import read_asset
+        from trainer.core.reconstruct import reconstruct
         a = read_asset(path)
         rng = np.random.default_rng(0)
         d = rng.normal(0, 1, (8, 3))
@@ -242,7 +242,7 @@ def exercise(path) -> None:
         if not np.all(np.isfinite(a)):
             # Readers are lazy and may pass stored NaN/Inf on (BDI half floats, overflowing factor products);
             # the pipeline's contract is that prepare() refuses them with a BTFFormatError (or --sanitize).
-            from trainer.prepare import prepare
+            from trainer.fitting.prepare import prepare
             try:
                 prepare(ds, np.arange(ds.n_configs))
             except BTFFormatError:
@@ -548,7 +548,7 @@ def _asset_with(folder: pathlib.Path, files: dict, name: str, data) -> pathlib.P
 
 
 def test_corrupt_npz_stream_is_an_asset_error(tmp_path):
-    from trainer.asset import read_asset
+    from trainer.core.asset import read_asset
     files = asset_files()
     data = bytearray(files["decoder.npz"])
     name_len, extra_len = struct.unpack_from("<HH", data, 26)
@@ -572,7 +572,7 @@ def test_exr_header_size_is_checked_before_pixels(tmp_path):
 
 
 def test_npz_unknown_compression_method_is_an_asset_error(tmp_path):
-    from trainer.asset import read_asset
+    from trainer.core.asset import read_asset
     files = asset_files()
     data = bytearray(files["decoder.npz"])
     struct.pack_into("<H", data, 8, 99)                       # first local header: compression method

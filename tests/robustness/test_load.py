@@ -37,7 +37,7 @@ def rss_bytes() -> int:
 
 def make_assets(folder: pathlib.Path, n: int, texels: int = 8) -> list[pathlib.Path]:
     """``n`` tiny assets on disk: two thirds neural (various widths), one third PCA."""
-    asset_mod = bs.load("trainer.asset")
+    asset_mod = bs.load("trainer.core.asset")
     paths = []
     for i in range(n):
         if i % 3 == 2:
@@ -56,7 +56,7 @@ class LoadScene:
         import bpy
 
         self.material = bs.load("blender_addon.material")
-        self.asset_mod = bs.load("trainer.asset")
+        self.asset_mod = bs.load("trainer.core.asset")
         self.scene, self.plane, _ = bs.reset_scene(resolution)
         bs.add_sun(self.scene, bs.direction(35.0, 20.0), strength=2.0)
         self.paths = list(paths)

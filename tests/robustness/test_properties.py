@@ -1,6 +1,6 @@
 """Property-based tests (hypothesis): preprocessing round trip, stereographic mapping, sampling JSON.
 
-Documented precision of the preprocessing round trip (trainer/preprocess.py):
+Documented precision of the preprocessing round trip (trainer/core/preprocess.py):
 the whitened values are stored as float32, so ``Whitening.inverse(forward(x))``
 reproduces ``x`` to ``ROUNDTRIP_REL * (x + LOG_EPS)`` for ``0 <= x <= MAX_EXACT``
 (1e6 is where ``LOG_MAX`` clips: exp(LOG_MAX) - LOG_EPS). Non-positive,
@@ -19,9 +19,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from trainer.decoder import horizon_mask, normalize, stereographic
-from trainer.preprocess import LOG_EPS, LOG_MAX, Whitening, inverse_log, log_transform
-from trainer.sampling import AngularSampling
+from trainer.core.decoder import horizon_mask, normalize, stereographic
+from trainer.core.preprocess import LOG_EPS, LOG_MAX, Whitening, inverse_log, log_transform
+from trainer.core.sampling import AngularSampling
 
 ROUNDTRIP_REL = 2e-5      # measured worst case ~4e-6 (float32 whitened values, |log| up to ~14)
 ZERO_ABS = 1e-8           # 1e-5 of LOG_EPS
@@ -116,7 +116,7 @@ def test_stereographic_inverse_on_the_upper_hemisphere(angles, scale):
                   elements=st.floats(-1e30, 1e30, allow_subnormal=True)))
 def test_torch_stereographic_matches_numpy(d):
     torch = pytest.importorskip("torch")
-    from trainer.models import stereographic as t_stereo
+    from trainer.training.models import stereographic as t_stereo
     got = t_stereo(torch.as_tensor(d)).numpy()
     np.testing.assert_allclose(got, stereographic(d), atol=1e-12)
 

@@ -21,11 +21,11 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from trainer.asset import MANIFEST, Asset, read_asset, write_asset
-from trainer.decoder import DecoderWeights
-from trainer.errors import AssetError
-from trainer.preprocess import Whitening
-from trainer.sampling import parse_spec
+from trainer.core.asset import MANIFEST, Asset, read_asset, write_asset
+from trainer.core.decoder import DecoderWeights
+from trainer.core.errors import AssetError
+from trainer.core.preprocess import Whitening
+from trainer.core.sampling import parse_spec
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 SKIP_DIRS = {".venv", ".git", "build", "dist", "__pycache__", "demo_out", "node_modules"}
@@ -220,7 +220,7 @@ def _violations(path: pathlib.Path) -> list[str]:
 
 def test_scan_covers_the_project():
     files = {str(p.relative_to(ROOT)) for p in _sources()}
-    for must in ("trainer/asset.py", "trainer/neural.py", "blender_addon/runner.py", "osl/generator.py",
+    for must in ("trainer/core/asset.py", "trainer/training/neural.py", "blender_addon/runner.py", "osl/generator.py",
                  "trainer/formats/bonn.py"):
         assert must in files
     assert len(files) > 60

@@ -1,14 +1,14 @@
-"""One architecture (trainer/architecture.py) feeds NeuralConfig, LobeConfig, fit's options and command line,
+"""One architecture (trainer/core/architecture.py) feeds NeuralConfig, LobeConfig, fit's options and command line,
 the presets (`fit --preset NAME`) and the add-on's presets."""
 
 from __future__ import annotations
 
 import pytest
 
-from trainer import architecture
-from trainer.architecture import DEFAULT, PRESETS
-from trainer.cli import build_parser
-from trainer.cli_fit import FitOptions, options_from_args
+from trainer.commands.cli import build_parser
+from trainer.commands.cli_fit import FitOptions, options_from_args
+from trainer.core import architecture
+from trainer.core.architecture import DEFAULT, PRESETS
 
 
 def _options(*args):
@@ -17,9 +17,9 @@ def _options(*args):
 
 def test_every_default_is_the_one_architecture():
     torch = pytest.importorskip("torch")   # noqa: F841  (NeuralConfig lives in the torch module)
-    from trainer.lobes_torch import LobeConfig
-    from trainer.models import DEFAULT_HIDDEN
-    from trainer.neural import NeuralConfig
+    from trainer.training.lobes_torch import LobeConfig
+    from trainer.training.models import DEFAULT_HIDDEN
+    from trainer.training.neural import NeuralConfig
 
     assert NeuralConfig().hidden == DEFAULT.hidden and NeuralConfig().latent_dim == DEFAULT.latent
     assert list(DEFAULT_HIDDEN) == DEFAULT.hidden == [106] * 4             # the paper's decoder
@@ -41,7 +41,7 @@ def test_fit_preset_sets_the_architecture_and_budgets_and_options_override_it(na
 
 
 def test_unknown_preset_is_refused(capsys):
-    from trainer.cli import run
+    from trainer.commands.cli import run
     assert run(["fit", "src", "out.nbtf", "--preset", "ultra"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: ") and "ultra" in err[0]

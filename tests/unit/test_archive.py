@@ -6,7 +6,7 @@ import zipfile
 import numpy as np
 import pytest
 
-from trainer.errors import BTFFormatError
+from trainer.core.errors import BTFFormatError
 from trainer.formats import archive, open_btf
 from trainer.formats.archive import read_zip_archive
 from trainer.formats.images import srgb_to_linear

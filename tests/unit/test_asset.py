@@ -1,4 +1,4 @@
-"""The asset folder (trainer.asset) and the numpy reference reconstruction (trainer.reconstruct)."""
+"""The asset folder (trainer.core.asset) and the numpy reference reconstruction (trainer.core.reconstruct)."""
 
 from __future__ import annotations
 
@@ -9,16 +9,16 @@ import pathlib
 import numpy as np
 import pytest
 
-from trainer import asset_files
-from trainer.asset import ASSET_VERSION, Asset, coefficient_counts, read_asset, write_asset
-from trainer.dataset import DatasetInfo, DenseDataset
-from trainer.decoder import DecoderWeights, evaluate
-from trainer.errors import AssetError
-from trainer.pca import fit_pca
-from trainer.prepare import prepare
-from trainer.preprocess import Whitening
-from trainer.reconstruct import reconstruct
-from trainer.sampling import directions_from_angles, parse_spec
+from trainer.core import asset_files
+from trainer.core.asset import ASSET_VERSION, Asset, coefficient_counts, read_asset, write_asset
+from trainer.core.dataset import DatasetInfo, DenseDataset
+from trainer.core.decoder import DecoderWeights, evaluate
+from trainer.core.errors import AssetError
+from trainer.core.preprocess import Whitening
+from trainer.core.reconstruct import reconstruct
+from trainer.core.sampling import directions_from_angles, parse_spec
+from trainer.fitting.pca import fit_pca
+from trainer.fitting.prepare import prepare
 
 
 def random_decoder(rng, k, hidden=(16, 16), act="relu"):
@@ -214,7 +214,7 @@ def test_symlink_out_of_the_folder_refused(written, tmp_path):
 
 
 def test_map_size_mismatch_names_the_file(written, rng):
-    from trainer.exr import write_exr
+    from trainer.core.exr import write_exr
     write_exr(written / "latents_1.exr", {c: np.zeros((4, 4), np.float32) for c in "RGBA"})
     with pytest.raises(AssetError, match=r"latents_1.exr.*expected 7 x 5"):
         read_asset(written)
@@ -239,7 +239,7 @@ def test_pickled_npz_refused(written):
 
 
 def test_nan_in_map_refused(written):
-    from trainer.exr import write_exr
+    from trainer.core.exr import write_exr
     bad = np.zeros((5, 7), np.float32)
     bad[1, 1] = np.nan
     write_exr(written / "latents_0.exr", {c: bad for c in "RGBA"})
@@ -287,7 +287,7 @@ def test_leftovers_of_a_killed_writer_are_recovered(tmp_path):
     import os
     import time as _time
 
-    from trainer.asset import STALE_TMP_SECONDS, read_asset, recover_leftovers, write_asset
+    from trainer.core.asset import STALE_TMP_SECONDS, read_asset, recover_leftovers, write_asset
     src = _small_asset_for_leftovers()
     dest = tmp_path / "a.nbtf"
     write_asset(src, dest)
@@ -307,9 +307,9 @@ def test_leftovers_of_a_killed_writer_are_recovered(tmp_path):
 def _small_asset_for_leftovers():
     import numpy as np
 
-    from trainer.asset import Asset
-    from trainer.preprocess import Whitening
-    from trainer.sampling import AngularSampling
+    from trainer.core.asset import Asset
+    from trainer.core.preprocess import Whitening
+    from trainer.core.sampling import AngularSampling
     s = AngularSampling.product([0.1, 0.5], [0.0, 1.0], [0.2], [0.3])
     rng = np.random.default_rng(0)
     return Asset(name="a", method="pca", height=2, width=3, sampling=s, cosine_included=True, texel_size_mm=0.1,

@@ -10,11 +10,11 @@ import tracemalloc
 import numpy as np
 import pytest
 
-from trainer.dataset import DatasetInfo, DenseDataset
-from trainer.errors import BTFFormatError
+from trainer.core.dataset import DatasetInfo, DenseDataset
+from trainer.core.errors import BTFFormatError
+from trainer.core.sampling import AngularSampling
 from trainer.formats import open_btf, write_btf
 from trainer.formats.bonn import ORIENTATIONS, FactorizedBonnDataset, read_bonn, write_bdi, write_dfmf
-from trainer.sampling import AngularSampling
 
 EPS = 1e-5
 YUV = np.array([[1.0, 0.0, 1.13983], [1.0, -0.39465, -0.5806], [1.0, 2.03211, 0.0]])
@@ -471,8 +471,8 @@ def test_writer_streams_when_the_dataset_is_big(tmp_path, rng, monkeypatch):
 def test_orientation_reaches_fit_and_eval(tmp_path, capsys):
     """`fit`, `eval` (and `lobes`, `compare`, render_cmp) take --orientation like info and convert: a transposed
     2 x 3 file fits a 3 x 2 asset, which evaluates on the source read the same way and is refused otherwise."""
-    from trainer.asset import read_asset
-    from trainer.cli import run
+    from trainer.commands.cli import run
+    from trainer.core.asset import read_asset
     from trainer.formats import write_btf
     from trainer.synth import make_synthetic
     ds = make_synthetic("lambert", (2, 3), "grid:3,3", seed=0)

@@ -14,10 +14,10 @@ import numpy as np
 import pytest
 from test_fit_cli import btf, run
 
-from trainer import asset as asset_mod
-from trainer.asset import bytes_on_disk, read_asset, summary_line
-from trainer.cli_fit import DEFAULT_HOLDOUT, FitOptions, fit_asset, options_from_args, progress_jsonl_logger
-from trainer.errors import AssetError, UsageError
+from trainer.commands.cli_fit import DEFAULT_HOLDOUT, FitOptions, fit_asset, options_from_args, progress_jsonl_logger
+from trainer.core import asset as asset_mod
+from trainer.core.asset import bytes_on_disk, read_asset, summary_line
+from trainer.core.errors import AssetError, UsageError
 
 HAS_TORCH = importlib.util.find_spec("torch") is not None
 needs_torch = pytest.mark.skipif(not HAS_TORCH, reason="torch not available")
@@ -94,8 +94,8 @@ def test_bad_budgets_and_holdouts_are_refused(src, tmp_path):
 def test_psnr_probe_is_linear_rgb_psnr(rng):
     import torch
 
-    from trainer.neural import PSNRProbe, split_peak
-    from trainer.preprocess import Whitening
+    from trainer.core.preprocess import Whitening
+    from trainer.training.neural import PSNRProbe, split_peak
     ref = rng.uniform(0.01, 2.0, (3, 2, 5, 3)).astype(np.float32)           # linear RGB, (H, W, C, 3)
     pred = (ref * rng.uniform(0.7, 1.3, ref.shape)).astype(np.float32)
     wh = Whitening.fit(np.log(ref + 1e-3))
@@ -179,7 +179,7 @@ print('{"result": 1}')
 
 
 def test_demo_streams_progress_while_the_step_runs(tmp_path):
-    from trainer.demo import stream
+    from trainer.commands.demo import stream
     script = tmp_path / "child.py"
     script.write_text(textwrap.dedent(CHILD))
     flag = tmp_path / "shown"
@@ -201,6 +201,6 @@ def test_demo_streams_progress_while_the_step_runs(tmp_path):
 
 
 def test_demo_step_failure_names_the_log(tmp_path):
-    from trainer.demo import stream
+    from trainer.commands.demo import stream
     with pytest.raises(UsageError, match="demo.log"):
         stream([sys.executable, "-c", "import sys; sys.exit(4)"], tmp_path / "demo.log", show=lambda s: None)

@@ -9,7 +9,7 @@ import sys
 import numpy as np
 import pytest
 
-from trainer.cli import run
+from trainer.commands.cli import run
 from trainer.formats import open_btf
 
 SAMPLING = "ubo2014:every=10"  # 16 x 16 directions: small and fast
@@ -29,7 +29,7 @@ def test_synth_writes_a_readable_image_folder_with_truthful_cosine(synth_folder)
     assert (ds.height, ds.width, ds.n_configs) == (6, 6, 256)
     assert ds.sampling.is_product and ds.sampling.n_lights == 16
     # the recipe beside it rebuilds the closed-form ground truth
-    from trainer.ground_truth import load_ground_truth
+    from trainer.synth.ground_truth import load_ground_truth
     truth = load_ground_truth(synth_folder, ds.sampling)
     np.testing.assert_allclose(ds.block(0, 0, 6, 6, [0, 100]), truth.block(0, 0, 6, 6, [0, 100]), rtol=1e-6,
                                atol=1e-7)

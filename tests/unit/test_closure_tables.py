@@ -1,4 +1,4 @@
-"""The closure node group's tables (trainer.closure_tables): conversion, factorization, storage, bad input."""
+"""The closure node group's tables (trainer.core.closure_tables): conversion, factorization, storage, bad input."""
 
 from __future__ import annotations
 
@@ -11,9 +11,9 @@ import sys
 import numpy as np
 import pytest
 
-from trainer import closure_tables as ct
-from trainer import lobes
-from trainer.asset import AssetError, read_asset, write_asset
+from trainer.core import closure_tables as ct
+from trainer.core import lobes
+from trainer.core.asset import AssetError, read_asset, write_asset
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 import bpy_scene as bs  # noqa: E402

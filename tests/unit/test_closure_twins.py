@@ -1,4 +1,4 @@
-"""The numpy (trainer/closures.py) and torch (trainer/closures_torch.py) closure twins agree,
+"""The numpy (trainer/core/closures.py) and torch (trainer/training/closures_torch.py) closure twins agree,
 have finite gradients everywhere, and satisfy known analytic properties (no bpy needed; the
 renders are compared in tests/blender/test_closure_parity.py)."""
 
@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 import torch
 
-from trainer import closures as cl
-from trainer import closures_torch as ct
+from trainer.core import closures as cl
+from trainer.training import closures_torch as ct
 
 NG = np.array([0.0, 0.0, 1.0])
 N_SAMPLES = 4000

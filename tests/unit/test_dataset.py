@@ -3,9 +3,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from trainer.dataset import DatasetInfo, DenseDataset
-from trainer.errors import UsageError
-from trainer.sampling import parse_spec
+from trainer.core.dataset import DatasetInfo, DenseDataset
+from trainer.core.errors import UsageError
+from trainer.core.sampling import parse_spec
 
 
 @pytest.fixture

@@ -1,4 +1,5 @@
-"""Evaluation of an asset against a dataset (trainer.evaluate) and the comparison table (trainer.compare)."""
+"""Evaluation of an asset against a dataset (trainer.fitting.evaluate) and the comparison table
+(trainer.commands.compare)."""
 
 from __future__ import annotations
 
@@ -8,13 +9,13 @@ import numpy as np
 import pytest
 from test_asset import neural_asset, pca_asset
 
-from trainer.asset import write_asset
-from trainer.compare import compare_assets, markdown_table, plot_tradeoff
-from trainer.dataset import DatasetInfo, DenseDataset
-from trainer.errors import UsageError
-from trainer.evaluate import evaluate_asset
-from trainer.reconstruct import reconstruct
-from trainer.sampling import parse_spec
+from trainer.commands.compare import compare_assets, markdown_table, plot_tradeoff
+from trainer.core.asset import write_asset
+from trainer.core.dataset import DatasetInfo, DenseDataset
+from trainer.core.errors import UsageError
+from trainer.core.reconstruct import reconstruct
+from trainer.core.sampling import parse_spec
+from trainer.fitting.evaluate import evaluate_asset
 
 
 def brute_force(asset, ds):

@@ -3,8 +3,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from trainer import exr
-from trainer.errors import BTFFormatError
+from trainer.core import exr
+from trainer.core.errors import BTFFormatError
 
 
 def test_float_roundtrip_exact(tmp_path, rng):

@@ -1,4 +1,4 @@
-"""fit / eval / asset-info / compare (trainer.cli_fit), bad input and interrupted fits."""
+"""fit / eval / asset-info / compare (trainer.commands.cli_fit), bad input and interrupted fits."""
 
 from __future__ import annotations
 
@@ -10,14 +10,15 @@ import pathlib
 import numpy as np
 import pytest
 
-from trainer import asset_files
-from trainer.asset import read_asset, write_asset
-from trainer.cli_fit import FitOptions, add_subcommands, fit_asset
-from trainer.dataset import DatasetInfo, DenseDataset
-from trainer.errors import BTFFormatError, UsageError
-from trainer.sampling import AngularSampling, parse_spec
+from trainer.commands.cli_fit import FitOptions, add_subcommands, fit_asset
+from trainer.core import asset_files
+from trainer.core.asset import read_asset, write_asset
+from trainer.core.dataset import DatasetInfo, DenseDataset
+from trainer.core.errors import BTFFormatError, UsageError
+from trainer.core.sampling import AngularSampling, parse_spec
 
-HAS_NEURAL = importlib.util.find_spec("trainer.neural") is not None and importlib.util.find_spec("torch") is not None
+HAS_NEURAL = (importlib.util.find_spec("trainer.training.neural") is not None
+              and importlib.util.find_spec("torch") is not None)
 FAST_NEURAL = {"max_steps": 30, "batch_size": 512, "progress": False, "val_every": 10}
 
 
@@ -97,7 +98,7 @@ def test_nan_in_source_needs_sanitize(rng, tmp_path):
 def test_single_texel_and_single_configuration_pca(rng):
     one = btf(rng, h=1, w=1)
     a = fit_asset(one, "pca", FitOptions(latent=1, holdout=0.0, quiet=True))   # fitted on every configuration
-    from trainer.evaluate import evaluate_asset
+    from trainer.fitting.evaluate import evaluate_asset
     assert evaluate_asset(a, one)["rmse"] < 1e-5            # the mean reconstructs one texel exactly
     with pytest.raises(UsageError, match="rank"):
         fit_asset(one, "pca", FitOptions(latent=2, quiet=True))
@@ -108,7 +109,7 @@ def test_single_texel_and_single_configuration_pca(rng):
     assert evaluate_asset(a, single)["rmse"] < 1e-5
 
 
-@pytest.mark.skipif(not HAS_NEURAL, reason="trainer.neural (torch) not available")
+@pytest.mark.skipif(not HAS_NEURAL, reason="trainer.training.neural (torch) not available")
 def test_neural_fit_write_read_eval(rng, tmp_path):
     ds = btf(rng, h=4, w=4)
     opts = FitOptions(latent=4, layers=2, width=16, holdout=0.2, max_minutes=1.0, quiet=True, neural=FAST_NEURAL)
@@ -117,11 +118,11 @@ def test_neural_fit_write_read_eval(rng, tmp_path):
     assert np.isfinite(a.manifest["training"]["holdout"]["rmse"])
     b = read_asset(write_asset(a, tmp_path / "n.nbtf"))
     assert b.manifest["architecture"]["hidden"] == [16, 16]
-    from trainer.evaluate import evaluate_asset
+    from trainer.fitting.evaluate import evaluate_asset
     assert np.isfinite(evaluate_asset(b, ds)["rmse"])
 
 
-@pytest.mark.skipif(not HAS_NEURAL, reason="trainer.neural (torch) not available")
+@pytest.mark.skipif(not HAS_NEURAL, reason="trainer.training.neural (torch) not available")
 def test_neural_degenerate_single_texel_and_configuration(rng):
     one = btf(rng, h=1, w=1)
     a = fit_asset(one, "neural", FitOptions(latent=2, layers=1, width=8, quiet=True, neural=FAST_NEURAL))
@@ -194,7 +195,7 @@ def test_eval_grid_mismatch(src, tmp_path, rng):
 
 def test_nan_in_held_out_configurations_also_detected(rng):
     ds = btf(rng)
-    from trainer.prepare import split_configs
+    from trainer.fitting.prepare import split_configs
     _, hold = split_configs(ds.n_configs, 0.2, 0)
     ds.array[1, 1, hold[0], 0] = np.nan
     with pytest.raises(BTFFormatError, match="1 non-finite"):
@@ -204,7 +205,7 @@ def test_nan_in_held_out_configurations_also_detected(rng):
 
 
 # -- closure mode: fit's default lobe decoder, eval's closure keys, the lobes command ----------------
-@pytest.mark.skipif(not HAS_NEURAL, reason="trainer.neural (torch) not available")
+@pytest.mark.skipif(not HAS_NEURAL, reason="trainer.training.neural (torch) not available")
 def test_default_fit_carries_closure_mode_and_eval_reports_it(src, tmp_path, capsys):
     out = tmp_path / "a.nbtf"
     assert run(["fit", src, out, "--latent", "3", "--layers", "1", "--width", "8", "--max-minutes", "0.02",
@@ -220,7 +221,7 @@ def test_default_fit_carries_closure_mode_and_eval_reports_it(src, tmp_path, cap
     assert doc["closure"]["rmse"] != doc["rmse"]   # two decoders, two answers
 
 
-@pytest.mark.skipif(not HAS_NEURAL, reason="trainer.neural (torch) not available")
+@pytest.mark.skipif(not HAS_NEURAL, reason="trainer.training.neural (torch) not available")
 def test_lobes_command_adds_closure_mode_in_place(src, tmp_path):
     out = tmp_path / "old.nbtf"
     assert run(["fit", src, out, "--latent", "3", "--layers", "1", "--width", "8", "--max-minutes", "0.02",

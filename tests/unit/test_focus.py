@@ -1,4 +1,4 @@
-"""The requirements file (trainer/focus.py, docs/focus.md): derived quantities, the file, and its bad input."""
+"""The requirements file (trainer/core/focus.py, docs/focus.md): derived quantities, the file, and its bad input."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from trainer import focus
-from trainer.focus import FocusError
+from trainer.core import focus
+from trainer.core.focus import FocusError
 
 
 def _direction(theta_deg, phi_deg=0.0):

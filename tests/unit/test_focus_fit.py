@@ -1,4 +1,4 @@
-"""``fit --focus`` (trainer/focus_fit.py): the crop on the torus, the level, the weights honoured by every fit
+"""``fit --focus`` (trainer/fitting/focus_fit.py): the crop on the torus, the level, the weights honoured by every fit
 (the paper's decoder, closure mode's lobes, PCA), the asset padded back to the tile, the shot's error, and bad
 input refused naming the file with nothing written."""
 
@@ -11,12 +11,13 @@ import numpy as np
 import pytest
 from test_focus import _direction
 
-from trainer import focus, focus_fit
-from trainer.cli import run as cli_main
-from trainer.dataset import DatasetInfo, DenseDataset
-from trainer.focus import FocusError
-from trainer.preprocess import Whitening
-from trainer.sampling import parse_spec
+from trainer.commands.cli import run as cli_main
+from trainer.core import focus
+from trainer.core.dataset import DatasetInfo, DenseDataset
+from trainer.core.focus import FocusError
+from trainer.core.preprocess import Whitening
+from trainer.core.sampling import parse_spec
+from trainer.fitting import focus_fit
 
 
 def _shot(height=16, width=16, x0=10.0, x1=20.0, y0=2.0, y1=8.0, scale=2.0, n_configs=None, theta_o=50.0,
@@ -114,7 +115,7 @@ def test_plan_refuses_bad_input_naming_the_file(tmp_path, case, match):
 
 # -- the weights reach every fit ------------------------------------------------------------------------
 def test_weighted_draws_follow_the_weights():
-    from trainer.neural import draw, sampling_cdf
+    from trainer.training.neural import draw, sampling_cdf
     cdf = sampling_cdf([1.0, 0.0, 3.0, 0.0, 6.0], 5)
     idx = draw(cdf, np.random.default_rng(0), 200_000)
     freq = np.bincount(idx, minlength=5) / idx.size
@@ -126,12 +127,12 @@ def test_weighted_draws_follow_the_weights():
 
 
 def _prepared(ds):
-    from trainer.prepare import prepare
+    from trainer.fitting.prepare import prepare
     return prepare(ds)
 
 
 def test_neural_fit_draws_only_weighted_configurations(monkeypatch):
-    from trainer import neural, neural_state
+    from trainer.training import neural, neural_state
     ds = _dataset(4, 4)
     train = _prepared(ds)
     seen = []
@@ -148,7 +149,7 @@ def test_neural_fit_draws_only_weighted_configurations(monkeypatch):
 
 
 def test_lobe_fit_draws_only_weighted_configurations(monkeypatch):
-    from trainer import lobes_torch
+    from trainer.training import lobes_torch
     ds = _dataset(4, 4)
     train = _prepared(ds)
     lights = []
@@ -170,7 +171,7 @@ def test_lobe_fit_draws_only_weighted_configurations(monkeypatch):
 
 
 def test_weighted_pca_fits_the_weighted_configurations_better():
-    from trainer.pca import fit_pca
+    from trainer.fitting.pca import fit_pca
     rng = np.random.default_rng(1)
     T, C = 64, 24
     # the 20 light configurations vary strongly along 3 texel factors, the 4 heavy ones weakly along 3 others
@@ -217,9 +218,9 @@ def test_pad_to_tile_places_the_crop_and_repeats_the_nearest_texel():
 def test_shot_error_of_an_exact_asset_is_zero_at_the_shot_level():
     """An exact PCA asset (k = rank) at level 0, averaged over the shot's blocks, equals the block-averaged
     source: the shot error is ~0. A model that is not averaged (one texel per block) is far off."""
-    from trainer.asset import Asset
-    from trainer.pca import fit_pca
-    from trainer.prepare import prepare
+    from trainer.core.asset import Asset
+    from trainer.fitting.pca import fit_pca
+    from trainer.fitting.prepare import prepare
 
     ds = _dataset(8, 8, "grid:3,3")
     train = prepare(ds)
@@ -257,7 +258,7 @@ def _req_file(tmp_path, source, **kw):
 
 
 def test_fit_focus_writes_a_tile_asset_at_the_shot_level(tmp_path, source):
-    from trainer.asset import read_asset
+    from trainer.core.asset import read_asset
     path, ds = _req_file(tmp_path, source)
     out = tmp_path / "pca.nbtf"
     assert cli_main(["fit", str(source), str(out), "--method", "pca", "--focus", str(path)]) == 0

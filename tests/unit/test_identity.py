@@ -9,21 +9,21 @@ import sys
 import bpy_scene as bs
 
 import osl.generator
-import trainer.asset
-import trainer.decoder
+import trainer.core.asset
+import trainer.core.decoder
 
 
 def test_the_extension_package_shares_trainer_and_osl():
-    assert bs.load("trainer.asset") is trainer.asset
-    assert bs.load("trainer.asset").Asset is trainer.asset.Asset
+    assert bs.load("trainer.core.asset") is trainer.core.asset
+    assert bs.load("trainer.core.asset").Asset is trainer.core.asset.Asset
     assert bs.load("osl.generator") is osl.generator
-    assert osl.generator.DecoderWeights is trainer.decoder.DecoderWeights
+    assert osl.generator.DecoderWeights is trainer.core.decoder.DecoderWeights
     assert bs.package() is bs.package()                         # idempotent
 
 
 def test_render_cmp_and_the_tests_alias_the_same_way():
-    code = ("import sys; sys.path.insert(0, 'tests'); import render_cmp, bpy_scene, trainer.focus; "
-            "a = render_cmp.addon_module('trainer.focus'); b = bpy_scene.load('trainer.focus'); "
-            "assert a is b is trainer.focus, (a, b); print('one')")
+    code = ("import sys; sys.path.insert(0, 'tests'); import render_cmp, bpy_scene, trainer.core.focus; "
+            "a = render_cmp.addon_module('trainer.core.focus'); b = bpy_scene.load('trainer.core.focus'); "
+            "assert a is b is trainer.core.focus, (a, b); print('one')")
     r = subprocess.run([sys.executable, "-c", code], cwd=bs.ROOT, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0 and r.stdout.strip().endswith("one"), r.stdout + r.stderr

@@ -7,12 +7,12 @@ import zlib
 import numpy as np
 import pytest
 
-from trainer import exr
-from trainer.dataset import DatasetInfo, DenseDataset
-from trainer.errors import BTFFormatError
+from trainer.core import exr
+from trainer.core.dataset import DatasetInfo, DenseDataset
+from trainer.core.errors import BTFFormatError
+from trainer.core.sampling import AngularSampling
 from trainer.formats import images
 from trainer.formats.images import read_image_folder, write_image_folder
-from trainer.sampling import AngularSampling
 
 
 def _product_dataset(rng, h=3, w=4, cos=True):

@@ -1,13 +1,13 @@
-"""Barycentric interpolation over measured directions (trainer.interpolate)."""
+"""Barycentric interpolation over measured directions (trainer.core.interpolate)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from trainer.decoder import stereographic
-from trainer.interpolate import Interpolator, PlanarInterpolator
-from trainer.sampling import AngularSampling, directions_from_angles, parse_spec
+from trainer.core.decoder import stereographic
+from trainer.core.interpolate import Interpolator, PlanarInterpolator
+from trainer.core.sampling import AngularSampling, directions_from_angles, parse_spec
 
 
 def random_dirs(rng, n, max_theta_deg=90.0):

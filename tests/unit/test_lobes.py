@@ -8,14 +8,14 @@ import numpy as np
 import pytest
 from lobe_assets import random_lobe_decoder
 
-from trainer import lobes
-from trainer.asset import Asset, read_asset, write_asset
-from trainer.errors import AssetError
-from trainer.preprocess import Whitening
-from trainer.sampling import directions_from_angles, parse_spec
+from trainer.core import lobes
+from trainer.core.asset import Asset, read_asset, write_asset
+from trainer.core.errors import AssetError
+from trainer.core.preprocess import Whitening
+from trainer.core.sampling import directions_from_angles, parse_spec
 
 torch = pytest.importorskip("torch")
-lt = pytest.importorskip("trainer.lobes_torch")
+lt = pytest.importorskip("trainer.training.lobes_torch")
 
 
 def _dirs(rng, n, max_theta=89.0):
@@ -147,7 +147,7 @@ def test_gradients_are_finite_at_grazing_angles():
 
 def _lambert_data(h=4, w=4, spec="grid:12,12", seed=0):
     """f_cos of a Lambertian texture with a light-dependent 'shadow' factor; whitened like prepare()."""
-    from trainer.preprocess import log_transform
+    from trainer.core.preprocess import log_transform
 
     rng = np.random.default_rng(seed)
     s = parse_spec(spec)

@@ -5,10 +5,10 @@ import math
 import numpy as np
 import pytest
 
-from trainer.errors import BTFFormatError
+from trainer.core.errors import BTFFormatError
+from trainer.core.sampling import AngularSampling, directions_from_angles
 from trainer.formats import merl, open_btf
 from trainer.formats.merl import read_merl
-from trainer.sampling import AngularSampling, directions_from_angles
 
 
 def _raw_table():

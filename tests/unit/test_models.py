@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 import torch
 
-from trainer import decoder as ref
-from trainer.decoder import DecoderWeights
-from trainer.models import Decoder, Encoder, abrdf_order, direction_features, stereographic
-from trainer.sampling import AngularSampling, directions_from_angles
+from trainer.core import decoder as ref
+from trainer.core.decoder import DecoderWeights
+from trainer.core.sampling import AngularSampling, directions_from_angles
+from trainer.training.models import Decoder, Encoder, abrdf_order, direction_features, stereographic
 
 
 def _random_weights(rng, latent_dim, hidden, activation, scale=1.0) -> DecoderWeights:

@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 import torch
 
-from trainer import decoder as ref
-from trainer.errors import UsageError
-from trainer.neural import NeuralConfig, fit_neural, lr_at
-from trainer.sampling import directions_from_angles
-from trainer.threads import available_cores, configure_torch_threads, thread_count
+from trainer.core import decoder as ref
+from trainer.core.errors import UsageError
+from trainer.core.sampling import directions_from_angles
+from trainer.training.neural import NeuralConfig, fit_neural, lr_at
+from trainer.training.threads import available_cores, configure_torch_threads, thread_count
 
 
 def _smooth_data(h=4, w=4, c=60, seed=0):
@@ -233,7 +233,7 @@ def test_threads_follow_affinity(monkeypatch):
 
 
 def test_neural_modules_keep_torch_out_of_numpy_modules():
-    code = ("import sys; import trainer.decoder, trainer.preprocess, trainer.threads; "
+    code = ("import sys; import trainer.core.decoder, trainer.core.preprocess, trainer.training.threads; "
             "assert 'torch' not in sys.modules, 'torch imported'")
     subprocess.run([sys.executable, "-c", code], check=True, cwd=str(pathlib.Path(__file__).resolve().parents[2]))
 
@@ -242,7 +242,7 @@ _RESUME_SCRIPT = """
 import sys, numpy as np
 sys.path[:0] = [{root!r}, {tests!r}]
 from test_neural import _smooth_data, _tiny
-from trainer.neural import fit_neural
+from trainer.training.neural import fit_neural
 data, light, view = _smooth_data(c=48)
 r = fit_neural(data, light, view, _tiny(max_steps=30, schedule_steps=30, checkpoint={ck!r}))
 assert r.stats["resumed"]

@@ -1,4 +1,4 @@
-"""PCA of the whitened ABRDF matrix (trainer.pca) and data preparation (trainer.prepare)."""
+"""PCA of the whitened ABRDF matrix (trainer.fitting.pca) and data preparation (trainer.fitting.prepare)."""
 
 from __future__ import annotations
 
@@ -7,12 +7,12 @@ import tracemalloc
 import numpy as np
 import pytest
 
-from trainer.dataset import DatasetInfo, DenseDataset
-from trainer.errors import BTFFormatError, UsageError
-from trainer.pca import fit_pca
-from trainer.prepare import prepare, split_configs
-from trainer.preprocess import Whitening, log_transform
-from trainer.sampling import parse_spec
+from trainer.core.dataset import DatasetInfo, DenseDataset
+from trainer.core.errors import BTFFormatError, UsageError
+from trainer.core.preprocess import Whitening, log_transform
+from trainer.core.sampling import parse_spec
+from trainer.fitting.pca import fit_pca
+from trainer.fitting.prepare import prepare, split_configs
 
 
 def low_rank(rng, h, w, c, rank, noise=1e-3):

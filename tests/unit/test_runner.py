@@ -175,8 +175,8 @@ def test_non_finite_progress_values_are_ignored(fake, tmp_path):
 
 def resolved(cmd):
     """The FitOptions the trainer makes of a command line (its own parser and preset table)."""
-    cli = pytest.importorskip("trainer.cli")
-    cli_fit = pytest.importorskip("trainer.cli_fit")
+    cli = pytest.importorskip("trainer.commands.cli")
+    cli_fit = pytest.importorskip("trainer.commands.cli_fit")
     return cli_fit.options_from_args(cli.build_parser().parse_args(cmd[3:]))
 
 
@@ -211,7 +211,7 @@ def test_psnr_of_the_last_check_while_running(fake):
 
 
 def test_fit_command_passes_budgets_and_the_validation_split():
-    trainer_cli = pytest.importorskip("trainer.cli_fit")
+    trainer_cli = pytest.importorskip("trainer.commands.cli_fit")
     assert presets.HOLDOUT == trainer_cli.DEFAULT_HOLDOUT
     for key, p in presets.PRESETS.items():
         o = resolved(runner.fit_command("python3", "s.btf", "o.nbtf", p))

@@ -5,8 +5,8 @@ import os
 import numpy as np
 import pytest
 
-from trainer.errors import UsageError
-from trainer.sampling import AngularSampling, directions_from_angles, parse_spec, ubo2014_angles, wrap_phi
+from trainer.core.errors import UsageError
+from trainer.core.sampling import AngularSampling, directions_from_angles, parse_spec, ubo2014_angles, wrap_phi
 
 # a copy of the published UBO2014 direction list (shared/data), kept with the tests
 SHARED_TABLE = os.path.join(os.path.dirname(os.path.dirname(__file__)), "data", "ubo2014_dome1_151_directions.csv")

@@ -9,8 +9,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from trainer.errors import UsageError
-from trainer.sampling import AngularSampling, directions_from_angles, parse_spec
+from trainer.core.errors import UsageError
+from trainer.core.sampling import AngularSampling, directions_from_angles, parse_spec
 from trainer.synth import DEFAULTS, MATERIALS, SyntheticBTF, make_synthetic
 from trainer.synth.heightfield import bilinear_periodic, horizon_map, periodic_noise
 

@@ -9,8 +9,8 @@ from __future__ import annotations
 import os
 import pathlib
 
-from ..dataset import Dataset
-from ..errors import BTFFormatError
+from ..core.dataset import Dataset
+from ..core.errors import BTFFormatError
 
 WRITE_FORMATS = ("images", "dfmf", "bdi")
 BONN_SIGNATURE_PREFIXES = (b"!DFMF", b"!FMF", b"!PVF", b"!BDIF")

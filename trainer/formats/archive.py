@@ -35,9 +35,9 @@ import zipfile
 
 import numpy as np
 
-from ..dataset import DatasetInfo
-from ..errors import BTFFormatError
-from ..sampling import wrap_phi
+from ..core.dataset import DatasetInfo
+from ..core.errors import BTFFormatError
+from ..core.sampling import wrap_phi
 from .images import DEFAULT_CACHE_IMAGES, LazyImageDataset, _pil, check_finite, read_ldr_bytes, sampling_from_degrees
 
 ANGLE_RE = re.compile(r"tl(\d+)\s*pl(\d+)\s*tv(\d+)\s*pv(\d+)", re.IGNORECASE)

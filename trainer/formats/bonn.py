@@ -78,8 +78,8 @@ import pathlib
 
 import numpy as np
 
-from ..dataset import Dataset
-from ..errors import BTFFormatError
+from ..core.dataset import Dataset
+from ..core.errors import BTFFormatError
 from .bonn_datasets import (  # noqa: F401 (re-exported: trainer.formats.bonn is their interface)
     BLOCK_VALUES,
     BZ2_CACHE_BYTES,

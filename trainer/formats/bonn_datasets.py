@@ -11,9 +11,9 @@ import pathlib
 
 import numpy as np
 
-from ..dataset import Dataset, DatasetInfo
-from ..errors import BTFFormatError
-from ..sampling import AngularSampling
+from ..core.dataset import Dataset, DatasetInfo
+from ..core.errors import BTFFormatError
+from ..core.sampling import AngularSampling
 from .bonn_header import BonnHeader
 
 ORIENTATIONS = ("btflib", "btfhh", "transpose", "flipud", "fliplr")

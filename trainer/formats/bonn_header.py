@@ -14,7 +14,7 @@ import struct
 
 import numpy as np
 
-from ..errors import BTFFormatError
+from ..core.errors import BTFFormatError
 
 # signature -> (body kind, has rotation block, extended FMF header with version byte)
 SIGNATURES: tuple[tuple[bytes, str, bool, bool], ...] = (

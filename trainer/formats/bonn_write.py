@@ -4,7 +4,7 @@ Both stream the dataset by bands of texel rows (``Dataset.iter_blocks``), need a
 product sampling, store the values as they are and set the cosine flag to
 ``dataset.cosine_included`` (unless told otherwise), write texel rows in the
 btflib order (``r = x*h + y``; BDI: scan lines) and replace ``path``
-atomically (``trainer.atomic.atomic_file``: a temporary
+atomically (``trainer.core.atomic.atomic_file``: a temporary
 ``.NAME.tmp-XXXX``, then ``os.replace``).
 """
 
@@ -16,9 +16,9 @@ import struct
 
 import numpy as np
 
-from ..atomic import atomic_file
-from ..dataset import Dataset
-from ..errors import BTFFormatError
+from ..core.atomic import atomic_file
+from ..core.dataset import Dataset
+from ..core.errors import BTFFormatError
 from .bonn_header import SCALAR_DTYPES, pack_meta, pack_sampling
 
 EPS = 1e-5

@@ -6,7 +6,7 @@ pixels are decoded when a configuration is first needed and kept in a small LRU
 cache. ``_block`` over many configurations decodes each image once.
 
 Decoding:
-- ``.exr``: linear RGB (half or float) through ``trainer.exr``; ``color_space``
+- ``.exr``: linear RGB (half or float) through ``trainer.core.exr``; ``color_space``
   does not apply (EXR is linear by definition).
 - ``.png`` / ``.jpg`` / ``.jpeg``: 8- or 16-bit, scaled to [0, 1] and, for
   ``color_space == "srgb"``, linearised with the exact sRGB EOTF (IEC 61966-2-1).
@@ -28,10 +28,10 @@ import pathlib
 
 import numpy as np
 
-from ..atomic import atomic_dir
-from ..dataset import Dataset, DatasetInfo
-from ..errors import BTFFormatError, read_json
-from ..sampling import AngularSampling, wrap_phi
+from ..core.atomic import atomic_dir
+from ..core.dataset import Dataset, DatasetInfo
+from ..core.errors import BTFFormatError, read_json
+from ..core.sampling import AngularSampling, wrap_phi
 from .pixels import (  # noqa: F401 (re-exported: the archive reader and tests import them from here)
     COLOR_SPACES,
     EXR_SUFFIXES,
@@ -293,13 +293,13 @@ def write_image_folder(dataset: Dataset, path: str | os.PathLike, fmt: str = "ex
                        overwrite: bool = False, **_ignored) -> pathlib.Path:
     """Write ``dataset`` as an image folder: one EXR per configuration plus btf.json.
 
-    Streams configuration by configuration. Atomic (``trainer.atomic.atomic_dir``): writes into
+    Streams configuration by configuration. Atomic (``trainer.core.atomic.atomic_dir``): writes into
     ``.NAME.tmp-XXXX`` beside it and renames it into place at the end; an existing
     non-empty folder is replaced only with ``overwrite=True``. Float32 EXR by
     default; ``half=True`` stores float16 and refuses values beyond its range.
     Returns the folder path.
     """
-    from .. import exr  # noqa: PLC0415
+    from ..core import exr  # noqa: PLC0415
     out = pathlib.Path(path)
     if out.name == "btf.json":
         out = out.parent

@@ -27,9 +27,9 @@ import pathlib
 
 import numpy as np
 
-from ..dataset import Dataset, DatasetInfo
-from ..errors import BTFFormatError
-from ..sampling import AngularSampling, parse_spec
+from ..core.dataset import Dataset, DatasetInfo
+from ..core.errors import BTFFormatError
+from ..core.sampling import AngularSampling, parse_spec
 
 DIMS = (90, 90, 180)
 N_BINS = DIMS[0] * DIMS[1] * DIMS[2]

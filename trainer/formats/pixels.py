@@ -1,5 +1,5 @@
 """Pixel decoding of the image-folder and zip-archive readers (``trainer.formats.images`` re-exports it):
-EXR through ``trainer.exr``; PNG / JPEG through Pillow, 16-bit RGB(A) PNGs by a small reader here; the
+EXR through ``trainer.core.exr``; PNG / JPEG through Pillow, 16-bit RGB(A) PNGs by a small reader here; the
 exact sRGB EOTF; header-only image sizes; finiteness checks.
 """
 
@@ -11,7 +11,7 @@ import zlib
 
 import numpy as np
 
-from ..errors import BTFFormatError
+from ..core.errors import BTFFormatError
 
 COLOR_SPACES = ("linear", "srgb")
 EXR_SUFFIXES = (".exr",)
@@ -181,7 +181,7 @@ def read_image_file(path: pathlib.Path, color_space: str) -> np.ndarray:
     """One image of the folder as linear float32 (H, W, 3)."""
     suffix = path.suffix.lower()
     if suffix in EXR_SUFFIXES:
-        from .. import exr  # noqa: PLC0415
+        from ..core import exr  # noqa: PLC0415
         arr = exr.read_rgba(path)[:, :, :3]
     else:
         try:
@@ -194,6 +194,6 @@ def read_image_file(path: pathlib.Path, color_space: str) -> np.ndarray:
 
 def image_size(path: pathlib.Path) -> tuple[int, int]:
     if path.suffix.lower() in EXR_SUFFIXES:
-        from .. import exr  # noqa: PLC0415
+        from ..core import exr  # noqa: PLC0415
         return exr.exr_size(path)
     return ldr_size(path)

@@ -31,9 +31,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..dataset import Dataset, DatasetInfo
-from ..errors import UsageError
-from ..sampling import AngularSampling, parse_spec
+from ..core.dataset import Dataset, DatasetInfo
+from ..core.errors import UsageError
+from ..core.sampling import AngularSampling, parse_spec
 from .heightfield import horizon_map, normals_from_height, project_tangents
 from .materials import BUILDERS, DEFAULTS, MATERIALS, balance_energy
 

@@ -4,7 +4,7 @@ Every field here lives on an H x W texel grid and is periodic in both
 directions (the grid is one tile of an infinite surface), so everything that
 looks up a neighbour wraps around.
 
-Frame convention (shared with ``trainer.sampling``): the tangent frame has
+Frame convention (shared with ``trainer.core.sampling``): the tangent frame has
 ``x`` along increasing texel column, ``y`` along *decreasing* texel row (up in
 the image, like a texture's ``v``), ``z`` out of the surface. A frame offset
 ``(dx, dy)`` therefore moves ``col += dx`` and ``row -= dy``.
