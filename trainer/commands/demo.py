@@ -28,7 +28,7 @@ import time
 from ..core.errors import UsageError
 from ..core.progress import parse_event, say
 
-ROOT = pathlib.Path(__file__).resolve().parent.parent
+ROOT = pathlib.Path(__file__).resolve().parents[2]   # the repository root (this file is trainer/commands/demo.py)
 PROGRESS_EVERY_S = 5.0   # a training progress line at least this often (and at every validation check)
 HEARTBEAT_S = 10.0       # a silent stage says it is still running after this long
 DEMO_STEPS, DEMO_LOBE_STEPS = 500, 2000   # about 2.5 + 1 min on 2 cores (README "What make demo shows")
