@@ -93,7 +93,7 @@ def _variant(material, lobes_mod, plane, args, variant: str) -> None:
 def run(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     material = bs.load("blender_addon.material")
-    lobes_mod = bs.load("trainer.lobes")
+    lobes_mod = bs.load("trainer.core.lobes")
     r, (s1, s2) = args.resolution, args.samples
     scene, plane = bcr._scene(r, 1, args.threads)
     obj = rc.plane_copy(scene, plane, "Principled BSDF")

@@ -61,9 +61,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def fit_all(args, out: pathlib.Path) -> list[dict]:
-    from trainer.asset import bytes_on_disk, write_asset
-    from trainer.cli_fit import FitOptions, fit_asset
-    from trainer.sampling import parse_spec
+    from trainer.commands.cli_fit import FitOptions, fit_asset
+    from trainer.core.asset import bytes_on_disk, write_asset
+    from trainer.core.sampling import parse_spec
     from trainer.synth import make_synthetic
 
     ds = make_synthetic("fabric", args.size, parse_spec(args.sampling), seed=0)
@@ -112,7 +112,7 @@ def render_costs(args, rows: list[dict]) -> dict:
     import render_cost as rc
 
     material = bs.load("blender_addon.material")
-    asset_mod = bs.load("trainer.asset")
+    asset_mod = bs.load("trainer.core.asset")
     scene, plane = br.bench_scene(args.render_res, 2)
     variants = {}
     obj = rc.plane_copy(scene, plane, "principled")
@@ -226,7 +226,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     out = pathlib.Path(args.out).resolve()
     out.mkdir(parents=True, exist_ok=True)
-    from trainer.threads import configure_torch_threads
+    from trainer.training.threads import configure_torch_threads
     configure_torch_threads(None)
     rows = fit_all(args, out)
     base = None if args.no_render else render_costs(args, rows)

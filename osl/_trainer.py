@@ -14,9 +14,9 @@ import importlib
 
 TRAINER = __package__.rpartition(".")[0] + ".trainer" if "." in __package__ else "trainer"
 
-_decoder = importlib.import_module(f"{TRAINER}.decoder")
-_preprocess = importlib.import_module(f"{TRAINER}.preprocess")
-lobes = importlib.import_module(f"{TRAINER}.lobes")
+_decoder = importlib.import_module(f"{TRAINER}.core.decoder")
+_preprocess = importlib.import_module(f"{TRAINER}.core.preprocess")
+lobes = importlib.import_module(f"{TRAINER}.core.lobes")
 
 ACTIVATIONS, LEAKY_SLOPE = _decoder.ACTIVATIONS, _decoder.LEAKY_SLOPE
 DecoderWeights, normalize = _decoder.DecoderWeights, _decoder.normalize

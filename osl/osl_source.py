@@ -128,7 +128,7 @@ float nbtf_finite(float x, float hi)
     return clamp(x, 0.0, hi);
 }
 
-/* trainer.decoder.smooth_fade: 1 at and above the cosine lim, smoothstep to 0 at the horizon. */
+/* trainer.core.decoder.smooth_fade: 1 at and above the cosine lim, smoothstep to 0 at the horizon. */
 float nbtf_fade(float c, float lim)
 {
     float t = clamp(c / lim, 0.0, 1.0);
@@ -161,13 +161,13 @@ vector nbtf_tangent(vector n, vector tangent, vector dpdu)
 
 
 def decoder_helpers() -> str:
-    """The key-light shader's own helpers: ``trainer.preprocess.inverse_log`` of one de-whitened channel,
+    """The key-light shader's own helpers: ``trainer.core.preprocess.inverse_log`` of one de-whitened channel,
     written with its constants, and a finite colour clamp (after :data:`COMMON_HELPERS`)."""
     return DECODER_HELPERS % {"log_min": _f(LOG_MIN), "log_max": _f(LOG_MAX), "log_eps": _f(LOG_EPS)}
 
 
 DECODER_HELPERS = """
-/* trainer.preprocess.inverse_log of one de-whitened channel: NaN -> LOG_MIN, clamp, exp, minus LOG_EPS, >= 0. */
+/* trainer.core.preprocess.inverse_log of one de-whitened channel: NaN -> LOG_MIN, clamp, exp, minus LOG_EPS, >= 0. */
 float nbtf_inverse_log(float z)
 {
     float v = isnan(z) ? %(log_min)s : z;

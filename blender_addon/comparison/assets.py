@@ -18,9 +18,11 @@ import sys
 import tempfile
 import time
 
-from ...trainer import asset as asset_mod
-from ...trainer import atomic, demo, ground_truth
-from ...trainer.errors import NBTFError
+from ...trainer.commands import demo
+from ...trainer.core import asset as asset_mod
+from ...trainer.core import atomic
+from ...trainer.core.errors import NBTFError
+from ...trainer.synth import ground_truth
 from . import config
 from .config import ASSET_KIND, FIT_VERSION, ROOT, STALE_TMP_S, CmpError, say
 
@@ -47,7 +49,7 @@ def fit_specs(args, methods: list[str]) -> list[dict]:
 
 def source_identity(source: dict) -> dict:
     """The cache folder of a source: a readable name and a hash of its content fingerprint (a sample of its
-    values, its shape and sampling: ``trainer.asset.source_fingerprint``) and, for a file or folder, the
+    values, its shape and sampling: ``trainer.core.asset.source_fingerprint``) and, for a file or folder, the
     names, sizes and modification times of its files."""
     fp = asset_mod.source_fingerprint(source["dataset"], n_samples=1024)
     h = hashlib.sha256(fp["sha256"].encode("ascii"))
@@ -119,7 +121,7 @@ def publish(tmp: pathlib.Path, dest: pathlib.Path) -> None:
 
 def stream(what: str, cmd: list[str], log: pathlib.Path, failed_log: pathlib.Path) -> None:
     """Run a trainer command, its output streaming to stderr (progress compacted, a line at least every
-    10 s: ``trainer.demo.stream``); on failure its log is kept as ``failed_log``, named in the error."""
+    10 s: ``trainer.commands.demo.stream``); on failure its log is kept as ``failed_log``, named in the error."""
     try:
         demo.stream(cmd, log, show=say, cwd=ROOT)
     except NBTFError as exc:

@@ -11,7 +11,7 @@ import sys
 import bpy
 import numpy as np
 
-from ...trainer import exr
+from ...trainer.core import exr
 from .. import bpy_env, material
 from .assets import ensure_assets
 from .config import ENTRY, METHODS, MODE_NAMES, CmpError

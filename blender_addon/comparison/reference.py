@@ -13,7 +13,7 @@ import numpy as np
 
 from ...osl import lights as light_model
 from ...osl import world
-from ...trainer.decoder import normalize
+from ...trainer.core.decoder import normalize
 
 
 def tangent_frames(aov: dict[str, np.ndarray]):
@@ -71,7 +71,7 @@ def reference_image(aov, lights: list[tuple[str, dict]], truth, dataset) -> np.n
     ty = np.clip(((1.0 - v) * dataset.height).astype(int), 0, dataset.height - 1)
     interp = None
     if truth is None:   # a measured source: scipy's triangulation, imported only then
-        from ...trainer.interpolate import Interpolator  # noqa: PLC0415
+        from ...trainer.core.interpolate import Interpolator  # noqa: PLC0415
         interp = Interpolator(dataset.sampling)
     total = np.zeros((int(sel.sum()), 3))
     for kind, params in lights:

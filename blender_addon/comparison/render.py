@@ -1,5 +1,5 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
-"""One Cycles render to an EXR (timed, its peak memory read), and the EXRs read back (``trainer.exr``)."""
+"""One Cycles render to an EXR (timed, its peak memory read), and the EXRs read back (``trainer.core.exr``)."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import time
 import bpy
 import numpy as np
 
-from ...trainer import exr
+from ...trainer.core import exr
 from .config import AOVS
 
 

@@ -10,7 +10,7 @@ import pathlib
 
 import numpy as np
 
-from ...trainer import atomic
+from ...trainer.core import atomic
 
 
 def rmse(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:

@@ -7,9 +7,11 @@ import math
 import os
 import pathlib
 
-from ...trainer import asset as asset_mod
-from ...trainer import formats, ground_truth, sampling, synth
-from ...trainer.errors import NBTFError
+from ...trainer import formats, synth
+from ...trainer.core import asset as asset_mod
+from ...trainer.core import sampling
+from ...trainer.core.errors import NBTFError
+from ...trainer.synth import ground_truth
 from . import config
 from .assets import fit_specs
 from .config import METHODS, CmpError

@@ -189,7 +189,7 @@ def render_layers(scene, path: str) -> dict[str, np.ndarray]:
     channels in the order R G B / X Y Z, alpha dropped."""
     import bpy
 
-    from trainer import exr
+    from trainer.core import exr
 
     scene.render.filepath = path
     settings = scene.render.image_settings

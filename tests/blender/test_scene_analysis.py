@@ -28,7 +28,7 @@ def sa():
 
 @pytest.fixture(scope="module")
 def focus():
-    return bs.load("trainer.focus")
+    return bs.load("trainer.core.focus")
 
 
 def _scene(resolution=32, scale=(1.0, 1.0), rotation=0.0):
@@ -329,7 +329,7 @@ def test_train_for_this_scene_chains_the_pca_fallback_of_the_shot(tmp_path):
     shot (the same --focus file and preset, its own SCENE_CAMERA asset), as Train does for the uniform asset."""
     from test_addon_operators import fake_interpreter, run_timers
 
-    asset_mod = bs.load("trainer.asset")
+    asset_mod = bs.load("trainer.core.asset")
     (tmp_path / "assets").mkdir()
     neural = asset_mod.write_asset(bs.random_asset(8, latent_dim=4, hidden=(8,), seed=81, name="shot_neural"),
                                    tmp_path / "assets" / "shot_neural.nbtf")

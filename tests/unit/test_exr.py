@@ -3,8 +3,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from trainer import exr
-from trainer.errors import BTFFormatError
+from trainer.core import exr
+from trainer.core.errors import BTFFormatError
 
 
 def test_float_roundtrip_exact(tmp_path, rng):
@@ -170,7 +170,7 @@ def openexr_imports(tree) -> list[int]:
 
 
 def test_openexr_is_imported_by_trainer_exr_only():
-    """Every EXR read and write goes through trainer/exr.py (its two backends, its errors naming the file)."""
+    """Every EXR read and write goes through trainer/core/exr.py (its two backends, its errors naming the file)."""
     import ast
     import pathlib
     root = pathlib.Path(__file__).resolve().parents[2]
@@ -178,9 +178,10 @@ def test_openexr_is_imported_by_trainer_exr_only():
     found = []
     for path in root.rglob("*.py"):
         rel = path.relative_to(root)
-        if skip & set(rel.parts) or rel.as_posix() == "trainer/exr.py":
+        if skip & set(rel.parts) or rel.as_posix() == "trainer/core/exr.py":
             continue
         found += [f"{rel}:{n}" for n in openexr_imports(ast.parse(path.read_text(encoding="utf-8"), str(path)))]
     assert found == []
-    assert openexr_imports(ast.parse((root / "trainer" / "exr.py").read_text(encoding="utf-8")))   # the check sees one
+    exr_source = (root / "trainer" / "core" / "exr.py").read_text(encoding="utf-8")
+    assert openexr_imports(ast.parse(exr_source))   # the check sees one
     assert openexr_imports(ast.parse("def f():\n    from OpenEXR import File\n")) == [2]
