@@ -103,7 +103,6 @@ def run(argv: list[str] | None = None) -> int:
         obj = rc.plane_copy(scene, plane, v)
         _variant(material, lobes_mod, obj, args, v)
         variants[v] = rc.Variant(obj, True)
-    plane.hide_render = True
     costs = rc.measure(scene, variants, (s1, s2), args.rounds)
 
     base, built, closures = costs["Principled BSDF"], costs["as built"], costs["OSL closures only"]

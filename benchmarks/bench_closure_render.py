@@ -49,11 +49,6 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _ratio(a: float, b: float) -> float:
-    """a / b, NaN when b is 0 (a render too short for the CPU clock)."""
-    return a / b if b > 0 else float("nan")
-
-
 def _scene(r: int, n_lights: int, threads: int):
     scene, plane, _ = bs.reset_scene(r)
     scene.render.threads = threads
@@ -71,7 +66,7 @@ def run(argv: list[str] | None = None) -> int:
     material = bs.load("blender_addon.material")
     lobes_mod = bs.load("trainer.core.lobes")
     r = args.resolution
-    table, spreads = [], []
+    table = []   # (lights, {variant: render_cost.Cost})
     for n in args.lights:
         scene, plane = _scene(r, n, args.threads)
         base_plane = rc.plane_copy(scene, plane, "principled")
@@ -85,15 +80,12 @@ def run(argv: list[str] | None = None) -> int:
         asset = bs.random_asset(r, latent_dim=args.latents, hidden=tuple(args.key_hidden), seed=1,
                                 name="bench key")
         material.build_material(asset, key_plane, mode="key_lights")
-        plane.hide_render = True
         variants = {"principled": rc.Variant(base_plane, True), "closure": rc.Variant(closure_plane, True),
                     "key": rc.Variant(key_plane, True),
                     "principled svm": rc.Variant(base_plane, False),
                     "node group": rc.Variant(closure_plane, False)}   # the same material: its node group (SVM)
         c = rc.measure(scene, variants, tuple(args.samples), args.rounds)
-        spreads.append(max(v.spread for v in c.values()))
-        table.append((n, c["principled"].us, c["closure"].us, c["key"].us, c["principled svm"].us,
-                      c["node group"].us))
+        table.append((n, c))
         print(f"{n} lights: principled {c['principled'].us:.3f}, closure {c['closure'].us:.3f}, key lights "
               f"{c['key'].us:.3f}; SVM: principled {c['principled svm'].us:.3f}, node group "
               f"{c['node group'].us:.3f} us/sample", file=sys.stderr)
@@ -106,15 +98,17 @@ def run(argv: list[str] | None = None) -> int:
              "", "| lights | Principled | closure mode | x Principled | exact key lights | x Principled | "
              "Principled (SVM) | closure node group (SVM) | x Principled (SVM) |",
              "|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
-    for n, base, closure, key_cost, base_svm, nodes in table:
-        lines.append(f"| {n} | {base:.3f} | {closure:.3f} | {_ratio(closure, base):.2f} | {key_cost:.3f} | "
-                     f"{_ratio(key_cost, base):.2f} | {base_svm:.3f} | {nodes:.3f} | {_ratio(nodes, base_svm):.2f} |")
-    first, last = table[0], table[-1]
+    for n, c in table:
+        base, svm = c["principled"], c["principled svm"]
+        lines.append(f"| {n} | {base.us:.3f} | {c['closure'].us:.3f} | {c['closure'].ratio(base):.2f} | "
+                     f"{c['key'].us:.3f} | {c['key'].ratio(base):.2f} | {svm.us:.3f} | {c['node group'].us:.3f} | "
+                     f"{c['node group'].ratio(svm):.2f} |")
+    (n0, first), (n1, last) = table[0], table[-1]
+    growth = {k: last[k].ratio(first[k]) for k in ("closure", "key", "principled")}
     lines.append("")
-    lines.append(f"Growth from {first[0]} to {last[0]} lights: closure mode x{_ratio(last[2], first[2]):.2f}, "
-                 f"exact key lights x{_ratio(last[3], first[3]):.2f}, Principled x{_ratio(last[1], first[1]):.2f}")
-    lines.append(f"Min over {args.rounds} interleaved rounds (benchmarks/render_cost.py); one round alone was up "
-                 f"to {max(spreads):.2f} x another.")
+    lines.append(f"Growth from {n0} to {n1} lights: closure mode x{growth['closure']:.2f}, "
+                 f"exact key lights x{growth['key']:.2f}, Principled x{growth['principled']:.2f}")
+    lines.append(rc.spread_note({f"{n} {k}": v for n, c in table for k, v in c.items()}, args.rounds))
     return bench_output.report("\n".join(lines), args.markdown)
 
 

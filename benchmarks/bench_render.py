@@ -82,7 +82,6 @@ def run(argv: list[str] | None = None) -> int:
             material.build_material(asset, obj, representation="pca", mode="key_lights")
             variants[name] = rc.Variant(obj, False)
             rows.append((name, "SVM", "Principled BSDF (SVM)"))
-    plane.hide_render = True   # the original plane holds no material under test
     costs = rc.measure(scene, variants, tuple(args.samples), args.rounds)
 
     s1, s2 = args.samples

@@ -41,11 +41,14 @@ class Variant:
 
 
 def plane_copy(scene, plane, name: str):
-    """A copy of ``plane`` (its own mesh, so its own material slots) at the same place, in ``scene``."""
+    """A copy of ``plane`` (its own mesh, so its own material slots) at the same place, in ``scene``. The
+    template stops rendering: every material under test sits on a copy, and the template would cover it."""
+    plane.hide_render = True
     obj = plane.copy()
     obj.data = plane.data.copy()
     obj.data.materials.clear()
     obj.name = name
+    obj.hide_render = False
     scene.collection.objects.link(obj)
     return obj
 

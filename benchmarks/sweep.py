@@ -128,7 +128,6 @@ def render_costs(args, rows: list[dict]) -> dict:
             material.build_material(asset, obj, representation=row["method"], uv_scale=1.0, mode="key_lights")
         row["shading"] = "OSL" if row["method"] in ("neural", "closure") else "SVM"
         variants[row["label"]] = rc.Variant(obj, row["shading"] == "OSL")
-    plane.hide_render = True
     costs = rc.measure(scene, variants, tuple(args.samples), args.rounds)
     for row in rows:
         c = costs[row["label"]]

@@ -53,3 +53,20 @@ def test_bad_sample_counts_and_a_zero_baseline():
     with pytest.raises(ValueError, match="0 < S1 < S2"):
         rc.measure(_scene(), {}, (6, 6))
     assert rc.Cost(1.0, 1.0).ratio(rc.Cost(0.0, 1.0)) != rc.Cost(1.0, 1.0).ratio(rc.Cost(0.0, 1.0))   # NaN
+
+
+def test_a_plane_copy_renders_and_its_template_does_not():
+    class Obj(types.SimpleNamespace):
+        def copy(self):
+            return Obj(**vars(self))
+
+    class Mesh(types.SimpleNamespace):
+        def copy(self):
+            return Mesh(materials=list(self.materials))
+
+    linked = []
+    scene = types.SimpleNamespace(collection=types.SimpleNamespace(objects=types.SimpleNamespace(link=linked.append)))
+    template = Obj(hide_render=False, name="Plane", data=Mesh(materials=["m"]))
+    copy = rc.plane_copy(scene, template, "variant")
+    assert template.hide_render and not copy.hide_render and linked == [copy]
+    assert copy.name == "variant" and copy.data is not template.data and copy.data.materials == []
