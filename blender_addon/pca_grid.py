@@ -70,11 +70,16 @@ def texture_count(k: int, n_entries: int, view_bilinear: bool = True) -> int:
     return (4 if view_bilinear else 1) * (k + 1) * n_entries + (k + 3) // 4 + 2
 
 
+def svm_stack_fits(k: int, n_entries: int, view_bilinear: bool) -> bool:
+    """Whether the node group fits :data:`SVM_STACK_BUDGET` (the measured SVM stack cost ``3 T + 4 E``, T
+    texture nodes, E light directions); ``n_entries``: the light directions (an area light counts its sample
+    points, a world direction counts 1)."""
+    return 3 * texture_count(k, n_entries, view_bilinear) + 4 * n_entries <= SVM_STACK_BUDGET
+
+
 def view_bilinear_fits(k: int, n_entries: int) -> bool:
-    """Whether the node group affords the bilinear view lookup within :data:`SVM_STACK_BUDGET` (the
-    measured SVM stack cost ``3 T + 4 E``, T texture nodes, E light directions); ``n_entries``: the light
-    directions (an area light counts its sample points, a world direction counts 1)."""
-    return 3 * texture_count(k, n_entries, True) + 4 * n_entries <= SVM_STACK_BUDGET
+    """Whether the node group affords the bilinear view lookup (:func:`svm_stack_fits`)."""
+    return svm_stack_fits(k, n_entries, True)
 
 
 def atlas_pixels(grid: np.ndarray, n: int) -> np.ndarray:

@@ -80,6 +80,7 @@ from .pca_grid import (  # noqa: F401 (the numpy twin, also pca_nodes' interface
     grid_index,
     grid_reference,
     grid_stereo,
+    svm_stack_fits,
     texture_count,
     view_bilinear_fits,
 )
@@ -132,6 +133,25 @@ def check_lights(lights) -> None:
 
 
 # -- bpy side -------------------------------------------------------------------------------
+def _light_entries(lights, mode, area_samples, n_world) -> tuple[list[str], int]:
+    """(kind of each modeled light, the world directions as suns; the light directions the group evaluates:
+    an area light counts its sample points, its centre only in ``key_closure``)."""
+    kinds = [common.light_kind(lo) for lo in lights] + ["sun"] * int(n_world)
+    return kinds, sum(1 if kind != "area" else (1 if mode == "key_closure" else area_samples ** 2) for kind in kinds)
+
+
+def _check_stack(k: int, lights, mode, area_samples, n_world) -> None:
+    """Raise ``MaterialError`` for a group that would not fit SVM's stack even with the nearest view lookup:
+    Cycles would render it black ("out of SVM stack space")."""
+    _, n_entries = _light_entries(lights, mode, area_samples, n_world)
+    if not svm_stack_fits(k, n_entries, False):
+        raise common.MaterialError(
+            f"the PCA node group of k = {k} for {n_entries} light directions ({len(lights)} lights, {n_world} world "
+            f"directions, area lights at {area_samples} x {area_samples} samples) does not fit Cycles' SVM stack "
+            "and would render black: model fewer lights, world directions or area samples, use a PCA asset of "
+            "smaller k, or the neural OSL material")
+
+
 def _build_group(asset, lights, mode, uv_scale, uv_map, rotation, images, atlas_img, n, name, area_samples=2,
                  n_world=0):
     ng = bpy.data.node_groups.get(name)
@@ -142,7 +162,7 @@ def _build_group(asset, lights, mode, uv_scale, uv_map, rotation, images, atlas_
     ng.interface.new_socket("BSDF", in_out="OUTPUT", socket_type="NodeSocketShader")
     ng.interface.new_socket("Rotation", in_out="INPUT", socket_type="NodeSocketFloat")
     ng.interface.new_socket("AmbientStrength", in_out="INPUT", socket_type="NodeSocketFloat")
-    kinds = [common.light_kind(lo) for lo in lights] + ["sun"] * int(n_world)
+    kinds, n_entries = _light_entries(lights, mode, area_samples, n_world)
     shapes = [lo.data.shape.lower() if kind == "area" else None for lo, kind in zip(lights, kinds)]
     for i, kind in enumerate(kinds):
         for role, sock_name in light_model.light_sockets(i, kind).items():
@@ -151,7 +171,6 @@ def _build_group(asset, lights, mode, uv_scale, uv_map, rotation, images, atlas_
                      "angle": "NodeSocketFloat"}.get(role, "NodeSocketVector")
             ng.interface.new_socket(sock_name, in_out="INPUT", socket_type=stype)
     k = asset.pca_coeffs.shape[2]
-    n_entries = sum(1 if kind != "area" else (1 if mode == "key_closure" else area_samples ** 2) for kind in kinds)
     view_bilinear = view_bilinear_fits(k, n_entries)
     ng["nbtf_view_bilinear"] = view_bilinear
     # the Mapping scale comes from the group node, per material: a live tile size, one group for several objects
@@ -330,10 +349,12 @@ def group_name(asset) -> str:
 
 def build_pca_group(asset, lights, mode, uv_scale, uv_map, rotation, grid, n, created: list, area_samples=2,
                     n_world=0, albedo=None):
-    """The PCA images (packed) and node group of ``asset`` (reused and overwritten when they exist).
+    """The PCA images (packed) and node group of ``asset`` (reused and overwritten when they exist); a group
+    too big for SVM's stack is refused before anything is made or changed.
 
     ``albedo``: the texel albedo map of the ambient term (``material.ambient_albedo``), or None (no ambient)."""
     k = asset.pca_coeffs.shape[2]
+    _check_stack(k, lights, mode, area_samples, n_world)
     base = f"{common.PREFIX} {asset.name}"
     images = {"coeffs": [common.ensure_image(f"{base} pca_coeffs{g}",
                                                common.rgba(asset.pca_coeffs[..., 4 * g:4 * g + 4], 0.0), created)

@@ -14,7 +14,8 @@
    frame, between grid points on both axes) over uniform texels under a sun: the render equals the numpy
    twin ``pca_nodes.grid_reference`` (REL 2e-3 + ABS 1e-5), which differs from the nearest view lookup.
 3. Past the SVM stack budget (8 point lights, k = 1) the group falls back to the nearest view grid point
-   and still renders (not black), equal to ``grid_reference(view_bilinear=False)``.
+   and still renders (not black), equal to ``grid_reference(view_bilinear=False)``; a group too big even for
+   that (k = 8 with 17 light directions) is refused before anything is made.
 """
 
 from __future__ import annotations
@@ -157,3 +158,27 @@ def test_over_the_svm_budget_the_view_lookup_is_nearest(material, pca_nodes, tmp
         e = 10.0 / (4 * math.pi * np.sum(to_light ** 2, axis=-1))
         ref = ref + pca_nodes.grid_reference(asset, grid, n, to_light, wo, view_bilinear=False) * e[..., None]
     bs.assert_close(img, ref, rel=5e-3, abs_=1e-5)
+
+
+def test_a_group_too_big_even_for_the_nearest_lookup_is_refused_before_anything_changes(material, pca_nodes,
+                                                                                          tmp_path):
+    """k = 8 with 16 world directions and a sun (17 light directions) does not fit SVM's stack even with the
+    nearest view lookup: Cycles would render it black ("out of SVM stack space", seen at k = 8 / 17, k = 16 /
+    9, k = 32 / 5). The builder refuses it, naming the numbers, and leaves the scene as it was; k = 1 with the
+    same lights fits and renders."""
+    import bpy
+
+    assert pca_nodes.svm_stack_fits(1, 17, False) and not pca_nodes.svm_stack_fits(8, 17, False)
+    scene, plane, _ = bs.reset_scene(8)
+    scene.cycles.shading_system = False
+    scene.world.node_tree.nodes["Background"].inputs["Strength"].default_value = 1.0
+    bs.add_sun(scene, bs.direction(30.0, 10.0), strength=1.0)
+    before = (set(bpy.data.materials.keys()), set(bpy.data.node_groups.keys()), set(bpy.data.images.keys()))
+    big = bs.random_pca_asset(8, k=8, seed=8, name="big pca")
+    with pytest.raises(material.MaterialError, match="k = 8 for 17 light directions.*SVM stack"):
+        material.build_material(big, plane, representation="pca", mode="key_lights", world_directions=16)
+    assert (set(bpy.data.materials.keys()), set(bpy.data.node_groups.keys()), set(bpy.data.images.keys())) == before
+    assert len(plane.data.materials) == 0
+    small = bs.random_pca_asset(8, k=1, seed=1, name="small pca")
+    material.build_material(small, plane, representation="pca", mode="key_lights", world_directions=16)
+    assert bs.render_rgb(scene, tmp_path).max() > 0.0
