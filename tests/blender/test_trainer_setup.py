@@ -358,8 +358,9 @@ def addon(monkeypatch, tmp_path):
         so._setup.cancel()
     so.wait_idle(10)
     so.invalidate_checks(recheck=False)
-    prefs.trainer_python = ""
-    prefs.setup_folder = ""
+    # fetched again, not the `prefs` above: a test that unregisters and registers the add-on frees that
+    # AddonPreferences struct, and writing to it crashed Blender now and then (a segfault in this teardown)
+    addon_env.enable_preferences(trainer_python="", setup_folder="")
 
 
 def fake_setup(so, monkeypatch, install_script: str, seen: list):
