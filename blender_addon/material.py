@@ -251,7 +251,7 @@ def _check_compiles(source: str) -> None:
         raise MaterialError(str(exc)) from exc
 
 
-def _closure_shader_source(asset) -> str:
+def _closure_shader_source(asset, uv_name: str = "") -> str:
     if getattr(asset, "lobe_decoder", None) is None:
         raise MaterialError(f"asset {asset.name!r} has no lobe decoder, which closure mode needs: fit one "
                             "(Fit Closures in the Neural BTF panel, or `python -m trainer lobes ASSET SRC`), or "
@@ -260,7 +260,8 @@ def _closure_shader_source(asset) -> str:
         return closure_shader.generate_closure_shader(
             asset.lobe_decoder, closure_shader.ClosureShaderOptions(shader_name=f"nbtf_{asset.name}_closures",
                                                                     asset_name=asset.name,
-                                                                    view_fade=fade_limits(asset.sampling)[1]))
+                                                                    view_fade=fade_limits(asset.sampling)[1],
+                                                                    uv_map=uv_name))
     except ValueError as exc:
         raise MaterialError(f"cannot generate the closure shader: {exc}") from exc
 
@@ -379,7 +380,7 @@ def build_material(asset, obj, lights=None, mode: str | None = None, representat
     options = generator.GeneratorOptions(mode=mode, cosine_included=bool(asset.cosine_included),
                                          shader_name=f"nbtf_{asset.name}", asset_name=asset.name,
                                          ambient_strength=float(ambient_strength),
-                                         fade_cos=fade_limits(asset.sampling))
+                                         fade_cos=fade_limits(asset.sampling), uv_map=uv_name)
     try:
         source = generator.generate_osl(asset.decoder, specs, options)
     except ValueError as exc:
@@ -412,9 +413,9 @@ def _build_closure_material(asset, obj, representation, fallback_asset, scene, r
                             "a PCA fallback asset goes with the Exact Key Lights mode")
     _validate_asset(asset, "neural")
     with_osl = bpy_env.osl_available()
-    source = _closure_shader_source(asset)
-    closure_nodes.check_tables(asset)
     uv_name = _validate_object(obj, uv_map)
+    source = _closure_shader_source(asset, uv_name)
+    closure_nodes.check_tables(asset)
     slot = _check_slot(obj, slot)
     check_simplify(scene)
     if not math.isfinite(float(rotation)):

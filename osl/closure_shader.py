@@ -13,11 +13,11 @@ Sockets:
 * ``Latents{g}`` / ``Latents{g}Alpha`` and ``StatsMean``: as the emission
   shader (``osl.generator``: latent groups of 4, one RGBA float image each;
   ``StatsMean`` the whitening mean, which sets each texel's colour scale).
-* ``Normal`` (default ``N``), ``Tangent`` (Tangent node, UV map) and
-  ``Bitangent``: the signed bitangent of the UV map, from a Normal Map node in
-  tangent space fed the colour (0.5, 1, 0.5). Its sign against ``n x t`` is the
-  UV map's handedness, so a mirrored UV island or a negative object scale
-  mirrors the BTF instead of turning it by 180 degrees. Zero: right-handed.
+* ``Normal`` (default ``N``). ``Tangent`` and ``Bitangent`` are linked to the
+  material's Tangent and Normal Map nodes but not read: the shader reads the UV
+  map's tangent and tangent sign itself (``osl_source.frame_lines``), and the
+  sign is the UV map's handedness, so a mirrored UV island or a negative object
+  scale mirrors the BTF instead of turning it by 180 degrees.
 * ``Rotation`` (radians) turns the frame about ``n`` like the emission shader.
 * Outputs ``BSDF``, and ``IsOSL`` = 1: the material mixes its closures with the
   closure node group's by it, and SVM and EEVEE, which drop a script node's
@@ -47,6 +47,7 @@ from .osl_source import (
     _array,
     _f,
     _param,
+    frame_lines,
     frame_params,
     latent_params,
     latent_reads,
@@ -66,6 +67,7 @@ class ClosureShaderOptions:
     # cosine of the most grazing sampled view (trainer.core.decoder.fade_limits): the closures fade to 0 at the
     # view horizon beyond it, where the lobe decoder has seen no data; 0 = no fade
     view_fade: float = 0.0
+    uv_map: str = ""   # the UV map whose tangent frame the shader reads ("": the active render UV map)
 
 
 _HELPERS = COMMON_HELPERS + """
@@ -163,11 +165,10 @@ def generate_closure_shader(dec: lobes.LobeDecoderWeights, options: ClosureShade
         n = ng;
     if (dot(iv, ng) > 0.0)
         n = nbtf_normalize(nbtf_valid_normal(ng, iv, n));
-    /* Tangent frame (t, b, n), b = sign * (n x t): the sign is the UV map's handedness. */
-    vector t = nbtf_tangent(n, Tangent, dPdu);
-    /* Seen from behind, Cycles flips the normal and, with it, the Normal Map node's bitangent; the BTF frame
-       stays on the texture's +u and +v, so a back face shows the BTF mirrored, like its texel layout. */
-    float handed = dot(cross(n, t), Bitangent) < 0.0 ? -1.0 : 1.0;
+    /* Tangent frame (t, b, n), b = handed * (n x t): the sign is the UV map's handedness. */
+{frame_lines(options.uv_map)}
+    /* Seen from behind, Cycles flips the normal, so the frame flips its handedness to stay on the texture's +u
+       and +v: a back face shows the BTF mirrored, like its texel layout. */
     if (backfacing())
         handed = -handed;
     float cr = cos(Rotation);
@@ -203,17 +204,20 @@ def generate_closure_shader(dec: lobes.LobeDecoderWeights, options: ClosureShade
             body.append(f"        vector a = nbtf_tilt({src}[{ts.start}], {src}[{ts.start + 1}]);")
             body.append("        vector axis = nbtf_normalize(a[0] * t + a[1] * bt + a[2] * n);")
         body.append(f"        color knots[{lobes.RAMP_KNOTS}];")
-        body.append(f"        for (int j = 0; j < {lobes.RAMP_KNOTS}; ++j)")
+        body.append("        knots[0] = color(0.0);   /* knot j is scaled by j / 7: 0 at the horizon */")
+        body.append(f"        for (int j = 1; j < {lobes.RAMP_KNOTS}; ++j)")
         body.append("            for (int c = 0; c < 3; ++c)")
         body.append(f"                knots[j][c] = nbtf_finite(nbtf_softplus({src}[{ks.start} + 3 * j + c]) "
-                    f"* scale[c] * (j / {_f(lobes.RAMP_KNOTS - 1)}), {_f(MAX_COLOR)});   /* 0 at the horizon */")
+                    f"* scale[c] * (j / {_f(lobes.RAMP_KNOTS - 1)}), {_f(MAX_COLOR)});")
         # The weight carries the colour (Cycles' denoising albedo and passes read it), the knots the shape.
         body.append("        color w = color(0.0);")
-        body.append(f"        for (int j = 0; j < {lobes.RAMP_KNOTS}; ++j)")
+        body.append(f"        for (int j = 1; j < {lobes.RAMP_KNOTS}; ++j)")
         body.append("            w = max(w, knots[j]);")
-        body.append(f"        for (int j = 0; j < {lobes.RAMP_KNOTS}; ++j)")
-        body.append("            for (int c = 0; c < 3; ++c)")
-        body.append("                knots[j][c] = w[c] > 0.0 ? knots[j][c] / w[c] : 0.0;")
+        body.append("        color inv_w = color(0.0);   /* one division per channel, not per knot */")
+        body.append("        for (int c = 0; c < 3; ++c)")
+        body.append("            inv_w[c] = w[c] > 0.0 ? 1.0 / w[c] : 0.0;")
+        body.append(f"        for (int j = 1; j < {lobes.RAMP_KNOTS}; ++j)")
+        body.append("            knots[j] *= inv_w;")
         body.append("        result += w * diffuse_ramp(axis, knots);")
         body.append("    }")
     if layout.specular:

@@ -15,11 +15,11 @@ Sockets (PascalCase; every parameter has a default and ``help`` metadata):
   no alpha socket (unused colour channels are ignored). See
   :func:`latent_sockets`.
 * ``StatsMean``, ``StatsStd`` (color): the whitening statistics of the texel.
-* ``Normal`` (normal, default ``N``), ``Tangent`` (vector, from a Tangent
-  node in UV-map mode; if zero, ``dPdu`` is used) and ``Bitangent`` (the
-  signed UV bitangent, a tangent-space Normal Map node fed (0.5, 1, 0.5);
-  zero: right-handed) define the tangent frame ``(t, b = h (n x t), n)``, h the
-  UV map's handedness, flipped seen from behind (as ``osl.closure_shader``): a
+* ``Normal`` (normal, default ``N``) and the UV map's tangent and tangent sign,
+  which the shader reads as attributes (``osl_source.frame_lines``; ``Tangent``
+  and ``Bitangent`` stay linked to the material's Tangent and Normal Map nodes,
+  unread, so that Cycles computes them), define the tangent frame
+  ``(t, b = h (n x t), n)``, h the UV map's handedness, flipped seen from behind (as ``osl.closure_shader``): a
   mirrored UV island or a negative object scale mirrors the BTF, a back face
   shows it mirrored like its texels. ``Rotation`` (radians) turns it about ``n``:
   ``t' = cos(r) t - sin(r) b``, which matches a UV mapping rotated by ``r``.
@@ -112,6 +112,7 @@ from .osl_source import (
     _f,
     _param,
     decoder_helpers,
+    frame_lines,
     frame_params,
     latent_params,
     latent_reads,
@@ -169,6 +170,7 @@ class GeneratorOptions:
     # cosines below which the response fades to 0 at the horizon (trainer.core.decoder.horizon_fade):
     # the asset's most grazing sampled light and view; (0, 0): no fade
     fade_cos: tuple[float, float] = (0.0, 0.0)
+    uv_map: str = ""   # the UV map whose tangent frame the shader reads ("": the active render UV map)
 
     def validate(self) -> None:
         if self.mode not in MODES:
@@ -281,8 +283,7 @@ def generate_osl(decoder: DecoderWeights, lights: list[LightSpec], options: Gene
         n = nbtf_normalize(N);
     if (length(n) == 0.0)
         n = vector(0.0, 0.0, 1.0);
-    vector t = nbtf_tangent(n, Tangent, dPdu);
-    float handed = dot(cross(n, t), Bitangent) < 0.0 ? -1.0 : 1.0;
+{frame_lines(options.uv_map)}
     if (backfacing())
         handed = -handed;
     vector bt = handed * cross(n, t);

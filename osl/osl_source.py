@@ -44,12 +44,53 @@ def latent_sockets(latent_dim: int) -> list[tuple[str, str, list[int]]]:
 
 def frame_params() -> list[str]:
     """The shader parameter declarations of the shading frame (normal, UV tangent and bitangent, rotation),
-    the same in both shaders."""
+    the same in both shaders. ``Tangent`` and ``Bitangent`` stay linked to the material's Tangent and Normal
+    Map nodes but are not read (:func:`frame_lines`)."""
     return [_param("normal Normal = N", "Shading normal"),
-            _param("vector Tangent = vector(0.0)", "Tangent along the UV map's U (Tangent node, UV Map); zero: dPdu"),
-            _param("vector Bitangent = vector(0.0)",
-                   "Signed UV bitangent (Normal Map node, tangent space, colour 0.5 1 0.5); zero: right-handed"),
+            _param("vector Tangent = vector(0.0)", "Tangent node (UV map): linked so that Cycles computes the UV "
+                   "map's tangent, which the shader reads itself"),
+            _param("vector Bitangent = vector(0.0)", "Normal Map node (tangent space): linked so that Cycles computes "
+                   "the UV map's tangent sign, which the shader reads itself"),
             _param("float Rotation = 0.0", "Material rotation about the normal (radians)", 'string unit = "radians"')]
+
+
+def osl_string(text: str) -> str:
+    """``text`` as an OSL string literal (quotes and backslashes escaped, control characters dropped)."""
+    s = "".join(c for c in str(text) if c >= " " and c != "\x7f")
+    return '"' + s.replace("\\", "\\\\").replace('"', '\\"') + '"'
+
+
+def uv_tangent_attributes(uv_map: str) -> tuple[str, str]:
+    """Cycles' attribute names of a UV map's tangent and tangent sign, the ones its Tangent node and a
+    tangent-space Normal Map node ask for (the sign only under its undisplaced name: ``.tangent_sign`` is
+    not computed for them); no name: the active render UV map's."""
+    if not uv_map:
+        return "geom:tangent", "geom:undisplaced_tangent_sign"
+    return f"{uv_map}.tangent", f"{uv_map}.undisplaced_tangent_sign"
+
+
+def frame_lines(uv_map: str) -> str:
+    """OSL lines that set ``t`` (the frame's x axis) and ``handed`` (+-1, the UV map's handedness) for the
+    normal ``n``, reading the UV tangent and its sign as attributes.
+
+    The Tangent and Normal Map nodes give the same frame, but a Normal Map node makes five attribute reads
+    and two transforms; the shader needs two reads and one matrix (bench_closure_parts.py: "frame from
+    attributes"). The nodes stay in the material, linked to sockets the shader does not read, because Cycles
+    computes a mesh's tangents only for the nodes that ask for them, and OSL runs no layer whose outputs go
+    unread. Object space -> world: the tangent as a vector; the bitangent's sign flips with a negative
+    determinant, as the Normal Map node's does. No tangent (another UV map's material): dPdu, right-handed.
+    """
+    tangent, sign = (osl_string(a) for a in uv_tangent_attributes(uv_map))
+    return f"""    matrix o2w = matrix(1.0);
+    getmatrix("object", "world", o2w);
+    vector t_obj = vector(0.0);
+    vector t_world = vector(0.0);
+    if (getattribute({tangent}, t_obj))
+        t_world = transform(o2w, t_obj);
+    float t_sign = 1.0;
+    getattribute({sign}, t_sign);
+    vector t = nbtf_tangent(n, t_world, dPdu);
+    float handed = ((t_sign < 0.0) != (determinant(o2w) < 0.0)) ? -1.0 : 1.0;"""
 
 
 def latent_params(latent_dim: int) -> list[str]:
@@ -181,26 +222,41 @@ color nbtf_finite_color(color c, float hi)
 }
 """
 
-def mlp_loops(weights, n_in: int, last_value: str, indent: str) -> tuple[list[str], str]:
+_ACC = re.compile(r"\bacc\b")
+
+
+def mlp_loops(weights, n_in: int, last_value: str, indent: str, block: int = 8) -> tuple[list[str], str]:
     """OSL loops of an MLP over the constant arrays W{i}, b{i} (torch Linear layout, row-major), ping-ponging
     between the arrays ``x`` (input) and ``y``: (lines, name of the array holding the output).
 
-    ``last_value`` wraps the last layer's ``acc`` (e.g. ``"acc"``); the others get ``nbtf_activation``. Loops
-    over constant arrays compile fast and run as fast as unrolled code (docs/rendering.md).
+    ``last_value`` wraps the last layer's accumulator ``acc`` (e.g. ``"nbtf_raw(acc)"``); the others get
+    ``nbtf_activation``. Each pass of the inner loop feeds ``block`` outputs (the last pass of a layer the
+    ones left over): a float sum is a chain of dependent multiply-adds that runs at the adder's latency, so
+    independent chains are what makes it fast (docs/rendering.md). Every output still sums its terms in the
+    same order (bias first, then input 0, 1, ...) as with ``block=1``, so the result is the same to the bit.
     """
     widths = [n_in] + [w.shape[0] for w in weights]
     lines, src, dst = [], "x", "y"
-    for i in range(len(weights)):
-        nin, nout = widths[i], widths[i + 1]
-        value = "nbtf_activation(acc)" if i < len(weights) - 1 else last_value
-        block = f"""for (int o = 0; o < {nout}; ++o) {{ /* layer {i}: {nin} -> {nout} */
-    float acc = b{i}[o];
+    for li in range(len(weights)):
+        nin, nout = widths[li], widths[li + 1]
+        value = "nbtf_activation(acc)" if li < len(weights) - 1 else last_value
+        full = nout - nout % block
+        passes = [(f"for (int o = 0; o < {full}; o += {block})", block)] if full else []
+        if full < nout:
+            passes.append((f"for (int o = {full}; o < {nout}; o += {nout - full})", nout - full))
+        for head, size in passes:
+            inits = "\n".join(f"    float a{j} = b{li}[o + {j}];" for j in range(size))
+            terms = "\n".join(f"        a{j} += W{li}[row + {j * nin} + i] * v;" for j in range(size))
+            outs = "\n".join(f"    {dst}[o + {j}] = {_ACC.sub(f'a{j}', value)};" for j in range(size))
+            lines.append(textwrap.indent(f"""{head} {{ /* layer {li}: {nin} -> {nout} */
+{inits}
     int row = o * {nin};
-    for (int i = 0; i < {nin}; ++i)
-        acc += W{i}[row + i] * {src}[i];
-    {dst}[o] = {value};
-}}"""
-        lines.append(textwrap.indent(block, indent))
+    for (int i = 0; i < {nin}; ++i) {{
+        float v = {src}[i];
+{terms}
+    }}
+{outs}
+}}""", indent))
         src, dst = dst, src
     return lines, src
 

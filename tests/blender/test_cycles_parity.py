@@ -49,7 +49,8 @@ def test_sun_parity_across_light_directions(material, tmp_path, theta, phi):
 
 
 @pytest.mark.parametrize("hidden,activation,cosine,k", [((64, 64, 64), "tanh", False, 8),
-                                                         ((32, 32), "leaky_relu", True, 5)])
+                                                         ((32, 32), "leaky_relu", True, 5),
+                                                         ((7, 6), "relu", True, 3)])   # widths past whole blocks
 def test_sun_parity_architectures_and_cosine(material, tmp_path, hidden, activation, cosine, k):
     asset = bs.random_asset(8, latent_dim=k, hidden=hidden, activation=activation, seed=4, cosine_included=cosine)
     _assert_sun_parity(material, asset, tmp_path, 60.0, 75.0, 2.0)

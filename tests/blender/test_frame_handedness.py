@@ -42,8 +42,11 @@ def _setup(kind, material, case):
     scene, plane, _ = bs.reset_scene(8)
     if kind == "pca":
         scene.cycles.shading_system = False
-    if case == "mirrored_uv":
+    if case.startswith("mirrored_uv"):
         _mirror_u(plane)
+        if case == "mirrored_uv_named":   # the OSL shader names the UV map's tangent attributes in its source
+            plane.data.uv_layers.active.name = 'UV "mirror" \\ map'
+            assert plane.data.uv_layers.active.name == 'UV "mirror" \\ map'  # Blender keeps the name as given
     elif case == "negative_scale":      # mirrored in world x: texel columns reversed, +u along world -x
         plane.scale = (-1.0, 1.0, 1.0)
     elif case == "back_face":           # turned over: the back faces the camera, +v runs along world -y
@@ -54,7 +57,7 @@ def _setup(kind, material, case):
 
 
 @pytest.mark.parametrize("kind", ["neural", "pca"])
-@pytest.mark.parametrize("case", ["mirrored_uv", "negative_scale", "back_face"])
+@pytest.mark.parametrize("case", ["mirrored_uv", "mirrored_uv_named", "negative_scale", "back_face"])
 def test_mirrored_frames_mirror_the_btf(material, tmp_path, kind, case):
     asset, scene = _setup(kind, material, case)
     ref_of = _neural_ref if kind == "neural" else _pca_ref

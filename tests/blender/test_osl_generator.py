@@ -31,7 +31,10 @@ def test_header_helpers_above_shader_and_loops():
     assert src.splitlines()[0] == "// SPDX-License-Identifier: GPL-3.0-or-later"
     assert src.index("float nbtf_activation") < src.index("shader ")
     assert "#include" not in src  # self-contained
-    assert src.count("acc += W") == 3  # one loop nest per layer, inside one loop over lights
+    # one loop nest per layer (widths 32, 32, 3: whole blocks of 8 sums, then the 3 RGB sums in one pass),
+    # inside one loop over lights
+    assert [len(re.findall(rf"/\* layer {i}: ", src)) for i in range(3)] == [1, 1, 1]
+    assert src.count("a7 += W") == 2 and src.count("a2 += W") == 3   # independent sums per pass
     assert "for (int li = 0; li < 1; ++li)" in src
     # weights are constant arrays, not unrolled arithmetic
     sizes = [int(m) for m in re.findall(r"float W\d+\[(\d+)\]", src)]
