@@ -163,6 +163,7 @@ def build_closure_nodes(asset, source, scale, uv_name, rotation, interpolation, 
         _link_latents(nt, script, nodes)
         mean_node = _texture_node(nt, mapping, mean_img, interpolation, 300 - 280 * len(nodes), "NBTF StatsMean")
         nt.links.new(mean_node.outputs["Color"], script.inputs["StatsMean"])
+        # unread by the shader (it reads the tangent attributes itself): the links make Cycles compute them
         nt.links.new(tangent.outputs["Tangent"], script.inputs["Tangent"])
         nt.links.new(bitangent.outputs["Normal"], script.inputs["Bitangent"])
         script.inputs["Rotation"].default_value = float(rotation)
@@ -201,6 +202,7 @@ def build_neural(asset, obj, lights, mode, scene, source, scale, uv_name, shadow
     std_node = _texture_node(nt, mapping, std_img, interpolation, y - 280, "NBTF StatsStd")
     nt.links.new(mean_node.outputs["Color"], script.inputs["StatsMean"])
     nt.links.new(std_node.outputs["Color"], script.inputs["StatsStd"])
+    # unread by the shader (it reads the tangent attributes itself): the links make Cycles compute them
     nt.links.new(tangent.outputs["Tangent"], script.inputs["Tangent"])
     nt.links.new(_bitangent_node(nt, uv_name).outputs["Normal"], script.inputs["Bitangent"])
     script.inputs["Rotation"].default_value = float(rotation)

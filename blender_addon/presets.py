@@ -24,7 +24,8 @@ measured is None, and the tooltip says so instead of quoting one:
   preset ``benchmarks/bench_closure_render.py --lights 1 --samples 4 36 --rounds 3 --lobe-hidden W W
   --ramps R --key-hidden ...`` with its decoders: render cost per camera sample against a Principled BSDF in
   the same interleaved rounds, OSL, one sun, 2 threads, ``benchmarks/render_cost.py``'s method), all three
-  in one run at a load of 0.3-1.3; they vary about +-20 % between runs.
+  in one run at a load of 1.5-1.6 (2026-12-24, after the decoders' loops got independent sums and the
+  shaders their own tangent reads); they vary about +-10 % between runs.
 
 Fast was measured on 2 CPU cores shared with other work, with ``--cap-minutes 60`` so that the load could
 not cut the budgets short (the figures are the step budgets'); Balanced on the same 2 cores idle, with its
@@ -45,14 +46,14 @@ HOLDOUT = DEFAULT_HOLDOUT   # fit's default validation split, which every preset
 MEASURED: dict[str, dict] = {
     # bench_presets.py, 2 cores: 1,200 + 600 steps done; 195 s wall under a load average of 4-8
     "FAST": {"psnr_db": 28.45, "closure_psnr_db": 27.44, "train_s": 195,
-             "closure_x_principled": 2.09, "key_x_principled": 1.62},
+             "closure_x_principled": 1.71, "key_x_principled": 0.89},
     # bench_presets.py --presets BALANCED, 2 cores, idle (load 0.2): 6,000 + 4,000 steps done in 318 s
     "BALANCED": {"psnr_db": 31.13, "closure_psnr_db": 27.88, "train_s": 318,
-                 "closure_x_principled": 3.06, "key_x_principled": 4.63},
+                 "closure_x_principled": 1.93, "key_x_principled": 2.12},
     # bench_presets.py --presets ACCURATE --cap-minutes 60, 2 cores, idle (load 0.2): 3,600 + 5,000 steps done
     # in 689 s
     "ACCURATE": {"psnr_db": 31.21, "closure_psnr_db": 31.49, "train_s": 689,
-                 "closure_x_principled": 5.11, "key_x_principled": 11.06},
+                 "closure_x_principled": 3.85, "key_x_principled": 6.23},
 }
 
 # The panel's presets: the trainer's (architecture and budgets, trainer/core/architecture.py: `fit --preset NAME`)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import ast
 import copy
+import importlib
 import json
 import os
 import pathlib
@@ -520,6 +521,40 @@ def test_osl_from_hostile_names_contains_no_raw_text():
 
 
 bpy_osl = pytest.mark.skipif("not __import__('bpy_scene').have_bpy_osl()", reason="needs bpy with Cycles OSL")
+
+
+def _literal_text(literal: str) -> str:
+    """The text of an OSL string literal (its escapes undone)."""
+    assert literal[0] == literal[-1] == '"'
+    return re.sub(r"\\(.)", r"\1", literal[1:-1], flags=re.S)
+
+
+@pytest.mark.bpy
+@bpy_osl
+@pytest.mark.parametrize("name", HOSTILE)
+def test_hostile_uv_map_names_reach_the_shaders_only_as_string_literals(name):
+    """The shaders read the UV map's tangent attributes by name: the name goes into a string literal that
+    compiles and holds exactly the attribute name (control characters, which no attribute name holds,
+    dropped), in both generated shaders."""
+    import bpy_scene as bs
+    from lobe_assets import random_lobe_decoder
+
+    from osl.closure_shader import ClosureShaderOptions, generate_closure_shader
+    from osl.generator import GeneratorOptions, LightSpec, generate_osl
+    from osl.osl_source import uv_tangent_attributes
+
+    bpy_env = bs.load("blender_addon.bpy_env")
+    lobes = importlib.import_module("trainer.core.lobes")
+    rng = np.random.default_rng(2)
+    lobe_dec = random_lobe_decoder(lobes, latent_dim=4, seed=1, hidden=(8,))
+    sources = [generate_osl(_decoder(rng, 4), [LightSpec("sun")], GeneratorOptions(uv_map=name)),
+               generate_closure_shader(lobe_dec, ClosureShaderOptions(uv_map=name))]
+    clean = "".join(c for c in name if c >= " " and c != "\x7f")
+    for src in sources:
+        ok, messages = bpy_env.compile_osl_source(src)
+        assert ok, messages
+        reads = re.findall(r'getattribute\(("(?:[^"\\\n]|\\.)*"), t_(?:obj|sign)\)', src)
+        assert [_literal_text(r) for r in reads] == [a.replace(name, clean) for a in uv_tangent_attributes(name)]
 
 
 @pytest.mark.bpy
