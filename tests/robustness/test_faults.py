@@ -20,6 +20,7 @@ bitwise deterministic run to run. Not reproducible: wall-clock fields (seconds, 
 from __future__ import annotations
 
 import json
+import math
 import os
 import pathlib
 import signal
@@ -41,11 +42,12 @@ def run_fit(src, out, ck, seed: int, steps: int) -> dict:
     opts = FitOptions(latent=4, layers=2, width=24, seed=seed, checkpoint=str(ck), quiet=True, max_minutes=60.0,
                       neural={"max_steps": steps, "checkpoint_every_s": 0.25, "progress": False, "threads": 1,
                               "batch_size": 1024, "warmup_steps": 20, "lr": 1e-2, "early_stopping_patience": None,
-                              "precision": "fp32"})
+                              "precision": "fp32"},
+                      lobe={"max_steps": 100})   # the lobe fit (not checkpointed, redone after a kill) stays short
     asset = fit_asset(open_btf(src), "neural", opts)
     write_asset(asset, out, overwrite=True)   # a kill after the write, before exiting: the rerun replaces it
     fit = asset.manifest["training"]["fit"]
-    return {"steps": fit["steps"], "resumed": fit["resumed"]}
+    return {"steps": fit["steps"], "resumed": fit["resumed"], "seconds": fit["seconds"]}
 
 
 FIT_DRIVER = """import json, sys
@@ -171,10 +173,19 @@ def source(tmp_path_factory):
     return make_source(tmp_path_factory.mktemp("faults") / "src")
 
 
+def _steps_lasting(source, tmp_path, seconds: float, least: int = 900) -> int:
+    """A step budget (at least ``least``, in hundreds) whose fit trains for about ``seconds`` on this machine,
+    from a 300-step probe: the kills must land mid-training however fast the machine is (at a fixed 900 steps
+    a fast one finished training within the kill delay, and both kills hit the final checkpoint)."""
+    probe = fit_in_process(source, tmp_path / "probe.nbtf", tmp_path / "probe.ckpt", seed=3, steps=300)
+    per_step = max(probe["seconds"], 1e-3) / 300
+    return int(min(max(least, 100 * math.ceil(seconds / per_step / 100)), 20_000))
+
+
 def test_kill9_and_resume_matches_uninterrupted_run(tmp_path, source):
     pytest.importorskip("torch")
     driver = write_driver(tmp_path)
-    steps = 900
+    steps = _steps_lasting(source, tmp_path, 3.0)   # the kills come 0..0.7 s after each run's first checkpoint
     ref = tmp_path / "ref.nbtf"
     fit_in_process(source, ref, tmp_path / "ref.ckpt", seed=3, steps=steps)
     out = tmp_path / "killed.nbtf"
