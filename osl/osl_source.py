@@ -47,10 +47,10 @@ def frame_params() -> list[str]:
     the same in both shaders. ``Tangent`` and ``Bitangent`` stay linked to the material's Tangent and Normal
     Map nodes but are not read (:func:`frame_lines`)."""
     return [_param("normal Normal = N", "Shading normal"),
-            _param("vector Tangent = vector(0.0)", "Tangent node (UV map): linked so that Cycles computes the UV "
-                   "map's tangent, which the shader reads itself"),
+            _param("vector Tangent = vector(0.0)", "Tangent node (UV map): linked so that Cycles computes the tangent "
+                   "of the UV map, which the shader reads itself"),
             _param("vector Bitangent = vector(0.0)", "Normal Map node (tangent space): linked so that Cycles computes "
-                   "the UV map's tangent sign, which the shader reads itself"),
+                   "the tangent sign of the UV map, which the shader reads itself"),
             _param("float Rotation = 0.0", "Material rotation about the normal (radians)", 'string unit = "radians"')]
 
 
