@@ -251,7 +251,7 @@ def _check_compiles(source: str) -> None:
         raise MaterialError(str(exc)) from exc
 
 
-def _closure_shader_source(asset, uv_name: str = "") -> str:
+def _closure_shader_source(asset, uv_name: str) -> str:
     if getattr(asset, "lobe_decoder", None) is None:
         raise MaterialError(f"asset {asset.name!r} has no lobe decoder, which closure mode needs: fit one "
                             "(Fit Closures in the Neural BTF panel, or `python -m trainer lobes ASSET SRC`), or "

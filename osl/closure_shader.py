@@ -67,7 +67,7 @@ class ClosureShaderOptions:
     # cosine of the most grazing sampled view (trainer.core.decoder.fade_limits): the closures fade to 0 at the
     # view horizon beyond it, where the lobe decoder has seen no data; 0 = no fade
     view_fade: float = 0.0
-    uv_map: str = ""   # the UV map whose tangent frame the shader reads ("": the active render UV map)
+    uv_map: str = ""   # the UV map the material's Tangent and Normal Map nodes name (osl_source.uv_tangent_attributes)
 
 
 _HELPERS = COMMON_HELPERS + """

@@ -170,7 +170,7 @@ class GeneratorOptions:
     # cosines below which the response fades to 0 at the horizon (trainer.core.decoder.horizon_fade):
     # the asset's most grazing sampled light and view; (0, 0): no fade
     fade_cos: tuple[float, float] = (0.0, 0.0)
-    uv_map: str = ""   # the UV map whose tangent frame the shader reads ("": the active render UV map)
+    uv_map: str = ""   # the UV map the material's Tangent and Normal Map nodes name (osl_source.uv_tangent_attributes)
 
     def validate(self) -> None:
         if self.mode not in MODES:

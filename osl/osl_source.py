@@ -63,7 +63,9 @@ def osl_string(text: str) -> str:
 def uv_tangent_attributes(uv_map: str) -> tuple[str, str]:
     """Cycles' attribute names of a UV map's tangent and tangent sign, the ones its Tangent node and a
     tangent-space Normal Map node ask for (the sign only under its undisplaced name: ``.tangent_sign`` is
-    not computed for them); no name: the active render UV map's."""
+    not computed for them). No name: the names those nodes ask for when *they* name no UV map. The two must
+    agree: with the material's nodes naming their UV map, as the builder's do, the shader must name it too
+    (read under the ``geom:`` names, the frame fell back to dPdu: 26 % off in the mirrored-UV test)."""
     if not uv_map:
         return "geom:tangent", "geom:undisplaced_tangent_sign"
     return f"{uv_map}.tangent", f"{uv_map}.undisplaced_tangent_sign"
@@ -75,7 +77,7 @@ def frame_lines(uv_map: str) -> str:
 
     The Tangent and Normal Map nodes give the same frame, but a Normal Map node makes five attribute reads
     and two transforms; the shader needs two reads and one matrix (bench_closure_parts.py: "frame from
-    attributes"). The nodes stay in the material, linked to sockets the shader does not read, because Cycles
+    the nodes"). The nodes stay in the material, linked to sockets the shader does not read, because Cycles
     computes a mesh's tangents only for the nodes that ask for them, and OSL runs no layer whose outputs go
     unread. Object space -> world: the tangent as a vector; the bitangent's sign flips with a negative
     determinant, as the Normal Map node's does. No tangent (another UV map's material): dPdu, right-handed.
