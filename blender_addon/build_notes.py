@@ -36,8 +36,8 @@ def build_note(mode: str, representation: str, before: SceneState, after: SceneS
             return changed + "Cycles OSL renders the lobe decoder's closures", "INFO"
         if after.engine == "CYCLES":
             why = "OSL is off" if not after.osl else "OSL does not run on this GPU (only CPU and OptiX)"
-            return (f"{changed}Cycles renders the closure node group ({why}): diffuse ramps as Lambert; the lobe "
-                    "decoder itself needs OSL on the CPU", "INFO")
+            return (f"{changed}Cycles renders the closure node group ({why}): diffuse ramps as Diffuse + Toon; "
+                    "the lobe decoder itself needs OSL on the CPU", "INFO")
         return "EEVEE renders the closure node group; Cycles with OSL on the CPU renders the lobe decoder", "INFO"
     if representation == "pca" or (representation == "both" and shows_pca):
         return changed + "the PCA node group renders in Cycles and EEVEE", "INFO"

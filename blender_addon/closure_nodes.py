@@ -3,8 +3,8 @@
 
 It reads the asset's closure tables (``trainer.core.closure_tables``: closure mode's
 lobe parameters as ``m(x) + sum_k c_k(x) B_k(wo)``) and feeds Cycles' SVM
-closures, a Diffuse BSDF per diffuse_ramp lobe and a GGX Glossy BSDF, which
-the renderer lights like any other material. ``trainer.core.closure_tables.reflectance``
+closures, a Diffuse and a Toon BSDF per diffuse_ramp lobe and a GGX Glossy
+BSDF, which the renderer lights like any other material. ``trainer.core.closure_tables.reflectance``
 is its numpy twin.
 
 Images (float, Non-Color, channel-packed alpha):
@@ -12,17 +12,23 @@ Images (float, Non-Color, channel-packed alpha):
 * ``closure_mean{q}``: the per-texel means, one RGBA image per channel quad q;
   ``closure_coeffs{g}``: coefficients 4g..4g+3. Read like the latent maps
   (the material's UV Map -> Mapping chain, its interpolation).
-* ``closure_atlas``: the K x Q tables, tile (k, q) at column k, row q (row 0 at
-  the bottom), each ``V + 2`` pixels square: the V x V grid plus a one-pixel
-  border copied from the edge, so Linear interpolation never mixes tiles.
-  :func:`atlas_pixels` lays it out.
+* ``closure_basis{k}_{q}``: the table of component k, channel quad q, ``V + 2``
+  pixels square: the V x V grid plus a one-pixel border copied from the edge,
+  so Linear interpolation at the grid's edge reads the edge value
+  (:func:`basis_tiles`). One image a table, not one atlas: every read then
+  takes the same coordinates, without the 16 Vector Add nodes that offset
+  them into atlas tiles (measured 2.42 -> 2.29 us per camera sample).
 
 View lookup: ``wo = (I.t, I.b, I.n)`` in the tangent frame (the closure
 shader's: the UV tangent, the signed UV bitangent from a Normal Map node,
 flipped when seen from behind, turned by Rotation); continuous grid index
-``i = clamp((s + 1) (V - 1) / 2, 0, V - 1)`` of its stereographic point s,
-read at pixel ``1 + i + 0.5`` of the tile with Linear interpolation: bilinear
-in the grid, continuous over the disc.
+``i = (s + 1) (V - 1) / 2`` of its stereographic point s (in [0, V - 1]
+without a clamp: |s| <= 1), read at pixel ``1 + i + 0.5`` of each table with
+Linear interpolation: bilinear in the grid, continuous over the disc.
+
+Closures: per diffuse_ramp lobe a Diffuse BSDF and a diffuse Toon BSDF (Size
+``flat_size``, Smooth ``1 - flat_size``: the ramp's flat part,
+``closure_tables.ramp_to_closures``), and a GGX Glossy BSDF.
 """
 
 from __future__ import annotations
@@ -43,17 +49,14 @@ def tile_size(tables: ClosureTables) -> int:
     return tables.views + 2
 
 
-def atlas_pixels(tables: ClosureTables) -> np.ndarray:
-    """(H, W, 4) float32, row 0 = top (as ``material.ensure_image`` takes it): the tables' atlas."""
+def basis_tiles(tables: ClosureTables) -> dict[tuple[int, int], np.ndarray]:
+    """(k, q) -> (V + 2, V + 2, 4) float32, row 0 = top (as ``material.ensure_image`` takes it): the table of
+    component k for channel quad q with its one-pixel edge border."""
     k, v, q = tables.rank, tables.views, tables.layout.n_quads
-    p = v + 2
     b = np.asarray(tables.basis, np.float32).reshape(k, v, v, q, 4)          # [k, iy, ix, quad, lane]
-    out = np.zeros((q * p, k * p, 4), np.float32)                            # Blender order: row 0 = bottom
-    for kk in range(k):
-        for qq in range(q):
-            tile = np.pad(b[kk, :, :, qq], ((1, 1), (1, 1), (0, 0)), mode="edge")
-            out[qq * p:(qq + 1) * p, kk * p:(kk + 1) * p] = tile
-    return np.flipud(out)
+    # grid row iy = 0 is the bottom row of the image (Blender's pixel order), so flip for row 0 = top
+    return {(kk, qq): np.flipud(np.pad(b[kk, :, :, qq], ((1, 1), (1, 1), (0, 0)), mode="edge"))
+            for kk in range(k) for qq in range(q)}
 
 
 def texel_maps(tables: ClosureTables) -> dict[str, list[np.ndarray]]:
@@ -77,8 +80,11 @@ def check_tables(asset):
     """The asset's closure tables, or ``MaterialError`` saying how to re-export the asset."""
     tables = getattr(asset, "closure_tables", None)
     if tables is None:
-        raise common.MaterialError(f"asset {asset.name!r} holds no closure tables, which the closure node group "
-                                    f"(GPU, EEVEE, Cycles without OSL) needs: {REEXPORT_HINT}")
+        entry = (getattr(asset, "manifest", None) or {}).get("files", {}).get("closure_tables")
+        what = ("holds closure tables of an older version (without the Toon lobes), which this version's closure "
+                "node group cannot read" if entry is not None else "holds no closure tables")
+        raise common.MaterialError(f"asset {asset.name!r} {what}; the closure node group (GPU, EEVEE, Cycles "
+                                    f"without OSL) needs them: {REEXPORT_HINT}")
     if asset.lobe_decoder is not None and tables.layout.ramps != asset.lobe_decoder.layout.ramps:
         raise common.MaterialError(f"asset {asset.name!r}: its closure tables do not match its lobe decoder: "
                                     f"{REEXPORT_HINT}")
@@ -95,7 +101,8 @@ def build_group(asset, interpolation: str, created: list, image_dir=None):
                  for q, m in enumerate(maps["mean"])]
     coeff_imgs = [common.ensure_image(f"{base} closure_coeffs{g}", m, created, image_dir)
                   for g, m in enumerate(maps["coeffs"])]
-    atlas = common.ensure_image(f"{base} closure_atlas", atlas_pixels(tables), created, image_dir)
+    tiles = {kq: common.ensure_image(f"{base} closure_basis{kq[0]}_{kq[1]}", px, created, image_dir)
+             for kq, px in basis_tiles(tables).items()}
     name = group_name(asset)
     ng = bpy.data.node_groups.get(name)
     if ng is None:
@@ -109,7 +116,7 @@ def build_group(asset, interpolation: str, created: list, image_dir=None):
         ng.interface.new_socket(sock, in_out="INPUT", socket_type=stype)
     from ..trainer.core.decoder import fade_limits  # noqa: PLC0415
 
-    _fill_group(ng, tables, mean_imgs, coeff_imgs, atlas, interpolation, fade_limits(asset.sampling)[1])
+    _fill_group(ng, tables, mean_imgs, coeff_imgs, tiles, interpolation, fade_limits(asset.sampling)[1])
     return ng
 
 
@@ -121,15 +128,14 @@ def _vfma(nb, a, b, c):
     return node.outputs[0]
 
 
-def _fill_group(ng, tables: ClosureTables, mean_imgs, coeff_imgs, atlas, interpolation: str,
+def _fill_group(ng, tables: ClosureTables, mean_imgs, coeff_imgs, tiles, interpolation: str,
                 view_fade: float = 0.0) -> None:
     nb = Nodes(ng)
     gin = nb.new("NodeGroupInput")
     gout = nb.new("NodeGroupOutput")
     layout = tables.layout
-    k, v, q_count = tables.rank, tables.views, layout.n_quads
+    k, v = tables.rank, tables.views
     p = v + 2
-    width, height = k * p, q_count * p
 
     def texel(img):
         node = nb.new("ShaderNodeTexImage", image=img, interpolation=interpolation, extension="REPEAT")
@@ -152,23 +158,22 @@ def _fill_group(ng, tables: ClosureTables, mean_imgs, coeff_imgs, atlas, interpo
     t = nb.vmath("NORMALIZE", nb.vmath("SUBTRACT", tan, nb.vmath("SCALE", n, scale=nb.vmath("DOT_PRODUCT", n, tan))))
     tr, bt = frame_nodes(nb, n, t, gin.outputs["Bitangent"], geo.outputs["Backfacing"], gin.outputs["Rotation"])
 
-    # view -> grid index -> atlas coordinates of tile (0, 0)
+    # view -> grid index -> table coordinates (the same in every table)
     inc = geo.outputs["Incoming"]
     wz = nb.math("MAXIMUM", nb.vmath("DOT_PRODUCT", inc, n), 0.0)
     s = nb.vmath("SCALE", nb.combine(nb.vmath("DOT_PRODUCT", inc, tr), nb.vmath("DOT_PRODUCT", inc, bt), 0.0),
                  scale=nb.math("DIVIDE", 1.0, nb.math("ADD", wz, 1.0)))
     half = (v - 1) / 2.0
-    g = _vfma(nb, s, (half, half, 0.0), (half, half, 0.0))
-    g = nb.vmath("MINIMUM", nb.vmath("MAXIMUM", g, (0.0, 0.0, 0.0)), (v - 1.0, v - 1.0, 0.0))
-    uv0 = _vfma(nb, g, (1.0 / width, 1.0 / height, 0.0), (1.5 / width, 1.5 / height, 0.0))
+    # |s| <= 1 (t, b, n orthonormal, wz >= 0), so the index lies in [0, V - 1] without a clamp (a rounding
+    # step beyond reads the edge-copy border: the same value)
+    uv = _vfma(nb, s, (half / p, half / p, 0.0), ((half + 1.5) / p, (half + 1.5) / p, 0.0))
 
     quads = []
     for q, img in enumerate(mean_imgs):
         node = texel(img)
         rgb, alpha = node.outputs["Color"], node.outputs["Alpha"]
         for kk in range(k):
-            uv = nb.vmath("ADD", uv0, (kk * p / width, q * p / height, 0.0))
-            tab = nb.image(atlas, uv, interpolation="Linear")
+            tab = nb.image(tiles[kk, q], uv, interpolation="Linear")
             rgb = _vfma(nb, tab.outputs["Color"], coeffs[kk], rgb)
             alpha = nb.math("MULTIPLY_ADD", tab.outputs["Alpha"], coeffs[kk], alpha)
         quads.append((rgb, alpha))
@@ -203,10 +208,19 @@ def _fill_group(ng, tables: ClosureTables, mean_imgs, coeff_imgs, atlas, interpo
 
     shaders = []
     for r in range(layout.ramps):
+        normal = n if r == 0 else tilted(f"ramp{r}")
         node = nb.new("ShaderNodeBsdfDiffuse")
         nb.feed(node.inputs["Color"], color(f"ramp{r}_color"))
         node.inputs["Roughness"].default_value = 0.0
-        nb.feed(node.inputs["Normal"], n if r == 0 else tilted(f"ramp{r}"))
+        nb.feed(node.inputs["Normal"], normal)
+        shaders.append(node.outputs[0])
+        # the ramp's flat part (closure_tables.ramp_to_closures): a diffuse Toon BSDF, 1 up to the angle
+        # Size pi/2, falling linearly to 0 at the horizon (EEVEE renders it as a Diffuse BSDF)
+        node = nb.new("ShaderNodeBsdfToon", component="DIFFUSE")
+        nb.feed(node.inputs["Color"], color(f"ramp{r}_flat"))
+        node.inputs["Size"].default_value = tables.flat_size
+        node.inputs["Smooth"].default_value = 1.0 - tables.flat_size
+        nb.feed(node.inputs["Normal"], normal)
         shaders.append(node.outputs[0])
     if layout.specular:
         node = nb.new("ShaderNodeBsdfAnisotropic", distribution="GGX")

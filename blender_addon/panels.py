@@ -184,9 +184,9 @@ def backend_line(scene) -> str:
     if scene.render.engine == "CYCLES":
         if scene.cycles.shading_system and material_mod.osl_runs_on(scene):
             return "Cycles OSL: the lobe decoder's closures"
-        return "Cycles without OSL: the closure node group (diffuse ramps as Lambert)"
+        return "Cycles without OSL: the closure node group (diffuse ramps as Diffuse + Toon)"
     if scene.render.engine.startswith("BLENDER_EEVEE"):
-        return "EEVEE: the closure node group; its probes treat indirect specular as diffuse"
+        return "EEVEE: the closure node group (Toon as Diffuse; probes: indirect specular as diffuse)"
     return f"{scene.render.engine}: no closure material support (black or default shading)"
 
 

@@ -46,14 +46,14 @@ HOLDOUT = DEFAULT_HOLDOUT   # fit's default validation split, which every preset
 MEASURED: dict[str, dict] = {
     # bench_presets.py, 2 cores: 1,200 + 600 steps done; 195 s wall under a load average of 4-8
     "FAST": {"psnr_db": 28.45, "closure_psnr_db": 27.44, "train_s": 195,
-             "closure_x_principled": 1.71, "key_x_principled": 0.89},
+             "closure_x_principled": 1.68, "key_x_principled": 0.80},
     # bench_presets.py --presets BALANCED, 2 cores, idle (load 0.2): 6,000 + 4,000 steps done in 318 s
     "BALANCED": {"psnr_db": 31.13, "closure_psnr_db": 27.88, "train_s": 318,
-                 "closure_x_principled": 1.93, "key_x_principled": 2.12},
+                 "closure_x_principled": 1.78, "key_x_principled": 2.00},
     # bench_presets.py --presets ACCURATE --cap-minutes 60, 2 cores, idle (load 0.2): 3,600 + 5,000 steps done
     # in 689 s
     "ACCURATE": {"psnr_db": 31.21, "closure_psnr_db": 31.49, "train_s": 689,
-                 "closure_x_principled": 3.85, "key_x_principled": 6.23},
+                 "closure_x_principled": 3.71, "key_x_principled": 6.03},
 }
 
 # The panel's presets: the trainer's (architecture and budgets, trainer/core/architecture.py: `fit --preset NAME`)

@@ -163,6 +163,19 @@ def _fit(s: dict, src, sdir: pathlib.Path, python: str) -> None:
         shutil.rmtree(tmp, ignore_errors=True)
 
 
+def _retabulate(path: pathlib.Path, sdir: pathlib.Path, args):
+    """A cached asset whose closure tables an older version wrote (or none): recompute them from its own lobe
+    decoder (seconds, ``python -m trainer tables``) instead of fitting it again."""
+    say(f"cached asset {path}: its closure node group's tables are missing or of an older version: "
+        "recomputing them from its lobe decoder")
+    stream("recomputing the closure tables", [trainer_python(args.trainer_python), "-m", "trainer", "tables",
+                                              str(path)], sdir / "tables.log", sdir / "tables.failed.log")
+    asset = cached_asset(path)
+    if asset is None or asset.closure_tables is None:
+        raise CmpError(f"{path}: the closure tables could not be recomputed")
+    return asset
+
+
 def ensure_assets(cfg, args) -> list[dict]:
     """Without --asset: read the cached fits the modes need, fitting the missing ones first.
     Appends the assets to ``cfg["assets"]``; returns one record per fit for the report."""
@@ -209,6 +222,8 @@ def ensure_assets(cfg, args) -> list[dict]:
         asset = found[s["folder"]] or cached_asset(path)
         if asset is None:
             raise CmpError(f"{path}: the fitted asset cannot be read")
+        if asset.lobe_decoder is not None and asset.closure_tables is None:
+            asset = _retabulate(path, sdir, args)
         cfg["assets"].append(asset)
         records.append({"label": s["label"], "path": str(path), "cached": found[s["folder"]] is not None,
                         "fit_seconds": s.get("seconds"), "args": s["args"]})

@@ -155,7 +155,13 @@ def test_asset_without_tables_is_refused_with_the_command_to_run(mods):
     asset = lobe_asset(mods, seed=2, tables=False)
     scene, plane, _ = bs.reset_scene(8)
     before = (len(scene.objects), [m.name for m in plane.data.materials])
-    with pytest.raises(material.MaterialError, match=r"re-export the asset.*python -m trainer tables"):
+    with pytest.raises(material.MaterialError, match=r"holds no closure tables.*re-export the asset.*"
+                                                     r"python -m trainer tables"):
+        material.build_material(asset, plane)
+    assert (len(scene.objects), [m.name for m in plane.data.materials]) == before
+    # tables an older version wrote (the reader leaves them out, trainer.core.asset_files): said so, same command
+    asset.manifest.setdefault("files", {})["closure_tables"] = {"file": "closure_tables.npz", "views": 9}
+    with pytest.raises(material.MaterialError, match=r"closure tables of an older version.*re-export the asset"):
         material.build_material(asset, plane)
     assert (len(scene.objects), [m.name for m in plane.data.materials]) == before
 

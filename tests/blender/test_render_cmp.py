@@ -296,6 +296,15 @@ def test_default_source_is_written_for_the_trainer_and_fitted(tmp_path, monkeypa
     cfg = validation.validate(args)
     assert [r["cached"] for r in assets.ensure_assets(cfg, args)] == [True, True]
     assert not list(folder.rglob("*.tmp-*"))
+    # a cached asset whose closure tables an older version wrote: recomputed from its lobe decoder, not refitted
+    manifest = next(folder.rglob("neural8.nbtf")) / "manifest.json"
+    doc = json.loads(manifest.read_text())
+    del doc["files"]["closure_tables"]["flat_size"]
+    manifest.write_text(json.dumps(doc))
+    cfg = validation.validate(args)
+    assert [r["cached"] for r in assets.ensure_assets(cfg, args)] == [True, True]
+    assert cfg["assets"][1].closure_tables is not None
+    assert "flat_size" in json.loads(manifest.read_text())["files"]["closure_tables"]
 
 
 def test_no_fit_lists_the_asset_modes_as_skipped(small, tmp_path):

@@ -52,14 +52,10 @@ pytestmark = [pytest.mark.bpy, pytest.mark.skipif(not bs.have_bpy_osl(), reason=
 SCENE_NAMES = ("sun", "sun_sky", "hdr", "bounce")
 MAX_RELATIVE = 0.10       # closure mode vs Principled, beyond noise, per scene
 MAX_DIFFUSE_SHARE = 0.5   # ... and at most this share of the Diffuse baseline's error
-# The closure node group (SVM): the GPU/EEVEE issue's targets are 0.12 against Principled and 0.05 against the
-# OSL closures; measured 0.08-0.14 and 0.08-0.13 (its diffuse ramps become Lambert lobes), so the targets are
-# reported (format_table), and the test holds what the node group reaches: a regression bound, and clearly
-# better than the Diffuse texture in every scene.
+# The closure node group (SVM), the GPU/EEVEE issue's targets: within 0.12 of Principled and 0.05 of the OSL
+# closures in every scene (measured 2026-12-24 on two fits: 0.00-0.06 and 0.00-0.03, docs/rendering.md).
 NODES_TARGET_PRINCIPLED = 0.12
 NODES_TARGET_CLOSURE = 0.05
-NODES_MAX_RELATIVE = 0.18
-NODES_MAX_DIFFUSE_SHARE = 0.7
 EEVEE_MAX_RELATIVE = 0.15   # the node group in EEVEE against EEVEE's Principled, sun scene (the target)
 PRINCIPLED = {"roughness": 0.4, "sheen_weight": 0.5, "sheen_roughness": 0.5}
 
@@ -321,10 +317,10 @@ def test_closure_node_group_renders_the_scene_without_osl(fitted, name):
     print(f"\n{name}: node group {row['nodes']:.4f} vs Principled, {row['nodes_vs_closure']:.4f} vs closure mode, "
           f"mean ratio {row['mean_ratio_nodes']:.3f}")
     assert 0.8 < row["mean_ratio_nodes"] < 1.2, "the node group is not the same material (black, or far off)"
-    assert row["nodes"] <= NODES_MAX_RELATIVE, f"{name}: node group {row['nodes']:.4f} > {NODES_MAX_RELATIVE}"
-    assert row["nodes_vs_closure"] <= NODES_MAX_RELATIVE
-    assert row["nodes"] <= NODES_MAX_DIFFUSE_SHARE * row["diffuse"], (
-        f"{name}: node group {row['nodes']:.4f} > {NODES_MAX_DIFFUSE_SHARE} x Diffuse {row['diffuse']:.4f}")
+    assert row["nodes"] <= NODES_TARGET_PRINCIPLED, (
+        f"{name}: node group {row['nodes']:.4f} > {NODES_TARGET_PRINCIPLED} against Principled")
+    assert row["nodes_vs_closure"] <= NODES_TARGET_CLOSURE, (
+        f"{name}: node group {row['nodes_vs_closure']:.4f} > {NODES_TARGET_CLOSURE} against the OSL closures")
 
 
 def test_closure_node_group_in_eevee_matches_eevees_principled(fitted):

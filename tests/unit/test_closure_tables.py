@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from trainer.core import closure_tables as ct
-from trainer.core import lobes
+from trainer.core import closures, lobes
 from trainer.core.asset import AssetError, read_asset, write_asset
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
@@ -27,11 +27,66 @@ def _asset(seed=0, ramps=1, **kw):
     return with_lobes(a, lobes, seed=seed, hidden=(12, 12), ramps=ramps, **kw)
 
 
-def test_a_lambertian_ramp_becomes_exactly_its_diffuse_colour():
-    knots = 0.37 * np.arange(lobes.RAMP_KNOTS) / (lobes.RAMP_KNOTS - 1)
-    assert float(knots @ ct.RAMP_TO_DIFFUSE) == pytest.approx(0.37, rel=1e-6)
-    flat = np.ones(lobes.RAMP_KNOTS)   # not Lambertian: least squares of 1 ~ C mu gives C = 3/2
-    assert float(flat @ ct.RAMP_TO_DIFFUSE) == pytest.approx(1.5, rel=1e-4)
+def test_a_lambertian_ramp_becomes_exactly_its_diffuse_colour_and_no_toon():
+    knots = np.repeat((0.37 * np.arange(lobes.RAMP_KNOTS) / (lobes.RAMP_KNOTS - 1))[:, None], 3, axis=1)
+    for size in (0.5, 0.85, 1.0):
+        c, t = ct.ramp_to_closures(knots, size)
+        np.testing.assert_allclose(c, 0.37, rtol=1e-6)
+        np.testing.assert_allclose(t, 0.0, atol=1e-9)
+
+
+def _ramp_values(knots, mu):
+    return np.stack([np.interp(mu, np.arange(8) / 7.0, knots[:, ch]) for ch in range(knots.shape[1])], -1)
+
+
+def test_ramp_fit_is_the_non_negative_least_squares_a_brute_force_search_finds():
+    """(C, T) >= 0 minimizing int (ramp - C mu - T toon / 2)^2 dmu, against a grid search (random, peaked and
+    falling ramps: the three sides of the quadrant all occur)."""
+    rng = np.random.default_rng(0)
+    mu = (np.arange(4000) + 0.5) / 4000
+    cases = [rng.uniform(0, 1, (8, 3)), np.outer([0, 1.5, 1, 0.8, 0.7, 0.6, 0.6, 0.6], [1, 0.5, 0.2]),
+             np.outer(np.arange(8) ** 2 / 49.0, [1, 1, 1])]
+    sides = set()
+    for knots in cases:
+        knots[0] = 0.0
+        for size in (0.6, 0.875, 1.0):
+            c, t = ct.ramp_to_closures(knots, size)
+            toon = ct.toon_intensity(size, mu) / 2
+            ramp = _ramp_values(knots, mu)
+            grid = np.linspace(0, 3, 301)
+            for ch in range(3):
+                def err(cc, tt, y=ramp[:, ch], toon=toon):
+                    return np.mean((y - cc * mu - tt * toon) ** 2)
+                best = min(err(cc, tt) for cc in grid for tt in grid[::3])
+                assert err(c[ch], t[ch]) <= best + 1e-6, (knots[:, ch], size, c[ch], t[ch])
+                sides.add((c[ch] > 1e-9, t[ch] > 1e-9))
+    assert {(True, True), (True, False)} <= sides
+
+
+def test_best_flat_size_finds_the_toon_size_that_made_the_ramps():
+    mu = np.arange(8) / 7.0
+    for size in (0.6, 0.75, 0.9):
+        knots = 0.3 * mu[:, None] + 0.5 * ct.toon_intensity(size, mu)[:, None] * [0.4, 0.2, 0.1]
+        knots[0] = 0.0
+        # the knots sample the curve, so the fit is closest near (not always at) the size: within a step
+        assert abs(ct.best_flat_size(knots[None]) - size) <= 0.026, size
+
+
+def test_toon_twin_is_flat_at_size_one_and_a_cosine_weighted_unit_albedo():
+    rng = np.random.default_rng(2)
+    wi = rng.normal(size=(200000, 3))
+    wi /= np.linalg.norm(wi, axis=1, keepdims=True)
+    wi[:, 2] = np.abs(wi[:, 2])
+    n = np.array([0.0, 0.0, 1.0])
+    flat = closures.diffuse_toon(n, 1.0, 0.0, wi, n, n)
+    np.testing.assert_allclose(flat[wi[:, 2] > 1e-6], 1 / (2 * np.pi), rtol=1e-12)
+    for size, smooth in ((1.0, 0.0), (0.7, 0.3), (0.4, 0.6)):   # Size + Smooth = 1: albedo int I / (2 pi) dw
+        f = closures.diffuse_toon(n, size, smooth, wi, n, n)
+        albedo = 2 * np.pi * np.mean(f)
+        want = np.mean(ct.toon_intensity(size, wi[:, 2]))
+        assert albedo == pytest.approx(want, rel=1e-9)
+    below = closures.diffuse_toon(n, 0.5, 0.5, [[0.0, 0.6, -0.8]], n, n)
+    assert float(below[0]) == 0.0
 
 
 def test_glossy_inputs_invert_cycles_roughness_and_anisotropy_mapping():
@@ -56,14 +111,72 @@ def test_tables_of_enough_rank_reproduce_the_decoder_exactly_at_the_grid_views()
     for d in ct.view_grid(5)[inside]:
         raw = lobes.evaluate_raw(a.lobe_decoder, a.latents.reshape(-1, k), d)
         want = ct.svm_channels(a.lobe_decoder.layout, lobes.lobe_params(a.lobe_decoder.layout, raw,
-                                                                          a.whitening.mean.reshape(-1, 3)))
+                                                                          a.whitening.mean.reshape(-1, 3)),
+                               a.closure_tables.flat_size)
         np.testing.assert_allclose(ct.lookup(a.closure_tables, d), want, atol=1e-4 * np.abs(want).max())
     low = ct.compute_tables(a.lobe_decoder, a.latents, a.whitening.mean, views=5, rank=1)
     d = ct.view_grid(5)[3]
     raw = lobes.evaluate_raw(a.lobe_decoder, a.latents.reshape(-1, k), d)
     want = ct.svm_channels(a.lobe_decoder.layout, lobes.lobe_params(a.lobe_decoder.layout, raw,
-                                                                      a.whitening.mean.reshape(-1, 3)))
+                                                                      a.whitening.mean.reshape(-1, 3)), low.flat_size)
     assert np.abs(ct.lookup(low, d) - want).max() > 1e-3 * np.abs(want).max()   # rank 1 is not (not vacuous)
+
+
+def test_every_factorization_path_finds_the_same_truncated_svd(monkeypatch):
+    """Few texels (texel Gram), few columns (column Gram) and the subspace iteration (many of both) agree."""
+    rng = np.random.default_rng(1)
+    n, g, c = 600, 25, 8
+    a = (rng.normal(size=(n, 6)) * [5, 4, 3, 2, 1, 0.5]) @ rng.normal(size=(6, g * c))
+    samples = (a + 0.05 * rng.normal(size=a.shape)).reshape(n, g, c).astype(np.float32)
+    w = rng.uniform(0.1, 2.0, g)
+
+    def error(max_eigh, rows=n):
+        monkeypatch.setattr(ct, "FULL_EIGH_MAX", max_eigh)
+        m, co, b = ct.factorize(samples[:rows], 4, chunk=128, weights=w)
+        rec = m[:, None, :] + np.einsum("nk,kgc->ngc", co, b)
+        return float(np.sum(w[None, :, None] * (rec - samples[:rows]) ** 2))
+
+    column_gram, subspace = error(10_000), error(50)       # n > g c = 200: the column Gram, or iteration
+    assert subspace == pytest.approx(column_gram, rel=1e-6)
+    monkeypatch.setattr(ct, "FULL_EIGH_MAX", 10_000)
+    assert error(10_000, rows=150) == pytest.approx(error(10_000, rows=150), rel=0)   # n < g c: texel Gram
+    m, co, b = ct.factorize(samples[:150], 4, weights=w)
+    rank3 = ct.factorize(samples[:150], 3, weights=w)
+    rec4 = m[:, None, :] + np.einsum("nk,kgc->ngc", co, b)
+    rec3 = rank3[0][:, None, :] + np.einsum("nk,kgc->ngc", rank3[1], rank3[2])
+    assert np.sum((rec4 - samples[:150]) ** 2) < np.sum((rec3 - samples[:150]) ** 2)
+
+
+def test_debiased_colours_keep_each_texels_average_after_the_clamp():
+    a = _asset(seed=8)
+    dec = a.lobe_decoder
+    k = a.latents.shape[2]
+    size = ct.fit_flat_size(dec, a.latents.reshape(-1, k), a.whitening.mean.reshape(-1, 3), 9)
+    samples = ct.sample_channels(dec, a.latents.reshape(-1, k), a.whitening.mean.reshape(-1, 3), 9, size)
+    layout = ct.TableLayout.for_lobes(dec.layout)
+    mean, coeffs, basis = ct.factorize(samples, 2, weights=ct.view_weights(9))
+    cols = [i for name, w in layout.channels() if w == 3 for i in range(layout.offsets()[name],
+                                                                         layout.offsets()[name] + 3)]
+
+    w = ct.view_weights(9)[None, :, None]
+
+    def bias(m):
+        rec = np.maximum(m[:, None, cols] + np.einsum("nk,kgc->ngc", coeffs, basis[:, :, cols]), 0.0)
+        return float(np.abs(np.mean(rec * w, axis=1) - np.mean(samples[:, :, cols] * w, axis=1)).max())
+
+    debiased = ct.debias_colours(samples, layout, mean, coeffs, basis, weights=ct.view_weights(9))
+    before, after = bias(mean), bias(debiased)
+    assert before > 1e-3 and after < 0.25 * before, (before, after)
+    scalars = [i for i in range(samples.shape[2]) if i not in cols]
+    np.testing.assert_array_equal(debiased[:, scalars], mean[:, scalars])
+
+
+def test_view_weights_follow_what_a_camera_sees():
+    w = ct.view_weights(17).reshape(17, 17)
+    assert w.mean() == pytest.approx(1.0)
+    assert w[8, 8] == w.max()                     # the normal view
+    assert w[0, 0] == pytest.approx(w.min())      # the corners stand for the horizon
+    assert w[8, 4] > w[8, 2] > w[8, 0]
 
 
 def test_reflectance_of_a_lambertian_lobe_set_equals_the_lobe_model():
@@ -104,8 +217,16 @@ def test_tables_round_trip_through_the_asset_and_bad_files_are_named(tmp_path):
     for name in ("mean", "coeffs", "basis"):
         np.testing.assert_array_equal(getattr(back.closure_tables, name), getattr(a.closure_tables, name))
     assert back.closure_tables.layout == ct.TableLayout(2, True)
+    assert back.closure_tables.flat_size == a.closure_tables.flat_size
     man = json.loads((path / "manifest.json").read_text())
     assert man["files"]["closure_tables"]["rank"] == ct.DEFAULT_RANK
+    for bad in (2.0, "big", None):
+        doc = json.loads((path / "manifest.json").read_text())
+        doc["files"]["closure_tables"]["flat_size"] = bad
+        (path / "manifest.json").write_text(json.dumps(doc))
+        with pytest.raises(AssetError, match=r"closure_tables\.npz.*flat_size"):
+            read_asset(path)
+    (path / "manifest.json").write_text(json.dumps(man))
 
     arrays = dict(np.load(path / "closure_tables.npz"))
     arrays["basis"][0, 0, 0, 0] = np.nan
@@ -135,6 +256,21 @@ def test_tables_command_adds_tables_to_an_old_asset(tmp_path):
                          cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert bad.returncode != 0 and "rank must be 1..16" in bad.stderr
     assert read_asset(path).closure_tables.rank == 3   # nothing lost
+
+
+def test_older_tables_are_not_read_and_the_tables_command_replaces_them(tmp_path):
+    """Tables written before the Toon lobes (no flat_size) have another channel layout: the asset reads without
+    them (the builder then says to re-export, tests/blender/test_closure_nodes.py), never resampled."""
+    path = write_asset(_asset(seed=7), tmp_path / "older.nbtf")
+    man = json.loads((path / "manifest.json").read_text())
+    del man["files"]["closure_tables"]["flat_size"]
+    (path / "manifest.json").write_text(json.dumps(man))
+    older = read_asset(path)
+    assert older.closure_tables is None and "closure_tables" in older.manifest["files"]
+    r = subprocess.run([sys.executable, "-m", "trainer", "tables", str(path)], cwd=ROOT, capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert read_asset(path).closure_tables is not None
 
 
 def test_closure_shader_uses_only_what_osl_on_optix_has():

@@ -329,9 +329,10 @@ def attach_tables(asset: Asset, note, log=None, views: int | None = None, rank: 
     asset.closure_tables = ct.compute_tables(asset.lobe_decoder, asset.latents, asset.whitening.mean,
                                              views=views, rank=rank)
     seconds = time.perf_counter() - t0
-    note(f"closure node group: {views} x {views} views, rank {rank}, "
+    size = asset.closure_tables.flat_size
+    note(f"closure node group: {views} x {views} views, rank {rank}, Toon size {size:g}, "
          f"{asset.closure_tables.nbytes() / 1024:.0f} KiB, {seconds:.1f} s")
-    return {"views": views, "rank": rank, "seconds": seconds}
+    return {"views": views, "rank": rank, "flat_size": size, "seconds": seconds}
 
 
 def progress_jsonl_logger(options: FitOptions, lobes_only: bool = False):

@@ -136,7 +136,7 @@ def _write_contents(asset: Asset, root: pathlib.Path, half) -> dict:
             tab = asset.closure_tables
             _write_npz(root / "closure_tables.npz", tab.to_arrays())
             files["closure_tables"] = {"file": "closure_tables.npz", "views": tab.views, "rank": tab.rank,
-                                       "layout": tab.layout.to_json(),
+                                       "flat_size": tab.flat_size, "layout": tab.layout.to_json(),
                                        "arrays": "mean (H, W, C), coeffs (H, W, rank), basis (rank, views, views, C), "
                                                  "float32; see trainer.core.closure_tables"}
     else:
@@ -303,14 +303,23 @@ def _read_lobe_decoder(root: pathlib.Path, entry, k: int) -> LobeDecoderWeights:
     return dec
 
 
+def closure_tables_are_older(entry) -> bool:
+    """Tables written before the Toon lobes (no ``flat_size``): their channels are another layout. The asset
+    reads without them, and the node group's builder says to re-export (never a silent resample)."""
+    return isinstance(entry, dict) and "flat_size" not in entry
+
+
 def _read_closure_tables(root: pathlib.Path, entry, lobe: LobeDecoderWeights | None, H: int,
-                         W: int) -> ClosureTables:
-    """The optional closure tables: errors name the file and the field."""
+                         W: int) -> ClosureTables | None:
+    """The optional closure tables (None for older ones, see ``closure_tables_are_older``): errors name the
+    file and the field."""
     mpath = root / MANIFEST
     if not isinstance(entry, dict):
         raise AssetError(mpath, "files.closure_tables must be an object")
     if lobe is None:
         raise AssetError(mpath, "files.closure_tables needs files.lobe_decoder")
+    if closure_tables_are_older(entry):
+        return None
     tpath = _safe_file(root, entry.get("file"), "closure_tables")
     arrays = _load_npz(tpath)
     missing = [a for a in ("mean", "coeffs", "basis") if a not in arrays]
@@ -318,7 +327,8 @@ def _read_closure_tables(root: pathlib.Path, entry, lobe: LobeDecoderWeights | N
         raise AssetError(tpath, f"needs arrays {', '.join(missing)} (has {', '.join(sorted(arrays))})")
     try:
         tables = ClosureTables(TableLayout.for_lobes(lobe.layout), *(arrays[a].astype(np.float32)
-                                                                     for a in ("mean", "coeffs", "basis")))
+                                                                     for a in ("mean", "coeffs", "basis")),
+                               flat_size=entry["flat_size"])
     except ValueError as exc:
         raise AssetError(tpath, str(exc)) from None
     for field, value in (("views", tables.views), ("rank", tables.rank)):

@@ -17,13 +17,15 @@ own SVM closures; :func:`reflectance` is its numpy twin.
 Channels (``TableLayout``), in the closures' own units, so the nodes only add,
 multiply and clamp:
 
-* ``ramp{r}_color`` (3): a Diffuse BSDF's colour per diffuse_ramp lobe r. A
-  ramp's knots c_i (piecewise linear in mu = cos(axis, wi), f_cos = ramp(mu) / pi)
-  become the colour C of the Lambertian ``C mu / pi`` closest in least squares
-  over mu in [0, 1]: ``C = 3 int ramp(mu) mu dmu = sum_i RAMP_TO_DIFFUSE[i] c_i``.
-  Exact for a Lambertian ramp (knots a i / 7); a ramp that is not linear in mu
-  (shadowing, masking) loses its shape but keeps this weighted level
-  (measured, docs/rendering.md "Closure node group").
+* ``ramp{r}_color`` (3) and ``ramp{r}_flat`` (3): per diffuse_ramp lobe r, the colours of a Diffuse BSDF
+  and of a diffuse Toon BSDF of Size ``s`` and Smooth ``1 - s`` (``flat_size``, one per asset). A ramp's
+  knots c_i (piecewise linear in mu = cos(axis, wi), f_cos = ramp(mu) / pi) become the pair (C, T) whose
+  ``C mu / pi + T toon_s(mu) / (2 pi)`` is closest in least squares over mu in [0, 1], both >= 0
+  (:func:`ramp_to_closures`). ``toon_s`` is 1 up to the angle ``s pi / 2`` and falls linearly to 0 at the
+  horizon: the flat response in mu of a sheen seen at grazing views (f_cos ~ constant), which a
+  Lambertian alone cannot give. Exact for a Lambertian ramp (knots a i / 7: T = 0); ``flat_size`` is the
+  size that fits the asset's ramps best (:func:`best_flat_size`). Measured, docs/rendering.md "Closure
+  node group".
 * ``ramp{r}_slope`` (2, r >= 1): the ramp axis a as the Diffuse normal's slope
   ``(a_x / a_z, a_y / a_z)`` (normal = normalize(n + s_x t + s_y b)).
 * ``ggx_color`` (3), ``ggx_roughness`` (1), ``ggx_anisotropy`` (1), ``ggx_slope`` (2):
@@ -36,7 +38,9 @@ multiply and clamp:
 Channels are packed in RGBA quads (colours on RGB, so one image read gives a
 vector); the factorization is a truncated SVD of the per-texel residuals
 ``p - m`` with every channel divided by its spread over the whole asset, so no
-channel's unit dominates.
+channel's unit dominates, and every grid view weighted by what a camera sees
+of a surface from it (:func:`view_weights`); then the colour channels' means
+are de-biased for the clamp at 0 the nodes apply (:func:`debias_colours`).
 """
 
 from __future__ import annotations
@@ -47,23 +51,90 @@ import numpy as np
 
 from .lobes import RAMP_KNOTS, LobeDecoderWeights, LobeLayout, evaluate_raw, lobe_params
 
-DEFAULT_VIEWS = 9     # odd: the grid holds the normal direction
+DEFAULT_VIEWS = 17    # odd: the grid holds the normal direction
 DEFAULT_RANK = 4
 MAX_VIEWS = 33
 MAX_RANK = 16
 ANISO_MAX = 0.99      # Cycles clamps the Glossy BSDF's anisotropy to +-0.99
 ANISO_ISO = 1e-4      # ... and treats |a| <= 1e-4 as isotropic
-TABLE_CHUNK = 4096    # texels per decoder evaluation (memory: chunk x views^2 x outputs)
+TABLE_CHUNK = 512     # texels per decoder evaluation (memory: chunk x views^2 x hidden width)
 
 
-def _ramp_to_diffuse() -> np.ndarray:
-    """(8,) weights: the least-squares Lambertian colour of a piecewise-linear ramp with unit knot i."""
-    mu = (np.arange(70000) + 0.5) / 70000.0          # midpoint rule on [0, 1]
-    knots_mu = np.arange(RAMP_KNOTS) / (RAMP_KNOTS - 1.0)
-    return np.array([3.0 * np.mean(np.interp(mu, knots_mu, np.eye(RAMP_KNOTS)[i]) * mu) for i in range(RAMP_KNOTS)])
+_MU = (np.arange(20000) + 0.5) / 20000.0          # midpoint rule on mu in [0, 1]
+_HATS = np.stack([np.interp(_MU, np.arange(RAMP_KNOTS) / (RAMP_KNOTS - 1.0), np.eye(RAMP_KNOTS)[i])
+                  for i in range(RAMP_KNOTS)])    # (8, M): the ramp of unit knot i
+# The Toon sizes best_flat_size tries. Not below 0.5: smaller sizes approach the Lambertian's own shape (size 0 is
+# 1 - 2 angle / pi), so the pair (C, T) turns ill-conditioned; on the demo fabric the best fit in mu, size 0.05,
+# rendered worse than 0.5 (RMSE 0.15973 against 0.15841, `make demo`).
+FLAT_SIZES = np.round(np.arange(0.5, 1.0001, 0.025), 3)
 
 
-RAMP_TO_DIFFUSE = _ramp_to_diffuse()
+def toon_intensity(size: float, mu: np.ndarray) -> np.ndarray:
+    """The diffuse Toon BSDF's intensity at ``mu = cos(n, wi)`` for Size ``size``, Smooth ``1 - size``."""
+    angle = np.arccos(np.clip(np.asarray(mu, np.float64), 0.0, 1.0))
+    edge = size * np.pi / 2
+    soft = (1.0 - size) * np.pi / 2
+    fall = np.clip(1.0 - (angle - edge) / max(soft, 1e-12), 0.0, 1.0)
+    return np.where(angle < edge, 1.0, fall if soft > 0.0 else 0.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class RampFit:
+    """Least squares of ramps by ``C mu + T toon(mu) / 2`` (ramp units, f_cos = ramp / pi; a Toon BSDF of
+    colour T has f_cos = T toon / (2 pi)) at one Toon size."""
+
+    size: float
+    gram: np.ndarray        # (2, 2) of the basis (mu, toon / 2)
+    proj: np.ndarray        # (2, 8): knots -> the basis' inner products with the ramp
+    knot_gram: np.ndarray   # (8, 8): the ramps' own inner products (for the residual)
+
+    @classmethod
+    def at(cls, size: float) -> RampFit:
+        basis = np.stack([_MU, 0.5 * toon_intensity(size, _MU)])            # (2, M): (C, T)
+        m = _MU.size
+        return cls(float(size), basis @ basis.T / m, basis @ _HATS.T / m, _HATS @ _HATS.T / m)
+
+    def _solve_rhs(self, rhs: np.ndarray) -> np.ndarray:
+        """(M, 2) inner products -> (M, 2) non-negative least-squares (C, T)."""
+        g = self.gram
+        both = rhs @ np.linalg.inv(g).T
+        # a side of the quadrant: the better of C alone and T alone (the quadratic's minimum there)
+        one = np.maximum(rhs / np.diag(g), 0.0)                         # (M, 2): C alone, T alone
+        gain = one * (2.0 * rhs - np.diag(g) * one)                     # the drop of the squared error
+        side = np.where((gain[:, :1] >= gain[:, 1:]), one * [1.0, 0.0], one * [0.0, 1.0])
+        return np.where(np.all(both >= 0.0, axis=1, keepdims=True), both, side)
+
+    @staticmethod
+    def _rows(knots: np.ndarray) -> tuple[np.ndarray, tuple]:
+        k = np.asarray(knots, np.float64)
+        lead = k.shape[:-2]
+        return np.moveaxis(k, -1, -2).reshape(-1, RAMP_KNOTS), lead    # (M, 8), one row per ramp channel
+
+    def solve(self, knots: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """knots (..., 8, 3) -> (C, T), each (..., 3), >= 0: the 2-variable non-negative least squares."""
+        rows, lead = self._rows(knots)
+        x = self._solve_rhs(rows @ self.proj.T).reshape(lead + (3, 2))
+        return x[..., 0], x[..., 1]
+
+    def residual(self, knots: np.ndarray) -> float:
+        """Sum over ramps and channels of the squared L2 error of the fit over mu in [0, 1]."""
+        rows, _ = self._rows(knots)
+        rhs = rows @ self.proj.T
+        x = self._solve_rhs(rhs)
+        kk = np.sum((rows @ self.knot_gram) * rows)
+        return float(kk - 2.0 * np.sum(x * rhs) + np.sum((x @ self.gram) * x))
+
+
+def ramp_to_closures(knots: np.ndarray, size: float) -> tuple[np.ndarray, np.ndarray]:
+    """Ramp knots (..., 8, 3) -> (Diffuse colour, Toon colour), each (..., 3): see the module docstring."""
+    return RampFit.at(size).solve(knots)
+
+
+def best_flat_size(knots: np.ndarray) -> float:
+    """The Toon size of FLAT_SIZES whose fit leaves the least squared error over all ramps ``knots`` (..., 8, 3)."""
+    k = np.asarray(knots, np.float64).reshape(-1, RAMP_KNOTS, 3)
+    errors = [RampFit.at(s).residual(k) for s in FLAT_SIZES]
+    return float(FLAT_SIZES[int(np.argmin(errors))])
 
 
 @dataclasses.dataclass(frozen=True)
@@ -81,7 +152,7 @@ class TableLayout:
         """(name, width) in packing order: each colour starts a quad, scalars fill its alpha."""
         colors, scalars = [], []
         for r in range(self.ramps):
-            colors.append(f"ramp{r}_color")
+            colors += [f"ramp{r}_color", f"ramp{r}_flat"]
             if r > 0:
                 scalars += [f"ramp{r}_slope_x", f"ramp{r}_slope_y"]
         if self.specular:
@@ -126,15 +197,21 @@ class ClosureTables:
     """The factorized SVM closure parameters of one asset (see the module docstring).
 
     ``mean`` (H, W, C) float32 and ``coeffs`` (H, W, K) float32 per texel; ``basis`` (K, V, V, C) float32 on
-    the view grid (index [k, iy, ix, c], stereographic x fastest); ``layout`` names the C channels.
+    the view grid (index [k, iy, ix, c], stereographic x fastest); ``layout`` names the C channels;
+    ``flat_size`` is the Size of the Toon BSDFs (their Smooth is ``1 - flat_size``).
     """
 
     layout: TableLayout
     mean: np.ndarray
     coeffs: np.ndarray
     basis: np.ndarray
+    flat_size: float
 
     def __post_init__(self) -> None:
+        try:
+            self.flat_size = float(self.flat_size)
+        except (TypeError, ValueError):
+            raise ValueError(f"closure tables: flat_size must be a number, got {self.flat_size!r}") from None
         self.validate()
 
     def validate(self) -> None:
@@ -153,6 +230,8 @@ class ClosureTables:
         for name, a in (("mean", m), ("coeffs", co), ("basis", b)):
             if not np.all(np.isfinite(a)):
                 raise ValueError(f"closure tables: {name} holds NaN or Inf")
+        if not FLAT_SIZES[0] <= self.flat_size <= 1.0:   # also False for NaN
+            raise ValueError(f"closure tables: flat_size must be in {FLAT_SIZES[0]}..1, got {self.flat_size!r}")
 
     @property
     def rank(self) -> int:
@@ -189,15 +268,15 @@ def glossy_alphas(roughness: np.ndarray, aniso: np.ndarray) -> np.ndarray:
     return np.stack([np.where(iso, r, ax), np.where(iso, r, ay)], axis=-1)
 
 
-def svm_channels(layout: LobeLayout, params: dict[str, np.ndarray]) -> np.ndarray:
+def svm_channels(layout: LobeLayout, params: dict[str, np.ndarray], flat_size: float) -> np.ndarray:
     """Closure parameters of :func:`trainer.core.lobes.lobe_params` (N rows) -> (N, C) flat SVM channels."""
     tl = TableLayout.for_lobes(layout)
     off = tl.offsets()
     some = params.get("ramp_colors", params.get("ggx_tint"))
     out = np.zeros((some.shape[0], tl.n_channels))
     for r in range(layout.ramps):
-        o = off[f"ramp{r}_color"]
-        out[:, o:o + 3] = np.einsum("nkc,k->nc", params["ramp_colors"][:, r], RAMP_TO_DIFFUSE)
+        o, f = off[f"ramp{r}_color"], off[f"ramp{r}_flat"]
+        out[:, o:o + 3], out[:, f:f + 3] = ramp_to_closures(params["ramp_colors"][:, r], flat_size)
         if r > 0:
             a = params["ramp_axes"][:, r]
             out[:, off[f"ramp{r}_slope_x"]] = a[:, 0] / a[:, 2]
@@ -221,45 +300,140 @@ def view_grid(views: int) -> np.ndarray:
     return pca_grid_directions(views)
 
 
+def _params_at_grid(dec: LobeDecoderWeights, latents: np.ndarray, mean: np.ndarray, dirs: np.ndarray) -> dict:
+    m, g = latents.shape[0], dirs.shape[0]
+    raw = evaluate_raw(dec, np.repeat(latents, g, axis=0), np.tile(dirs, (m, 1)))
+    return lobe_params(dec.layout, raw, np.repeat(mean, g, axis=0))
+
+
+def fit_flat_size(dec: LobeDecoderWeights, latents: np.ndarray, mean: np.ndarray, views: int,
+                  texels: int = 1024) -> float:
+    """:func:`best_flat_size` of the ramps at the grid views of up to ``texels`` texels (evenly strided)."""
+    if not dec.layout.ramps:
+        return 1.0
+    latents = np.asarray(latents, np.float64)
+    pick = np.unique(np.linspace(0, latents.shape[0] - 1, min(texels, latents.shape[0])).astype(np.int64))
+    params = _params_at_grid(dec, latents[pick], np.asarray(mean, np.float64)[pick], view_grid(views))
+    return best_flat_size(params["ramp_colors"])
+
+
 def sample_channels(dec: LobeDecoderWeights, latents: np.ndarray, mean: np.ndarray, views: int,
-                    chunk: int = TABLE_CHUNK) -> np.ndarray:
-    """(N, V*V, C) SVM channels of N texels (latents (N, k), whitening means (N, 3)) at the grid views."""
+                    flat_size: float, chunk: int = TABLE_CHUNK) -> np.ndarray:
+    """(N, V*V, C) float32 SVM channels of N texels (latents (N, k), whitening means (N, 3)) at the grid views."""
     latents = np.asarray(latents, np.float64)
     mean = np.asarray(mean, np.float64)
     dirs = view_grid(views)
     g = dirs.shape[0]
     n = latents.shape[0]
-    out = np.empty((n, g, TableLayout.for_lobes(dec.layout).n_channels), np.float64)
+    out = np.empty((n, g, TableLayout.for_lobes(dec.layout).n_channels), np.float32)
     for s in range(0, n, chunk):
-        lat, mu = latents[s:s + chunk], mean[s:s + chunk]
-        m = lat.shape[0]
-        lat_r = np.repeat(lat, g, axis=0)
-        wo = np.tile(dirs, (m, 1))
-        raw = evaluate_raw(dec, lat_r, wo)
-        params = lobe_params(dec.layout, raw, np.repeat(mu, g, axis=0))
-        out[s:s + m] = svm_channels(dec.layout, params).reshape(m, g, -1)
+        params = _params_at_grid(dec, latents[s:s + chunk], mean[s:s + chunk], dirs)
+        out[s:s + chunk] = svm_channels(dec.layout, params, flat_size).reshape(-1, g, out.shape[2])
     return out
 
 
-def factorize(samples: np.ndarray, rank: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+FULL_EIGH_MAX = 2048   # up to this many view-channel values: the Gram matrix's eigh; beyond, subspace iteration
+
+
+def view_weights(views: int) -> np.ndarray:
+    """(V * V,) weights of the grid views in the factorization: the solid angle a grid cell spans (the inverse
+    stereographic Jacobian ``4 / (1 + |s|^2)^2``) times the view's cosine, floored at 0.02: what a camera sees
+    of a surface from that view (grazing views cover little of the image; the corner points on the horizon
+    only steady the bilinear reads at the rim). Mean 1. Measured on the scene test's capture against equal
+    weights: 0.049 -> 0.044 in the bounce scene against the OSL closures."""
+    g = np.linspace(-1.0, 1.0, int(views))
+    r2 = np.minimum((g[None, :] ** 2 + g[:, None] ** 2).ravel(), 1.0)
+    w = 4.0 / (1.0 + r2) ** 2 * np.maximum((1.0 - r2) / (1.0 + r2), 0.02)
+    return w / w.mean()
+
+
+def factorize(samples: np.ndarray, rank: int, chunk: int = 1024,
+              weights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(N, G, C) samples -> mean (N, C), coeffs (N, K), basis (K, G, C): a truncated SVD of the residual,
-    every channel scaled by its spread first (so the rank goes where the rendering error is)."""
+    every channel scaled by its spread first (so the rank goes where the rendering error is), each view g
+    weighted by ``weights[g]`` (default equal; ``compute_tables`` passes :func:`view_weights`).
+
+    The residual matrix A (N, G C) is never copied whole to float64 (at 17 x 17 views a 256 x 256 asset's
+    samples are 1.2 GB as float32): few texels, the eigenvectors of A A^T; few columns (G C <= FULL_EIGH_MAX),
+    those of A^T A; else a block subspace iteration on A (16 extra vectors, 8 rounds, a fixed seed, so the
+    tables are the same every run), each round ``chunk`` texels at a time."""
     n, g, c = samples.shape
-    mean = samples.mean(axis=1)
-    resid = samples - mean[:, None, :]
-    spread = np.sqrt(np.mean(resid ** 2, axis=(0, 1)))
+    d = g * c
+    mean = samples.mean(axis=1, dtype=np.float64)
+    sq = np.zeros(c)
+    for s in range(0, n, chunk):
+        sq += np.sum((samples[s:s + chunk] - mean[s:s + chunk, None, :]) ** 2, axis=(0, 1))
+    spread = np.sqrt(sq / (n * g))
     spread = np.where(spread > 1e-12, spread, 1.0)
-    mat = (resid / spread).reshape(n, g * c)
-    gram = mat.T @ mat
-    vals, vecs = np.linalg.eigh(gram)
-    k = min(int(rank), g * c)
-    top = vecs[:, np.argsort(vals)[::-1][:k]]                       # (G*C, K), orthonormal
-    coeffs = mat @ top
-    basis = top.T.reshape(k, g, c) * spread
+
+    sw = np.ones((g, 1)) if weights is None else np.sqrt(np.asarray(weights, np.float64)).reshape(g, 1)
+
+    def rows(s):
+        return ((samples[s:s + chunk] - mean[s:s + chunk, None, :]) / spread * sw).reshape(-1, d)
+
+    def descending(vals, vecs, k):
+        return vecs[:, np.argsort(vals)[::-1][:k]]
+
+    k = min(int(rank), d, n)
+    if n <= min(d, FULL_EIGH_MAX):           # few texels: the texel Gram's eigenvectors give the coefficients
+        mat = np.concatenate([rows(s) for s in range(0, n, chunk)])
+        top = mat.T @ descending(*np.linalg.eigh(mat @ mat.T), k)
+        top /= np.maximum(np.linalg.norm(top, axis=0), 1e-300)          # (G*C, K), orthonormal
+    elif d <= FULL_EIGH_MAX:
+        gram = np.zeros((d, d))
+        for s in range(0, n, chunk):
+            r = rows(s)
+            gram += r.T @ r
+        top = descending(*np.linalg.eigh(gram), k)
+    else:
+        q = np.linalg.qr(np.random.default_rng(0).standard_normal((d, min(d, k + 16))))[0]
+        for _ in range(8):
+            w = np.zeros_like(q)
+            for s in range(0, n, chunk):
+                r = rows(s)
+                w += r.T @ (r @ q)
+            q = np.linalg.qr(w)[0]
+        small = np.zeros((q.shape[1], q.shape[1]))
+        for s in range(0, n, chunk):
+            z = rows(s) @ q
+            small += z.T @ z
+        top = q @ descending(*np.linalg.eigh(small), k)
+    coeffs = np.concatenate([rows(s) @ top for s in range(0, n, chunk)])
+    basis = top.T.reshape(k, g, c) * spread / sw
     if k < rank:   # fewer degrees of freedom than asked: zero components keep the requested shape
         coeffs = np.concatenate([coeffs, np.zeros((n, rank - k))], axis=1)
         basis = np.concatenate([basis, np.zeros((rank - k, g, c))], axis=0)
     return mean, coeffs, basis
+
+
+DEBIAS_ROUNDS = 4
+
+
+def debias_colours(samples: np.ndarray, layout: TableLayout, mean: np.ndarray, coeffs: np.ndarray,
+                   basis: np.ndarray, rounds: int = DEBIAS_ROUNDS, chunk: int = 1024,
+                   weights: np.ndarray | None = None) -> np.ndarray:
+    """The per-texel means of the colour channels shifted so that the colours the nodes clamp at 0 keep each
+    texel's average over the grid views, weighted by ``weights`` (``compute_tables``: :func:`view_weights`; default
+    equal). The clamp of a factorized colour that dips below 0 adds light: the scene test's node group rendered
+    1.4-1.9 % brighter than closure mode without this; matching equal-weight averages instead let the horizon
+    points steer the means (0.985-0.994, and 0.030 against the OSL closures in the sun scene, where the weighted
+    averages measure 1.004-1.008 and 0.000). ``rounds`` Newton steps, each divided by the weighted share of
+    unclamped views (at least 1/4, so a texel whose colour is clamped almost everywhere moves slowly rather than
+    far). Returns the new mean (N, C)."""
+    off = layout.offsets()
+    cols = [i for name, w in layout.channels() if w == 3 for i in range(off[name], off[name] + 3)]
+    out = np.array(mean, np.float64)
+    g = samples.shape[1]
+    w = (np.ones(g) if weights is None else np.asarray(weights, np.float64)).reshape(1, g, 1)
+    w = w / w.mean()
+    want = np.mean(samples[:, :, cols] * w, axis=1, dtype=np.float64)
+    for _ in range(rounds):
+        for s in range(0, samples.shape[0], chunk):
+            rec = out[s:s + chunk, None, cols] + np.einsum("nk,kgc->ngc", coeffs[s:s + chunk], basis[:, :, cols])
+            got = np.mean(np.maximum(rec, 0.0) * w, axis=1)
+            slope = np.maximum(np.mean((rec > 0.0) * w, axis=1), 0.25)   # Newton: d got / d mean, the unclamped share
+            out[s:s + chunk, cols] += (want[s:s + chunk] - got) / slope
+    return out
 
 
 def compute_tables(dec: LobeDecoderWeights, latents: np.ndarray, whitening_mean: np.ndarray,
@@ -270,12 +444,16 @@ def compute_tables(dec: LobeDecoderWeights, latents: np.ndarray, whitening_mean:
     if not 1 <= int(rank) <= MAX_RANK:
         raise ValueError(f"closure tables: rank must be 1..{MAX_RANK}, got {rank}")
     h, w, k = latents.shape
-    samples = sample_channels(dec, latents.reshape(-1, k), whitening_mean.reshape(-1, 3), int(views))
-    mean, coeffs, basis = factorize(samples, int(rank))
+    lat, wm = latents.reshape(-1, k), whitening_mean.reshape(-1, 3)
+    size = fit_flat_size(dec, lat, wm, int(views))
+    samples = sample_channels(dec, lat, wm, int(views), size)
+    mean, coeffs, basis = factorize(samples, int(rank), weights=view_weights(int(views)))
+    mean = debias_colours(samples, TableLayout.for_lobes(dec.layout), mean, coeffs,
+                          basis.reshape(basis.shape[0], -1, samples.shape[2]), weights=view_weights(int(views)))
     c = samples.shape[2]
     return ClosureTables(TableLayout.for_lobes(dec.layout), mean.reshape(h, w, c).astype(np.float32),
                          coeffs.reshape(h, w, -1).astype(np.float32),
-                         basis.reshape(-1, views, views, c).astype(np.float32))
+                         basis.reshape(-1, views, views, c).astype(np.float32), size)
 
 
 # -- the node group's numpy twin ----------------------------------------------------------------------
@@ -312,7 +490,8 @@ def lookup(tables: ClosureTables, wo: np.ndarray, texels: np.ndarray | None = No
 def closure_inputs(layout: TableLayout, ch: np.ndarray) -> dict[str, np.ndarray]:
     """Flat channels (N, C) -> the SVM closures' inputs as the nodes clamp them (tangent frame).
 
-    ``diffuse_colors`` (N, R, 3) >= 0, ``diffuse_normals`` (N, R, 3); ``ggx_color`` (N, 3) >= 0,
+    ``diffuse_colors`` and ``toon_colors`` (N, R, 3) >= 0, ``diffuse_normals`` (N, R, 3) (the Toon BSDFs'
+    too); ``ggx_color`` (N, 3) >= 0,
     ``ggx_normal`` (N, 3), ``ggx_alpha`` (N, 2) (Cycles' mapping of the clamped Roughness, Anisotropy).
     """
     off = layout.offsets()
@@ -324,12 +503,14 @@ def closure_inputs(layout: TableLayout, ch: np.ndarray) -> dict[str, np.ndarray]
 
     out = {}
     if layout.ramps:
-        cols, nrms = [], []
+        cols, flats, nrms = [], [], []
         for r in range(layout.ramps):
-            o = off[f"ramp{r}_color"]
+            o, f = off[f"ramp{r}_color"], off[f"ramp{r}_flat"]
             cols.append(np.maximum(ch[:, o:o + 3], 0.0))
+            flats.append(np.maximum(ch[:, f:f + 3], 0.0))
             nrms.append(np.broadcast_to([0.0, 0.0, 1.0], (n, 3)) if r == 0 else tilted(f"ramp{r}"))
         out["diffuse_colors"] = np.stack(cols, axis=1)
+        out["toon_colors"] = np.stack(flats, axis=1)
         out["diffuse_normals"] = np.stack(nrms, axis=1)
     if layout.specular:
         o = off["ggx_color"]
@@ -341,7 +522,7 @@ def closure_inputs(layout: TableLayout, ch: np.ndarray) -> dict[str, np.ndarray]
 
 def reflectance(tables: ClosureTables, wi: np.ndarray, wo: np.ndarray, texels: np.ndarray | None = None,
                 channels: np.ndarray | None = None, view_fade: float = 0.0) -> np.ndarray:
-    """f_cos (N, 3) of the node group's closures (Cycles' Diffuse and GGX Glossy, their numpy twins).
+    """f_cos (N, 3) of the node group's closures (Cycles' Diffuse, diffuse Toon and GGX Glossy, their numpy twins).
 
     ``view_fade``: the fade to 0 at the view horizon the node group applies (``trainer.core.lobes.evaluate``).
 
@@ -359,7 +540,10 @@ def reflectance(tables: ClosureTables, wi: np.ndarray, wo: np.ndarray, texels: n
     p = closure_inputs(tables.layout, ch)
     f = np.zeros((n, 3))
     for r in range(tables.layout.ramps):
-        f += p["diffuse_colors"][:, r] * np.asarray(closures.diffuse(p["diffuse_normals"][:, r], wi, wo, ng))[:, None]
+        nr = p["diffuse_normals"][:, r]
+        f += p["diffuse_colors"][:, r] * np.asarray(closures.diffuse(nr, wi, wo, ng))[:, None]
+        toon = closures.diffuse_toon(nr, tables.flat_size, 1.0 - tables.flat_size, wi, wo, ng)
+        f += p["toon_colors"][:, r] * np.asarray(toon)[:, None]
     if tables.layout.specular:
         m = p["ggx_normal"]
         a = p["ggx_alpha"]

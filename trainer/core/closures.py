@@ -45,7 +45,7 @@ ROUGHNESS_SQ_THRESH = 2e-10
 FLT_MIN = 1.17549435e-38
 
 __all__ = ["SUN_FACTOR", "valid_specular_normal", "diffuse", "oren_nayar", "microfacet_ggx",
-           "diffuse_ramp", "phong_ramp", "sheen", "ramp_color", "bump_shadowing"]
+           "diffuse_ramp", "phong_ramp", "sheen", "diffuse_toon", "ramp_color", "bump_shadowing"]
 
 
 def _f(x) -> np.ndarray:
@@ -298,6 +298,29 @@ def diffuse_ramp(n, colors, wi, wo, ng, bump_map_correction: bool = True) -> np.
     scale = bump_shadowing(ng, n, wi, True, bump_map_correction)
     scale = np.where((cos > 0.0) & (_dot(ng, wi) > 0.0), scale, 0.0)
     return value * scale[..., None]
+
+
+def diffuse_toon(n, size, smooth, wi, wo, ng, bump_map_correction: bool = True) -> np.ndarray:
+    """SVM's Toon BSDF, component Diffuse: Cycles' ``bsdf_diffuse_toon_eval`` (kernel/closure/bsdf_toon.h).
+
+    ``I(angle) / (2 pi (1 - cos(min(max + smooth, pi/2))))`` with ``angle = acos(dot(n, wi))``,
+    ``max = size pi/2``, ``smooth`` in units of pi/2 too (both saturated), ``I`` 1 below ``max``, falling
+    linearly to 0 over ``smooth`` (0 beyond; a step without smooth). The value is f times the light cosine,
+    as every eval here: ``size = 1`` is f_cos = 1 / (2 pi) over the hemisphere, albedo 1. Bump shadowing
+    as for diffuse.
+    """
+    n, wi, wo, ng = _setup(n, wi, wo, ng)
+    max_angle = np.clip(_f(size), 0.0, 1.0) * (np.pi / 2)
+    soft = np.clip(_f(smooth), 0.0, 1.0) * (np.pi / 2)
+    angle = np.arccos(np.clip(np.maximum(_dot(n, wi), 0.0), -1.0, 1.0))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ramp = np.where(soft != 0.0, 1.0 - (angle - max_angle) / np.where(soft != 0.0, soft, 1.0), 0.0)
+    intensity = np.where(angle < max_angle, 1.0, np.where(angle < max_angle + soft, ramp, 0.0))
+    sample_angle = np.minimum(max_angle + soft, np.pi / 2)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        value = np.where(intensity > 0.0, intensity * 0.5 * INV_PI / (1.0 - np.cos(sample_angle)), 0.0)
+    value = value * bump_shadowing(ng, n, wi, True, bump_map_correction)
+    return np.where(_dot(ng, wi) > 0.0, value, 0.0)
 
 
 def phong_ramp(n, exponent, colors, wi, wo, ng, bump_map_correction: bool = True) -> np.ndarray:
