@@ -36,6 +36,7 @@ from __future__ import annotations
 import bpy
 import numpy as np
 
+from ..trainer.core.asset_files import closure_tables_are_older
 from ..trainer.core.closure_tables import ClosureTables
 from . import material_common as common
 from .node_math import Nodes, frame_nodes
@@ -82,7 +83,7 @@ def check_tables(asset):
     if tables is None:
         entry = (getattr(asset, "manifest", None) or {}).get("files", {}).get("closure_tables")
         what = ("holds closure tables of an older version (without the Toon lobes), which this version's closure "
-                "node group cannot read" if entry is not None else "holds no closure tables")
+                "node group cannot read" if closure_tables_are_older(entry) else "holds no closure tables")
         raise common.MaterialError(f"asset {asset.name!r} {what}; the closure node group (GPU, EEVEE, Cycles "
                                     f"without OSL) needs them: {REEXPORT_HINT}")
     if asset.lobe_decoder is not None and tables.layout.ramps != asset.lobe_decoder.layout.ramps:
@@ -135,7 +136,7 @@ def _fill_group(ng, tables: ClosureTables, mean_imgs, coeff_imgs, tiles, interpo
     gout = nb.new("NodeGroupOutput")
     layout = tables.layout
     k, v = tables.rank, tables.views
-    p = v + 2
+    p = tile_size(tables)
 
     def texel(img):
         node = nb.new("ShaderNodeTexImage", image=img, interpolation=interpolation, extension="REPEAT")

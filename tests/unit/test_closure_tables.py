@@ -155,8 +155,9 @@ def test_debiased_colours_keep_each_texels_average_after_the_clamp():
     samples = ct.sample_channels(dec, a.latents.reshape(-1, k), a.whitening.mean.reshape(-1, 3), 9, size)
     layout = ct.TableLayout.for_lobes(dec.layout)
     mean, coeffs, basis = ct.factorize(samples, 2, weights=ct.view_weights(9))
-    cols = [i for name, w in layout.channels() if w == 3 for i in range(layout.offsets()[name],
-                                                                         layout.offsets()[name] + 3)]
+    cols = layout.colour_indices()
+    assert len(cols) == 9 and all(name.endswith(("_color", "_flat")) for name in
+                                  (layout.to_json()["channels"][i] for i in cols))
 
     w = ct.view_weights(9)[None, :, None]
 

@@ -71,11 +71,9 @@ FLAT_SIZES = np.round(np.arange(0.5, 1.0001, 0.025), 3)
 
 def toon_intensity(size: float, mu: np.ndarray) -> np.ndarray:
     """The diffuse Toon BSDF's intensity at ``mu = cos(n, wi)`` for Size ``size``, Smooth ``1 - size``."""
-    angle = np.arccos(np.clip(np.asarray(mu, np.float64), 0.0, 1.0))
-    edge = size * np.pi / 2
-    soft = (1.0 - size) * np.pi / 2
-    fall = np.clip(1.0 - (angle - edge) / max(soft, 1e-12), 0.0, 1.0)
-    return np.where(angle < edge, 1.0, fall if soft > 0.0 else 0.0)
+    from .closures import toon_intensity as cycles_intensity  # noqa: PLC0415 (the asset reader needs none of this)
+
+    return cycles_intensity(size, 1.0 - size, mu)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -178,6 +176,11 @@ class TableLayout:
                 out[name] = i
             i += w
         return out
+
+    def colour_indices(self) -> list[int]:
+        """The flat indices of every colour channel (the ones the nodes clamp at 0)."""
+        off = self.offsets()
+        return [off[name] + i for name, w in self.channels() if w == 3 for i in range(3)]
 
     @property
     def n_channels(self) -> int:
@@ -420,8 +423,7 @@ def debias_colours(samples: np.ndarray, layout: TableLayout, mean: np.ndarray, c
     averages measure 1.004-1.008 and 0.000). ``rounds`` Newton steps, each divided by the weighted share of
     unclamped views (at least 1/4, so a texel whose colour is clamped almost everywhere moves slowly rather than
     far). Returns the new mean (N, C)."""
-    off = layout.offsets()
-    cols = [i for name, w in layout.channels() if w == 3 for i in range(off[name], off[name] + 3)]
+    cols = layout.colour_indices()
     out = np.array(mean, np.float64)
     g = samples.shape[1]
     w = (np.ones(g) if weights is None else np.asarray(weights, np.float64)).reshape(1, g, 1)
@@ -447,9 +449,9 @@ def compute_tables(dec: LobeDecoderWeights, latents: np.ndarray, whitening_mean:
     lat, wm = latents.reshape(-1, k), whitening_mean.reshape(-1, 3)
     size = fit_flat_size(dec, lat, wm, int(views))
     samples = sample_channels(dec, lat, wm, int(views), size)
-    mean, coeffs, basis = factorize(samples, int(rank), weights=view_weights(int(views)))
-    mean = debias_colours(samples, TableLayout.for_lobes(dec.layout), mean, coeffs,
-                          basis.reshape(basis.shape[0], -1, samples.shape[2]), weights=view_weights(int(views)))
+    weights = view_weights(int(views))
+    mean, coeffs, basis = factorize(samples, int(rank), weights=weights)
+    mean = debias_colours(samples, TableLayout.for_lobes(dec.layout), mean, coeffs, basis, weights=weights)
     c = samples.shape[2]
     return ClosureTables(TableLayout.for_lobes(dec.layout), mean.reshape(h, w, c).astype(np.float32),
                          coeffs.reshape(h, w, -1).astype(np.float32),

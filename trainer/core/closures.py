@@ -45,7 +45,8 @@ ROUGHNESS_SQ_THRESH = 2e-10
 FLT_MIN = 1.17549435e-38
 
 __all__ = ["SUN_FACTOR", "valid_specular_normal", "diffuse", "oren_nayar", "microfacet_ggx",
-           "diffuse_ramp", "phong_ramp", "sheen", "diffuse_toon", "ramp_color", "bump_shadowing"]
+           "diffuse_ramp", "phong_ramp", "sheen", "diffuse_toon", "toon_intensity", "ramp_color",
+           "bump_shadowing"]
 
 
 def _f(x) -> np.ndarray:
@@ -300,6 +301,17 @@ def diffuse_ramp(n, colors, wi, wo, ng, bump_map_correction: bool = True) -> np.
     return value * scale[..., None]
 
 
+def toon_intensity(size, smooth, cos_t) -> np.ndarray:
+    """Cycles' ``bsdf_toon_get_intensity`` at ``angle = acos(max(cos_t, 0))``, Size and Smooth in units of pi/2
+    (saturated): 1 below ``size pi/2``, falling linearly to 0 over ``smooth pi/2``, 0 beyond."""
+    max_angle = np.clip(_f(size), 0.0, 1.0) * (np.pi / 2)
+    soft = np.clip(_f(smooth), 0.0, 1.0) * (np.pi / 2)
+    angle = np.arccos(np.clip(np.maximum(_f(cos_t), 0.0), -1.0, 1.0))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ramp = np.where(soft != 0.0, 1.0 - (angle - max_angle) / np.where(soft != 0.0, soft, 1.0), 0.0)
+    return np.where(angle < max_angle, 1.0, np.where(angle < max_angle + soft, ramp, 0.0))
+
+
 def diffuse_toon(n, size, smooth, wi, wo, ng, bump_map_correction: bool = True) -> np.ndarray:
     """SVM's Toon BSDF, component Diffuse: Cycles' ``bsdf_diffuse_toon_eval`` (kernel/closure/bsdf_toon.h).
 
@@ -310,13 +322,8 @@ def diffuse_toon(n, size, smooth, wi, wo, ng, bump_map_correction: bool = True) 
     as for diffuse.
     """
     n, wi, wo, ng = _setup(n, wi, wo, ng)
-    max_angle = np.clip(_f(size), 0.0, 1.0) * (np.pi / 2)
-    soft = np.clip(_f(smooth), 0.0, 1.0) * (np.pi / 2)
-    angle = np.arccos(np.clip(np.maximum(_dot(n, wi), 0.0), -1.0, 1.0))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ramp = np.where(soft != 0.0, 1.0 - (angle - max_angle) / np.where(soft != 0.0, soft, 1.0), 0.0)
-    intensity = np.where(angle < max_angle, 1.0, np.where(angle < max_angle + soft, ramp, 0.0))
-    sample_angle = np.minimum(max_angle + soft, np.pi / 2)
+    intensity = toon_intensity(size, smooth, _dot(n, wi))
+    sample_angle = np.minimum((np.clip(_f(size), 0.0, 1.0) + np.clip(_f(smooth), 0.0, 1.0)) * (np.pi / 2), np.pi / 2)
     with np.errstate(divide="ignore", invalid="ignore"):
         value = np.where(intensity > 0.0, intensity * 0.5 * INV_PI / (1.0 - np.cos(sample_angle)), 0.0)
     value = value * bump_shadowing(ng, n, wi, True, bump_map_correction)
