@@ -534,7 +534,7 @@ def test_default_setup_folder_is_outside_the_extension(addon):
     bpy, so, prefs = addon
     prefs.setup_folder = ""
     folder = so.setup_folder()
-    assert folder.endswith(ts.VENV_NAME) and not folder.startswith(str(ROOT))
+    assert folder.endswith(ts.VENV_NAME) and not pathlib.Path(folder).resolve().is_relative_to(ROOT.resolve())
 
 
 def test_changing_the_preference_invalidates_the_check(addon, monkeypatch, bare_python):
