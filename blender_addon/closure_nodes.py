@@ -7,28 +7,41 @@ closures, a Diffuse and a Toon BSDF per diffuse_ramp lobe and a GGX Glossy
 BSDF, which the renderer lights like any other material. ``trainer.core.closure_tables.reflectance``
 is its numpy twin.
 
-Images (float, Non-Color, channel-packed alpha):
+Images (float, Non-Color, channel-packed alpha), in the form the nodes sum them
+(``closure_tables.MixChain``: each quad's RGB lanes as a chain of Mix nodes,
+``S <- mix(S, sigma_k B_k, t_k)``, its alpha lane as Math Multiply Adds):
 
-* ``closure_mean{q}``: the per-texel means, one RGBA image per channel quad q;
-  ``closure_coeffs{g}``: coefficients 4g..4g+3. Read like the latent maps
-  (the material's UV Map -> Mapping chain, its interpolation).
-* ``closure_basis{k}_{q}``: the table of component k, channel quad q, ``V + 2``
-  pixels square: the V x V grid plus a one-pixel border copied from the edge,
-  so Linear interpolation at the grid's edge reads the edge value
-  (:func:`basis_tiles`). One image a table, not one atlas: every read then
-  takes the same coordinates, without the 16 Vector Add nodes that offset
-  them into atlas tiles (measured 2.42 -> 2.29 us per camera sample).
+* ``closure_mean{q}``: per texel, the chains' start (RGB) and the plain mean
+  (alpha) of channel quad q; ``closure_mix{g}`` and ``closure_coeffs{g}``: the
+  chain factors t_k and the alpha lanes' coefficients c_k / sigma_k,
+  components 4g..4g+3. Read like the latent maps (the material's UV Map ->
+  Mapping chain, its interpolation; with Linear the chains blend their
+  factors, not the sums, between texel centres).
+* ``closure_basis{k}_{q}``: the table of component k, channel quad q, times
+  sigma_k, ``V + 2`` pixels square: the V x V grid plus a one-pixel border
+  copied from the edge, so Linear interpolation at the grid's edge reads the
+  edge value (:func:`basis_tiles`). One image a table, so every read takes the
+  same coordinates.
 
-View lookup: ``wo = (I.t, I.b, I.n)`` in the tangent frame (the closure
-shader's: the UV tangent, the signed UV bitangent from a Normal Map node,
-flipped when seen from behind, turned by Rotation); continuous grid index
-``i = (s + 1) (V - 1) / 2`` of its stereographic point s (in [0, V - 1]
-without a clamp: |s| <= 1), read at pixel ``1 + i + 0.5`` of each table with
-Linear interpolation: bilinear in the grid, continuous over the disc.
+Cost (docs/rendering.md, "Node costs"): under SVM on the CPU a Vector Math node
+costs about 20 ns a shading point, a Mix node in Vector mode about 6, a Math
+node 4-7, an image read about 16. So the vector arithmetic here is Mix nodes
+(``Nodes.mix``, ``scaled``, ``dot``); one Vector Math cross product and the
+three colour clamps remain.
+
+View lookup: ``wo = (I.t, I.b, I.n)`` in the closure shader's tangent frame
+(the UV tangent, the signed bitangent ``h (n x t)`` with the handedness of a
+Normal Map node, flipped seen from behind), its stereographic point turned by
+Rotation as two scalars; continuous grid index ``i = (s + 1) (V - 1) / 2``
+(in [0, V - 1] without a clamp: |s| <= 1), read at pixel ``1 + i + 0.5`` of
+each table with Linear interpolation: bilinear in the grid, continuous over
+the disc.
 
 Closures: per diffuse_ramp lobe a Diffuse BSDF and a diffuse Toon BSDF (Size
 ``flat_size``, Smooth ``1 - flat_size``: the ramp's flat part,
-``closure_tables.ramp_to_closures``), and a GGX Glossy BSDF.
+``closure_tables.ramp_to_closures``), and a GGX Glossy BSDF; the view fade
+(where the asset's views stop short of the horizon) is one Mix Shader on
+their sum.
 """
 
 from __future__ import annotations
@@ -37,9 +50,9 @@ import bpy
 import numpy as np
 
 from ..trainer.core.asset_files import closure_tables_are_older
-from ..trainer.core.closure_tables import ClosureTables
+from ..trainer.core.closure_tables import ClosureTables, MixChain
 from . import material_common as common
-from .node_math import Nodes, frame_nodes
+from .node_math import Nodes
 
 GROUP_SUFFIX = "Closures (nodes)"
 REEXPORT_HINT = ("re-export the asset with this version's trainer: `python -m trainer tables ASSET` adds them "
@@ -52,25 +65,35 @@ def tile_size(tables: ClosureTables) -> int:
 
 def basis_tiles(tables: ClosureTables) -> dict[tuple[int, int], np.ndarray]:
     """(k, q) -> (V + 2, V + 2, 4) float32, row 0 = top (as ``material.ensure_image`` takes it): the table of
-    component k for channel quad q with its one-pixel edge border."""
+    component k for channel quad q, times the chains' factor ``sigma_k`` (``closure_tables.MixChain``), with
+    its one-pixel edge border."""
     k, v, q = tables.rank, tables.views, tables.layout.n_quads
-    b = np.asarray(tables.basis, np.float32).reshape(k, v, v, q, 4)          # [k, iy, ix, quad, lane]
+    sigma = MixChain.of(tables).sigma
+    b = (np.asarray(tables.basis, np.float64) * sigma[:, None, None, None]).astype(np.float32)
+    b = b.reshape(k, v, v, q, 4)                                               # [k, iy, ix, quad, lane]
     # grid row iy = 0 is the bottom row of the image (Blender's pixel order), so flip for row 0 = top
     return {(kk, qq): np.flipud(np.pad(b[kk, :, :, qq], ((1, 1), (1, 1), (0, 0)), mode="edge"))
             for kk in range(k) for qq in range(q)}
 
 
 def texel_maps(tables: ClosureTables) -> dict[str, list[np.ndarray]]:
-    """The per-texel RGBA maps (row 0 = top): ``mean`` (one per quad) and ``coeffs`` (4 per map)."""
-    mean = np.asarray(tables.mean, np.float32)
-    co = np.asarray(tables.coeffs, np.float32)
-    h, w, k = co.shape
-    groups = []
-    for g in range((k + 3) // 4):
-        m = np.zeros((h, w, 4), np.float32)
-        m[..., :min(4, k - 4 * g)] = co[..., 4 * g:4 * g + 4]
-        groups.append(m)
-    return {"mean": [mean[..., 4 * q:4 * q + 4] for q in range(tables.layout.n_quads)], "coeffs": groups}
+    """The per-texel RGBA maps (row 0 = top) of ``closure_tables.MixChain``: ``mean`` (one per quad: the
+    chains' start on RGB, the plain mean on alpha), ``mix`` (the chains' factors t_k) and ``coeffs`` (the alpha
+    lanes' c_k / sigma_k), 4 components a map."""
+    chain = MixChain.of(tables)
+    mean = chain.mean.astype(np.float32)
+    h, w, k = chain.mix.shape
+
+    def groups(a):
+        out = []
+        for g in range((k + 3) // 4):
+            m = np.zeros((h, w, 4), np.float32)
+            m[..., :min(4, k - 4 * g)] = a[..., 4 * g:4 * g + 4]
+            out.append(m)
+        return out
+
+    return {"mean": [mean[..., 4 * q:4 * q + 4] for q in range(tables.layout.n_quads)],
+            "mix": groups(chain.mix), "coeffs": groups(chain.plain)}
 
 
 def group_name(asset) -> str:
@@ -102,6 +125,8 @@ def build_group(asset, interpolation: str, created: list, image_dir=None):
                  for q, m in enumerate(maps["mean"])]
     coeff_imgs = [common.ensure_image(f"{base} closure_coeffs{g}", m, created, image_dir)
                   for g, m in enumerate(maps["coeffs"])]
+    mix_imgs = [common.ensure_image(f"{base} closure_mix{g}", m, created, image_dir)
+                for g, m in enumerate(maps["mix"])]
     tiles = {kq: common.ensure_image(f"{base} closure_basis{kq[0]}_{kq[1]}", px, created, image_dir)
              for kq, px in basis_tiles(tables).items()}
     name = group_name(asset)
@@ -117,20 +142,15 @@ def build_group(asset, interpolation: str, created: list, image_dir=None):
         ng.interface.new_socket(sock, in_out="INPUT", socket_type=stype)
     from ..trainer.core.decoder import fade_limits  # noqa: PLC0415
 
-    _fill_group(ng, tables, mean_imgs, coeff_imgs, tiles, interpolation, fade_limits(asset.sampling)[1])
+    _fill_group(ng, tables, mean_imgs, coeff_imgs, mix_imgs, tiles, interpolation,
+                fade_limits(asset.sampling)[1])
     return ng
 
 
-def _vfma(nb, a, b, c):
-    """Vector Math Multiply Add: a * b + c (floats become (f, f, f))."""
-    node = nb.new("ShaderNodeVectorMath", operation="MULTIPLY_ADD")
-    for i, value in enumerate((a, b, c)):
-        nb.feed(node.inputs[i], value)
-    return node.outputs[0]
-
-
-def _fill_group(ng, tables: ClosureTables, mean_imgs, coeff_imgs, tiles, interpolation: str,
+def _fill_group(ng, tables: ClosureTables, mean_imgs, coeff_imgs, mix_imgs, tiles, interpolation: str,
                 view_fade: float = 0.0) -> None:
+    """The group's nodes. Vector arithmetic is done with Mix nodes (``Nodes.mix``, ``scaled``, ``dot``: a third
+    of a Vector Math node's cost), scalars with Math nodes; only the cross product stays a Vector Math node."""
     nb = Nodes(ng)
     gin = nb.new("NodeGroupInput")
     gout = nb.new("NodeGroupOutput")
@@ -143,31 +163,52 @@ def _fill_group(ng, tables: ClosureTables, mean_imgs, coeff_imgs, tiles, interpo
         nb.feed(node.inputs["Vector"], gin.outputs["Vector"])
         return node
 
-    coeffs = []
-    for img in coeff_imgs:
-        node = texel(img)
-        sep = nb.new("ShaderNodeSeparateColor")
-        nb.feed(sep.inputs[0], node.outputs["Color"])
-        coeffs += [sep.outputs[0], sep.outputs[1], sep.outputs[2], node.outputs["Alpha"]]
-    coeffs = coeffs[:k]
+    def components(imgs):
+        out = []
+        for img in imgs:
+            node = texel(img)
+            r, g, b = nb.separate(node.outputs["Color"])
+            out += [r, g, b, node.outputs["Alpha"]]
+        return out[:k]
 
-    # The closure shader's frame: t from the UV tangent, b = h (n x t) with the UV map's sign h (flipped
-    # seen from behind), both turned by Rotation about n.
+    plain, mix = components(coeff_imgs), components(mix_imgs)
+
+    # The closure shader's frame. Cycles' Tangent node already returns the UV tangent made orthogonal to the
+    # shading normal and unit (svm_node_tangent), so t is its output. b = h (n x t) with the UV map's
+    # handedness h (the sign of the signed bitangent, a tangent-space Normal Map of (0, 1, 0), against n x t),
+    # flipped seen from behind. Rotation turns both about n; rather than turning vectors, the view's
+    # coordinates and the slopes are turned as scalars.
     geo = nb.new("ShaderNodeNewGeometry")
     n = geo.outputs["Normal"]
-    tan = gin.outputs["Tangent"]
-    t = nb.vmath("NORMALIZE", nb.vmath("SUBTRACT", tan, nb.vmath("SCALE", n, scale=nb.vmath("DOT_PRODUCT", n, tan))))
-    tr, bt = frame_nodes(nb, n, t, gin.outputs["Bitangent"], geo.outputs["Backfacing"], gin.outputs["Rotation"])
+    t = gin.outputs["Tangent"]
+    nxt = nb.vmath("CROSS_PRODUCT", n, t)
+    mirrored = nb.math("LESS_THAN", nb.dot(nxt, gin.outputs["Bitangent"]), 0.0)
+    handed = nb.math("MULTIPLY", nb.math("MULTIPLY_ADD", mirrored, -2.0, 1.0),
+                     nb.math("MULTIPLY_ADD", geo.outputs["Backfacing"], -2.0, 1.0))
+    b = nb.scaled(nxt, handed)
+    cr = nb.math("COSINE", gin.outputs["Rotation"])
+    sr = nb.math("SINE", gin.outputs["Rotation"])
 
-    # view -> grid index -> table coordinates (the same in every table)
+    def turned(x, y):
+        """(x, y) in the turned frame (t_r = cr t - sr b, b_r = cr b + sr t) -> along (t, b)."""
+        return (nb.math("MULTIPLY_ADD", x, cr, nb.math("MULTIPLY", y, sr)),
+                nb.math("MULTIPLY_ADD", y, cr, nb.math("MULTIPLY", nb.math("MULTIPLY", x, sr), -1.0)))
+
+    # view -> stereographic point s in the turned frame -> table coordinates (the same in every table)
     inc = geo.outputs["Incoming"]
-    wz = nb.math("MAXIMUM", nb.vmath("DOT_PRODUCT", inc, n), 0.0)
-    s = nb.vmath("SCALE", nb.combine(nb.vmath("DOT_PRODUCT", inc, tr), nb.vmath("DOT_PRODUCT", inc, bt), 0.0),
-                 scale=nb.math("DIVIDE", 1.0, nb.math("ADD", wz, 1.0)))
+    x, y = nb.dot(inc, t), nb.dot(inc, b)
+    wz = nb.math("MAXIMUM", nb.dot(inc, n), 0.0)
+    inv = nb.math("DIVIDE", 1.0, nb.math("ADD", wz, 1.0))
     half = (v - 1) / 2.0
-    # |s| <= 1 (t, b, n orthonormal, wz >= 0), so the index lies in [0, V - 1] without a clamp (a rounding
-    # step beyond reads the edge-copy border: the same value)
-    uv = _vfma(nb, s, (half / p, half / p, 0.0), ((half + 1.5) / p, (half + 1.5) / p, 0.0))
+    kx = nb.math("MULTIPLY", cr, half / p)
+    ks = nb.math("MULTIPLY", sr, half / p)
+    # s_r = (cr x - sr y, sr x + cr y) / (1 + wz); |s_r| <= 1 (t, b, n orthonormal, wz >= 0), so the index
+    # (s + 1) (V - 1) / 2 lies in [0, V - 1] without a clamp (a rounding step beyond reads the edge copy)
+    off = (half + 1.5) / p
+    u = nb.math("MULTIPLY_ADD", nb.math("MULTIPLY_ADD", x, kx, nb.math("MULTIPLY", y, nb.math("MULTIPLY", ks, -1.0))),
+                inv, off)
+    w = nb.math("MULTIPLY_ADD", nb.math("MULTIPLY_ADD", x, ks, nb.math("MULTIPLY", y, kx)), inv, off)
+    uv = nb.combine(u, w, 0.0)
 
     quads = []
     for q, img in enumerate(mean_imgs):
@@ -175,41 +216,35 @@ def _fill_group(ng, tables: ClosureTables, mean_imgs, coeff_imgs, tiles, interpo
         rgb, alpha = node.outputs["Color"], node.outputs["Alpha"]
         for kk in range(k):
             tab = nb.image(tiles[kk, q], uv, interpolation="Linear")
-            rgb = _vfma(nb, tab.outputs["Color"], coeffs[kk], rgb)
-            alpha = nb.math("MULTIPLY_ADD", tab.outputs["Alpha"], coeffs[kk], alpha)
+            rgb = nb.mix(rgb, tab.outputs["Color"], mix[kk])
+            alpha = nb.math("MULTIPLY_ADD", tab.outputs["Alpha"], plain[kk], alpha)
         quads.append((rgb, alpha))
 
-    off = layout.offsets()
+    offsets = layout.offsets()
     lanes: dict[int, list] = {}
 
     def scalar(name):
-        i = off[name]
-        qq, lane = divmod(i, 4)
+        qq, lane = divmod(offsets[name], 4)
         if lane == 3:
             return quads[qq][1]
         if qq not in lanes:
             lanes[qq] = list(nb.separate(quads[qq][0]))
         return lanes[qq][lane]
 
-    fade = None
-    if view_fade > 0.0:   # as the closure shader: smoothly to 0 at the view horizon beyond the sampled views
-        x = nb.math("MINIMUM", nb.math("DIVIDE", wz, view_fade), 1.0)
-        fade = nb.math("MULTIPLY", nb.math("MULTIPLY", x, x), nb.math("SUBTRACT", 3.0, nb.math("MULTIPLY", x, 2.0)))
-
     def color(name):
-        qq, lane = divmod(off[name], 4)
+        qq, lane = divmod(offsets[name], 4)
         assert lane == 0, name
-        c = nb.vmath("MAXIMUM", quads[qq][0], (0.0, 0.0, 0.0))
-        return c if fade is None else nb.vmath("SCALE", c, scale=fade)
+        return nb.vmath("MAXIMUM", quads[qq][0], (0.0, 0.0, 0.0))
 
     def tilted(prefix):
-        d = nb.vmath("ADD", nb.vmath("SCALE", tr, scale=scalar(f"{prefix}_slope_x")),
-                     nb.vmath("SCALE", bt, scale=scalar(f"{prefix}_slope_y")))
-        return nb.vmath("NORMALIZE", nb.vmath("ADD", n, d))
+        """normalize(n + a t_r + c b_r) up to its length (the closures normalize their Normal): n + a' t + c' b
+        in three Mix nodes, (n + a' t) / 2 then 2/3 of it plus c' b / 3."""
+        a, c = turned(scalar(f"{prefix}_slope_x"), scalar(f"{prefix}_slope_y"))
+        return nb.mix(nb.mix(n, nb.scaled(t, a), 0.5), nb.scaled(b, c), 1.0 / 3.0)
 
     shaders = []
     for r in range(layout.ramps):
-        normal = n if r == 0 else tilted(f"ramp{r}")
+        normal = None if r == 0 else tilted(f"ramp{r}")
         node = nb.new("ShaderNodeBsdfDiffuse")
         nb.feed(node.inputs["Color"], color(f"ramp{r}_color"))
         node.inputs["Roughness"].default_value = 0.0
@@ -230,7 +265,8 @@ def _fill_group(ng, tables: ClosureTables, mean_imgs, coeff_imgs, tiles, interpo
         nb.feed(node.inputs["Anisotropy"], scalar("ggx_anisotropy"))
         node.inputs["Rotation"].default_value = 0.0
         nb.feed(node.inputs["Normal"], tilted("ggx"))
-        nb.feed(node.inputs["Tangent"], tr)
+        # t_r = cr t - sr b, up to its length (the closure takes only its direction about the normal)
+        nb.feed(node.inputs["Tangent"], nb.mix(nb.scaled(t, cr), nb.scaled(b, nb.math("MULTIPLY", sr, -1.0)), 0.5))
         shaders.append(node.outputs[0])
     acc = shaders[0]
     for sh in shaders[1:]:
@@ -238,6 +274,14 @@ def _fill_group(ng, tables: ClosureTables, mean_imgs, coeff_imgs, tiles, interpo
         ng.links.new(acc, add.inputs[0])
         ng.links.new(sh, add.inputs[1])
         acc = add.outputs[0]
+    if view_fade > 0.0:   # as the closure shader: smoothly to 0 at the view horizon beyond the sampled views
+        xf = nb.math("MINIMUM", nb.math("MULTIPLY", wz, 1.0 / view_fade), 1.0)
+        fade = nb.math("MULTIPLY", nb.math("MULTIPLY", xf, xf), nb.math("MULTIPLY_ADD", xf, -2.0, 3.0))
+        # every closure's weight times the fade: a Mix Shader towards nothing (its weight, not three colours)
+        mixs = nb.new("ShaderNodeMixShader")
+        nb.feed(mixs.inputs["Fac"], nb.math("SUBTRACT", 1.0, fade))
+        ng.links.new(acc, mixs.inputs[1])
+        acc = mixs.outputs[0]
     ng.links.new(acc, gout.inputs["BSDF"])
     for node in ng.nodes:   # columns of 40 are unreadable for a group this size: spread them out
         node.location = (node.location[0] * 1.5, node.location[1])

@@ -42,6 +42,8 @@ class Nodes:
         if isinstance(value, bpy.types.NodeSocket):
             self.tree.links.new(value, sock)
         elif value is not None:
+            if isinstance(value, (int, float)) and hasattr(sock.default_value, "__len__"):
+                value = (float(value),) * len(sock.default_value)   # a scalar for a vector socket: broadcast
             if isinstance(value, (tuple, list, np.ndarray)) and len(sock.default_value) == 4 and len(value) == 3:
                 value = tuple(value) + (1.0,)
             sock.default_value = value
@@ -62,6 +64,27 @@ class Nodes:
         if scale is not None:
             self.feed(node.inputs[3], scale)
         return node.outputs[1] if op in ("DOT_PRODUCT", "LENGTH", "DISTANCE") else node.outputs[0]
+
+    def mix(self, a, b, fac, non_uniform: bool = False):
+        """Mix node, Vector mode: ``a (1 - fac) + b fac`` (``fac`` a vector when ``non_uniform``). About 6 ns a
+        shading point under SVM on the CPU, where every Vector Math node costs about 20 ns (docs/rendering.md,
+        "Node costs"), so the closure node group does its vector arithmetic with these."""
+        node = self.new("ShaderNodeMix", data_type="VECTOR", clamp_factor=False)
+        if non_uniform:
+            node.factor_mode = "NON_UNIFORM"
+        self.feed(node.inputs[1] if non_uniform else node.inputs[0], fac)
+        self.feed(node.inputs[4], (0.0, 0.0, 0.0) if a is None else a)
+        self.feed(node.inputs[5], b)
+        return node.outputs[1]
+
+    def scaled(self, v, f):
+        """``f v`` (a Mix node from 0)."""
+        return self.mix(None, v, f)
+
+    def dot(self, a, b):
+        """``a . b``: the product by components (a Mix node from 0) summed (about 16 ns; Dot Product 26)."""
+        x, y, z = self.separate(self.mix(None, a, b, non_uniform=True))
+        return self.math("ADD", self.math("ADD", x, y), z)
 
     def combine(self, x, y, z):
         node = self.new("ShaderNodeCombineXYZ")

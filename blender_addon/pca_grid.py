@@ -12,15 +12,19 @@ from ..trainer.core.decoder import fade_limits, horizon_fade, horizon_mask, ster
 from ..trainer.core.preprocess import Whitening
 
 DEFAULT_GRID = PCA_GRID_N  # 9, odd: the grid holds the normal direction exactly
-# Cycles' SVM stack (255 floats) bounds the group: in Blender 5.0.1 every image texture node holds about 3
-# slots for the whole shader, however the reads are ordered or chained, and each light direction a few more.
-# Measured with the bilinear view (4 atlas reads per component and light direction), with T texture nodes
-# and E light directions: k = 1: E = 7 renders, 8 does not; k = 2: 5 / 6; k = 4: 3 / 4; k = 7: 2 renders,
-# k = 8 with 2 does not; E = 1: k = 16 renders, 17 does not; all fit ``3 T + 4 E + 25 <= 255``.
-# Past SVM_STACK_BUDGET (that bound less about 10 slots) the group reads the nearest view grid point
-# instead (1 atlas read per component and light direction; the light lookup stays bilinear), otherwise
-# Cycles would render the material black ("out of SVM stack space").
-SVM_STACK_BUDGET = 220
+# Cycles' SVM stack (255 floats) bounds the group. Cycles compiles a shader's nodes in sweeps, each as soon
+# as its inputs are compiled, and frees a value's slots when its last user is compiled. An atlas read's
+# coordinates (a Combine XYZ: 3 slots) are ready long before the read, so the earlier group, whose reads were
+# independent, held about 3 slots a read for the whole shader (measured in Blender 5.0.1: 3 T + 4 E + 25 <=
+# 255 for T texture nodes and E light directions; black from k = 1 with 8 light directions, k = 8 with 2,
+# k = 17 with 1). Each read's row offset now passes through the previous read's alpha (1 in every atlas
+# pixel; pca_nodes.light_value), so its coordinates wait for that read, and the stack no longer grows with
+# the reads: with the bilinear view, measured to render k = 16 with 8 light directions (550 texture nodes),
+# k = 32 with 2, k = 20 with 1, and k = 1 with 8, 16 and 24. The builder keeps to that measured envelope:
+# past it the nearest view grid point (a quarter of the reads; the light lookup stays bilinear), past that
+# too it refuses the group, rather than risk a material Cycles drops ("out of SVM stack space": black).
+MEASURED_TEXTURES = 550   # texture nodes of the largest group measured to render
+MEASURED_ENTRIES = 24     # light directions of the group with the most measured to render
 
 
 def grid_stereo(n: int) -> np.ndarray:
@@ -71,10 +75,10 @@ def texture_count(k: int, n_entries: int, view_bilinear: bool = True) -> int:
 
 
 def svm_stack_fits(k: int, n_entries: int, view_bilinear: bool) -> bool:
-    """Whether the node group fits :data:`SVM_STACK_BUDGET` (the measured SVM stack cost ``3 T + 4 E``, T
-    texture nodes, E light directions); ``n_entries``: the light directions (an area light counts its sample
-    points, a world direction counts 1)."""
-    return 3 * texture_count(k, n_entries, view_bilinear) + 4 * n_entries <= SVM_STACK_BUDGET
+    """Whether the node group lies inside the measured envelope of groups that fit Cycles' SVM stack
+    (:data:`MEASURED_TEXTURES` texture nodes, :data:`MEASURED_ENTRIES` light directions); ``n_entries``: the
+    light directions (an area light counts its sample points, a world direction counts 1)."""
+    return texture_count(k, n_entries, view_bilinear) <= MEASURED_TEXTURES and n_entries <= MEASURED_ENTRIES
 
 
 def view_bilinear_fits(k: int, n_entries: int) -> bool:
@@ -98,7 +102,8 @@ def grid_reference(asset, grid: np.ndarray, n: int, wi: np.ndarray, wo: np.ndarr
                    view_bilinear: bool = True) -> np.ndarray:
     """Linear RGB (H, W, 3) the node group computes (before E and the cosine), directions (3,) or (H, W, 3):
     the grid bilinear over light and view (:func:`bilinear_corners`) in whitened log space, then inverted;
-    ``view_bilinear=False``: the nearest view grid point (a group past :data:`SVM_STACK_BUDGET`)."""
+    ``view_bilinear=False``: the nearest view grid point (a group past the measured envelope,
+    :func:`svm_stack_fits`)."""
     H, W, k = asset.pca_coeffs.shape
     wi = np.broadcast_to(np.asarray(wi, np.float64), (H, W, 3)).reshape(-1, 3)
     wo = np.broadcast_to(np.asarray(wo, np.float64), (H, W, 3)).reshape(-1, 3)

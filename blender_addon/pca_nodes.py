@@ -32,11 +32,15 @@ Representation:
   to ``n - 1``) with bilinear weights, so four atlas reads per component and
   light, summed before the de-whitening and the inverse log. At grid
   directions this is the grid value (the nearest lookup of earlier versions
-  gave saw-tooth bands between them). Cycles' SVM stack caps the texture
-  reads of one shader: a group past :data:`SVM_STACK_BUDGET` (many lights or
-  area samples, large k; :func:`view_bilinear_fits`, recorded as the group's
-  ``nbtf_view_bilinear``) reads the nearest view grid point instead, one read
-  per component and light (the light lookup stays bilinear). EEVEE samples
+  gave saw-tooth bands between them). Each read's row offset passes through
+  the previous read's alpha (1 everywhere), so Cycles' SVM compiler compiles
+  the reads one after another instead of holding every read's coordinates on
+  its stack at once (``pca_grid``: that capped the earlier group at k = 7 for
+  two lights). A group past the envelope measured to fit the stack (many
+  lights or area samples and large k; :func:`view_bilinear_fits`, recorded as
+  the group's ``nbtf_view_bilinear``) reads the nearest view grid point
+  instead, one read per component and light (the light lookup stays
+  bilinear). EEVEE samples
   the atlas with the GPU's own Linear filter: as exact as the driver's (the
   software GL context of the test machine is off by up to a few per cent,
   see ``benchmarks/check_eevee_pca.py``), where Cycles interpolates exactly.
@@ -72,7 +76,8 @@ from . import material_common as common
 from . import node_math, world_capture
 from .pca_grid import (  # noqa: F401 (the numpy twin, also pca_nodes' interface)
     DEFAULT_GRID,
-    SVM_STACK_BUDGET,
+    MEASURED_ENTRIES,
+    MEASURED_TEXTURES,
     atlas_pixels,
     bilinear_corners,
     grid_coords,
@@ -141,15 +146,26 @@ def _light_entries(lights, mode, area_samples, n_world) -> tuple[list[str], int]
 
 
 def _check_stack(k: int, lights, mode, area_samples, n_world) -> None:
-    """Raise ``MaterialError`` for a group that would not fit SVM's stack even with the nearest view lookup:
-    Cycles would render it black ("out of SVM stack space")."""
+    """Raise ``MaterialError`` for a group past the envelope measured to fit SVM's stack even with the nearest
+    view lookup (``pca_grid.svm_stack_fits``): beyond it Cycles may drop the shader ("out of SVM stack
+    space") and render it black."""
     _, n_entries = _light_entries(lights, mode, area_samples, n_world)
     if not svm_stack_fits(k, n_entries, False):
         raise common.MaterialError(
             f"the PCA node group of k = {k} for {n_entries} light directions ({len(lights)} lights, {n_world} world "
-            f"directions, area lights at {area_samples} x {area_samples} samples) does not fit Cycles' SVM stack "
-            "and would render black: model fewer lights, world directions or area samples, use a PCA asset of "
-            "smaller k, or the neural OSL material")
+            f"directions, area lights at {area_samples} x {area_samples} samples) is larger than any measured to "
+            f"fit Cycles' SVM stack ({MEASURED_ENTRIES} light directions, {MEASURED_TEXTURES} image reads), and "
+            "Cycles renders a shader that does not fit black: model fewer lights, world directions or area "
+            "samples, use a PCA asset of smaller k, or the neural OSL material")
+
+
+def _vfma(nb, a, scale, c):
+    """``a * scale + c`` in one Vector Math node (one, not a Scale and an Add)."""
+    node = nb.new("ShaderNodeVectorMath", operation="MULTIPLY_ADD")
+    nb.feed(node.inputs[0], a)
+    nb.feed(node.inputs[1], scale)
+    nb.feed(node.inputs[2], c)
+    return node.outputs[0]
 
 
 def _build_group(asset, lights, mode, uv_scale, uv_map, rotation, images, atlas_img, n, name, area_samples=2,
@@ -232,14 +248,12 @@ def _build_group(asset, lights, mode, uv_scale, uv_map, rotation, images, atlas_
         return out, uz
 
     def view_axis(i):
-        """[(floor, 1 - frac), (floor + 1 clamped to n - 1, frac)] of a continuous view grid index;
-        [(nearest, 1)] past the SVM stack budget (:func:`view_bilinear_fits`)."""
+        """([floor, floor + 1 clamped to n - 1], frac) of a continuous view grid index; ([nearest], None) past
+        the measured SVM stack envelope (:func:`view_bilinear_fits`)."""
         if not view_bilinear:
-            return [(nb.math("FLOOR", nb.math("ADD", i, 0.5)), None)]
+            return [nb.math("FLOOR", nb.math("ADD", i, 0.5))], None
         i0 = nb.math("FLOOR", i)
-        frac = nb.math("SUBTRACT", i, i0)
-        i1 = nb.math("MINIMUM", nb.math("ADD", i0, 1.0), float(n - 1))
-        return [(i0, nb.math("SUBTRACT", 1.0, frac)), (i1, frac)]
+        return [i0, nb.math("MINIMUM", nb.math("ADD", i0, 1.0), float(n - 1))], nb.math("SUBTRACT", i, i0)
 
     def fade(z, lim):
         """trainer.core.decoder.smooth_fade: t = clamp(z / lim, 0, 1), t^2 (3 - 2 t)."""
@@ -253,12 +267,12 @@ def _build_group(asset, lights, mode, uv_scale, uv_map, rotation, images, atlas_
     wo_l = local(nb.vmath("NORMALIZE", geo.outputs["Incoming"]))
     (vx_c, vy_c), wo_z = grid_coords_nodes(wo_l)
     view_fade = fade(wo_z, fade_cos[1])
-    # the view grid points around the view direction: pixel offsets of their cells and bilinear weights
-    view_corners = []
-    for vy, wy in view_axis(vy_c):
-        for vx, wx in view_axis(vx_c):
-            w = None if wx is None else nb.math("MULTIPLY", wx, wy)
-            view_corners.append((nb.math("MULTIPLY", vx, float(n)), nb.math("MULTIPLY", vy, float(n)), w))
+    # the view grid points around the view direction (pixel offsets of their cells: y0 x0, y0 x1, y1 x0,
+    # y1 x1) and the fractions the bilinear blend takes
+    (vys, fy), (vxs, fx) = view_axis(vy_c), view_axis(vx_c)
+    view_corners = [(nb.math("MULTIPLY", vx, float(n)), nb.math("MULTIPLY", vy, float(n))) for vy in vys for vx in vxs]
+
+    prev = [None]   # the last atlas read's alpha (see light_value)
 
     def light_value(wi_world):
         wi_l = local(wi_world)
@@ -266,19 +280,29 @@ def _build_group(asset, lights, mode, uv_scale, uv_map, rotation, images, atlas_
         # Linear interpolation between neighbouring pixels = bilinear over the light grid (lx, ly in [0, n - 1])
         lx_px = nb.math("ADD", lx, 0.5)
         ly_px = nb.math("ADD", ly, 0.5)
-        reads = [(nb.math("DIVIDE", nb.math("ADD", lx_px, view_x), float(t)), nb.math("ADD", ly_px, view_y), w)
-                 for view_x, view_y, w in view_corners]
+        # per view corner (u, 2 y0, 0): u the atlas column, y0 the row in tile 0, both normalized; a read of
+        # component j takes v = y0 + j t / (comps t) as a non-uniform Mix with the factor (0, 1/2, 0)
+        ct = float(comps * t)
+        corners = [nb.combine(nb.math("DIVIDE", nb.math("ADD", lx_px, view_x), float(t)),
+                              nb.math("MULTIPLY", nb.math("ADD", ly_px, view_y), 2.0 / ct), 0.0)
+                   for view_x, view_y in view_corners]
         acc = None
         for j in range(comps):
-            col = None
-            for u, y0, w in reads:
-                v = nb.math("DIVIDE", nb.math("ADD", y0, float(j * t)), float(comps * t))
-                read = nb.image(atlas_img, nb.combine(u, v, 0.0), interpolation="Linear").outputs["Color"]
-                if w is not None:
-                    read = nb.vmath("SCALE", read, scale=w)
-                col = read if col is None else nb.vmath("ADD", col, read)
-            term = col if j == 0 else nb.vmath("SCALE", col, scale=coeffs[j - 1])
-            acc = term if acc is None else nb.vmath("ADD", acc, term)
+            taps = []
+            for corner in corners:
+                # the row offset j t taken through the previous read's alpha (1 in every atlas pixel): each
+                # read's coordinates wait for the read before, so Cycles' SVM compiler, which compiles any node
+                # whose inputs are ready, cannot compute them all first and hold them all on its stack
+                # (pca_grid: that capped the earlier group)
+                row = ((2.0 * j * t / ct,) * 3 if prev[0] is None
+                       else nb.math("MULTIPLY_ADD", prev[0], 2.0 / ct, 2.0 * (j * t - 1.0) / ct))
+                image = nb.image(atlas_img, nb.mix(corner, row, (0.0, 0.5, 0.0), non_uniform=True),
+                                 interpolation="Linear")
+                prev[0] = image.outputs["Alpha"]
+                taps.append(image.outputs["Color"])
+            # the bilinear blend as Mix nodes (a third of a Vector Math node's cost, benchmarks/bench_svm_nodes.py)
+            col = taps[0] if fx is None else nb.mix(nb.mix(taps[0], taps[1], fx), nb.mix(taps[2], taps[3], fx), fy)
+            acc = col if j == 0 else _vfma(nb, col, coeffs[j - 1], acc)
         # de-whiten and inverse log, per channel, as trainer.core.preprocess.inverse_log
         value = node_math.inverse_log(nb, nb.vmath("ADD", nb.vmath("MULTIPLY", acc, stats["std"]), stats["mean"]))
         mask = nb.math("MULTIPLY", nb.math("GREATER_THAN", wi_z, 0.0), nb.math("GREATER_THAN", wo_z, 0.0))

@@ -75,6 +75,20 @@ def test_node_group_render_equals_its_numpy_twin(mods, tables_mod, tmp_path, the
     assert np.max(ref) > 1e-3
 
 
+def test_node_group_does_its_vector_arithmetic_with_mix_nodes(mods):
+    """A Vector Math node costs 3-5 Mix nodes under SVM (benchmarks/bench_svm_nodes.py), so the group keeps
+    only the ones Mix nodes cannot do: the frame's cross product and the colour clamps (one per colour)."""
+    material, _ = mods
+    asset = lobe_asset(mods)
+    scene, plane, _ = bs.reset_scene(8)
+    mat = material.build_material(asset, plane)
+    group = next(n.node_tree for n in mat.node_tree.nodes if n.bl_idname == "ShaderNodeGroup")
+    ops = sorted(n.operation for n in group.nodes if n.bl_idname == "ShaderNodeVectorMath")
+    colours = 2 * asset.closure_tables.layout.ramps + 1
+    assert ops == ["CROSS_PRODUCT"] + ["MAXIMUM"] * colours
+    assert sum(n.bl_idname == "ShaderNodeMix" for n in group.nodes) > 4 * asset.closure_tables.rank
+
+
 @pytest.mark.parametrize("theta_o,phi_o", [(30.0, 200.0), (52.0, 10.0), (80.0, -70.0)])
 def test_node_group_follows_the_view_between_grid_points(mods, tables_mod, tmp_path, theta_o, phi_o):
     """Tilted views that fall between the 9 x 9 grid's points: the bilinear table read, in the tangent frame."""

@@ -13,9 +13,12 @@
 2. The manual bilinear view lookup: a tilted orthographic camera (the view direction constant over the
    frame, between grid points on both axes) over uniform texels under a sun: the render equals the numpy
    twin ``pca_nodes.grid_reference`` (REL 2e-3 + ABS 1e-5), which differs from the nearest view lookup.
-3. Past the SVM stack budget (8 point lights, k = 1) the group falls back to the nearest view grid point
-   and still renders (not black), equal to ``grid_reference(view_bilinear=False)``; a group too big even for
-   that (k = 8 with 17 light directions) is refused before anything is made.
+3. Cycles' SVM stack: 2 suns at k = 8, a group the earlier node layout could not
+   fit (black, "out of SVM stack space": every read's coordinates held on the stack at once), render with the
+   bilinear view lookup and equal their twin; past the measured envelope (``pca_grid.svm_stack_fits``,
+   lowered here so a small group crosses it) the group falls back to the nearest view grid point and still
+   renders (8 point lights at k = 1), equal to ``grid_reference(view_bilinear=False)``; a group past it even
+   for that (25 light directions) is refused before anything is made.
 """
 
 from __future__ import annotations
@@ -124,9 +127,14 @@ def test_tilted_view_between_grid_points_matches_numpy(material, pca_nodes, tmp_
     assert not np.allclose(ref, nearest, rtol=2e-2)
 
 
-def test_over_the_svm_budget_the_view_lookup_is_nearest(material, pca_nodes, tmp_path):
-    assert pca_nodes.view_bilinear_fits(8, 1) and pca_nodes.view_bilinear_fits(4, 3)
-    assert not pca_nodes.view_bilinear_fits(1, 8) and not pca_nodes.view_bilinear_fits(16, 1)
+def _grid_module(pca_nodes):
+    import sys
+
+    return sys.modules[pca_nodes.svm_stack_fits.__module__]
+
+
+def _eight_point_lights(material, pca_nodes, tmp_path, view_bilinear):
+    """k = 1 under 8 point lights, tilted view: the render against its twin with ``view_bilinear``."""
     asset = bs.random_pca_asset(8, k=1, seed=92)
     for a in (asset.pca_coeffs, asset.whitening.mean, asset.whitening.std):
         a[:] = a[0, 0]
@@ -139,7 +147,7 @@ def test_over_the_svm_budget_the_view_lookup_is_nearest(material, pca_nodes, tmp
     for i, pos in enumerate(lights):
         bs.add_point(scene, pos, power=10.0, name=f"P{i}")
     mat = material.build_material(asset, plane, representation="pca", mode="key_lights")
-    assert not mat.node_tree.nodes["NBTF PCA"].node_tree["nbtf_view_bilinear"]
+    assert bool(mat.node_tree.nodes["NBTF PCA"].node_tree["nbtf_view_bilinear"]) == view_bilinear
     img = bs.render_rgb(scene, tmp_path)
     assert np.all(img > 0.0)  # not dropped by Cycles ("out of SVM stack space" renders black)
     # the pixel centres on the plane (the 0.5 m frame, tilted): the point lights' directions and distances
@@ -156,29 +164,53 @@ def test_over_the_svm_budget_the_view_lookup_is_nearest(material, pca_nodes, tmp
     for lo in (o for o in bpy.data.objects if o.type == "LIGHT"):
         to_light = np.array(lo.location) - p
         e = 10.0 / (4 * math.pi * np.sum(to_light ** 2, axis=-1))
-        ref = ref + pca_nodes.grid_reference(asset, grid, n, to_light, wo, view_bilinear=False) * e[..., None]
+        ref = ref + pca_nodes.grid_reference(asset, grid, n, to_light, wo, view_bilinear=view_bilinear) * e[..., None]
     bs.assert_close(img, ref, rel=5e-3, abs_=1e-5)
+
+
+def test_groups_the_earlier_layout_could_not_fit_render_with_the_bilinear_view(material, pca_nodes, tmp_path):
+    # the measured envelope (pca_grid): the largest groups measured to render, and one past each bound
+    assert pca_nodes.view_bilinear_fits(16, 8) and pca_nodes.view_bilinear_fits(32, 2)
+    assert pca_nodes.view_bilinear_fits(1, 24) and pca_nodes.view_bilinear_fits(20, 1)
+    assert not pca_nodes.view_bilinear_fits(16, 9) and not pca_nodes.view_bilinear_fits(1, 25)
+    # 2 suns at k = 8: 76 image reads, black before the reads were chained
+    asset = bs.random_pca_asset(8, k=8, seed=5)
+    scene, plane, _ = bs.reset_scene(8)
+    scene.cycles.shading_system = False
+    wis = [bs.direction(30.0, 10.0), bs.direction(50.0, 130.0)]
+    for i, wi in enumerate(wis):
+        bs.add_sun(scene, wi, strength=1.0, name=f"S{i}")
+    mat = material.build_material(asset, plane, representation="pca", mode="key_lights")
+    assert mat.node_tree.nodes["NBTF PCA"].node_tree["nbtf_view_bilinear"]
+    grid, n = pca_nodes.basis_grid(asset)
+    ref = sum(pca_nodes.grid_reference(asset, grid, n, wi, bs.WO_TOP) for wi in wis)
+    bs.assert_close(bs.render_rgb(scene, tmp_path, "two_suns"), ref, rel=2e-3, abs_=1e-5)
+
+
+def test_past_the_measured_envelope_the_view_lookup_is_nearest(material, pca_nodes, tmp_path, monkeypatch):
+    monkeypatch.setattr(_grid_module(pca_nodes), "MEASURED_TEXTURES", 40)   # bilinear 67 reads, nearest 19
+    assert not pca_nodes.view_bilinear_fits(1, 8) and pca_nodes.svm_stack_fits(1, 8, False)
+    _eight_point_lights(material, pca_nodes, tmp_path, view_bilinear=False)
 
 
 def test_a_group_too_big_even_for_the_nearest_lookup_is_refused_before_anything_changes(material, pca_nodes,
                                                                                           tmp_path):
-    """k = 8 with 16 world directions and a sun (17 light directions) does not fit SVM's stack even with the
-    nearest view lookup: Cycles would render it black ("out of SVM stack space", seen at k = 8 / 17, k = 16 /
-    9, k = 32 / 5). The builder refuses it, naming the numbers, and leaves the scene as it was; k = 1 with the
-    same lights fits and renders."""
+    """24 world directions and a sun (25 light directions) lie past the envelope measured to fit SVM's stack
+    (24 light directions), whatever k: the builder refuses the group, naming the numbers, and leaves the
+    scene as it was; 4 world directions and the sun build and render."""
     import bpy
 
-    assert pca_nodes.svm_stack_fits(1, 17, False) and not pca_nodes.svm_stack_fits(8, 17, False)
+    assert pca_nodes.svm_stack_fits(8, 24, False) and not pca_nodes.svm_stack_fits(1, 25, False)
     scene, plane, _ = bs.reset_scene(8)
     scene.cycles.shading_system = False
     scene.world.node_tree.nodes["Background"].inputs["Strength"].default_value = 1.0
     bs.add_sun(scene, bs.direction(30.0, 10.0), strength=1.0)
     before = (set(bpy.data.materials.keys()), set(bpy.data.node_groups.keys()), set(bpy.data.images.keys()))
     big = bs.random_pca_asset(8, k=8, seed=8, name="big pca")
-    with pytest.raises(material.MaterialError, match="k = 8 for 17 light directions.*SVM stack"):
-        material.build_material(big, plane, representation="pca", mode="key_lights", world_directions=16)
+    with pytest.raises(material.MaterialError, match="k = 8 for 25 light directions.*larger than any measured"):
+        material.build_material(big, plane, representation="pca", mode="key_lights", world_directions=24)
     assert (set(bpy.data.materials.keys()), set(bpy.data.node_groups.keys()), set(bpy.data.images.keys())) == before
     assert len(plane.data.materials) == 0
     small = bs.random_pca_asset(8, k=1, seed=1, name="small pca")
-    material.build_material(small, plane, representation="pca", mode="key_lights", world_directions=16)
+    material.build_material(small, plane, representation="pca", mode="key_lights", world_directions=4)
     assert bs.render_rgb(scene, tmp_path).max() > 0.0

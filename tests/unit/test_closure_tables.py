@@ -211,6 +211,27 @@ def test_lookup_is_bilinear_and_continuous_between_grid_points():
     assert np.all(steps <= 0.02 * spread + 1e-9)   # a nearest-point lookup jumps by a grid step's change
 
 
+@pytest.mark.parametrize("rank", [1, 4, 7])
+def test_mix_chains_sum_the_tables_exactly_with_bounded_factors(rank):
+    """The node group's Mix-node chains (closure_tables.MixChain) give the factorization's own sum, every
+    chain factor |t| <= 1/2 (so no 1 - t comes near 0), and the tables it scales stay finite."""
+    a = _asset(seed=5)
+    t0 = a.closure_tables
+    rng = np.random.default_rng(rank)
+    h, w, c = t0.mean.shape
+    tables = ct.ClosureTables(t0.layout, t0.mean, rng.normal(0.0, 3.0, (h, w, rank)).astype(np.float32),
+                              rng.normal(0.0, 1.0, (rank,) + t0.basis.shape[1:]).astype(np.float32), t0.flat_size)
+    chain = ct.MixChain.of(tables)
+    assert np.abs(chain.mix).max() <= 0.5 + 1e-12
+    assert np.isclose(np.abs(chain.mix[..., -1]).max(), 0.5)   # the last factor's scale is set by its largest c
+    wo = rng.normal(size=(h * w, 3)) * [1.0, 1.0, 0.0] + [0.0, 0.0, 0.6]
+    wo /= np.linalg.norm(wo, axis=1, keepdims=True)
+    texels = np.arange(h * w)
+    got = chain.assemble(ct.basis_at(tables, wo), texels)
+    want = ct.lookup(tables, wo, texels)
+    np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9 * np.abs(want).max())
+
+
 def test_tables_round_trip_through_the_asset_and_bad_files_are_named(tmp_path):
     a = _asset(seed=4, ramps=2)
     path = write_asset(a, tmp_path / "t.nbtf")

@@ -466,6 +466,21 @@ def grid_coords(wo: np.ndarray, views: int) -> np.ndarray:
     return np.clip((s + 1.0) * (views - 1) / 2.0, 0.0, views - 1.0)
 
 
+def basis_at(tables: ClosureTables, wo: np.ndarray) -> np.ndarray:
+    """(K, N, C) the tables at views wo (N, 3), bilinear in the grid index as the node group's Linear reads."""
+    wo = np.atleast_2d(np.asarray(wo, np.float64))
+    v = tables.views
+    gc = grid_coords(wo, v)
+    x0 = np.minimum(np.floor(gc).astype(np.int64), v - 1)
+    f = gc - x0
+    x1 = np.minimum(x0 + 1, v - 1)
+    b = np.asarray(tables.basis, np.float64)                                  # (K, V, V, C)
+    return (b[:, x0[:, 1], x0[:, 0]] * ((1 - f[:, 0]) * (1 - f[:, 1]))[None, :, None]
+            + b[:, x0[:, 1], x1[:, 0]] * (f[:, 0] * (1 - f[:, 1]))[None, :, None]
+            + b[:, x1[:, 1], x0[:, 0]] * ((1 - f[:, 0]) * f[:, 1])[None, :, None]
+            + b[:, x1[:, 1], x1[:, 0]] * (f[:, 0] * f[:, 1])[None, :, None])
+
+
 def lookup(tables: ClosureTables, wo: np.ndarray, texels: np.ndarray | None = None) -> np.ndarray:
     """(N, C) channels the node group assembles: per texel (flat index, default all) at view wo (N, 3) or (3,).
 
@@ -473,20 +488,66 @@ def lookup(tables: ClosureTables, wo: np.ndarray, texels: np.ndarray | None = No
     h, w, c = tables.mean.shape
     idx = np.arange(h * w) if texels is None else np.asarray(texels)
     n = idx.shape[0]
-    wo = np.broadcast_to(np.asarray(wo, np.float64), (n, 3))
-    v = tables.views
-    gc = grid_coords(wo, v)
-    x0 = np.minimum(np.floor(gc).astype(np.int64), v - 1)
-    f = gc - x0
-    x1 = np.minimum(x0 + 1, v - 1)
-    b = np.asarray(tables.basis, np.float64)                                  # (K, V, V, C)
-    interp = (b[:, x0[:, 1], x0[:, 0]] * ((1 - f[:, 0]) * (1 - f[:, 1]))[None, :, None]
-              + b[:, x0[:, 1], x1[:, 0]] * (f[:, 0] * (1 - f[:, 1]))[None, :, None]
-              + b[:, x1[:, 1], x0[:, 0]] * ((1 - f[:, 0]) * f[:, 1])[None, :, None]
-              + b[:, x1[:, 1], x1[:, 0]] * (f[:, 0] * f[:, 1])[None, :, None])    # (K, N, C)
+    interp = basis_at(tables, np.broadcast_to(np.asarray(wo, np.float64), (n, 3)))
     mean = np.asarray(tables.mean, np.float64).reshape(-1, c)[idx]
     co = np.asarray(tables.coeffs, np.float64).reshape(-1, tables.rank)[idx]
     return mean + np.einsum("nk,knc->nc", co, interp)
+
+
+@dataclasses.dataclass(frozen=True)
+class MixChain:
+    """The tables as the node group sums them: ``m + sum_k c_k B_k`` as a chain of Mix nodes.
+
+    A Vector Math node costs about 20 ns per shading point under SVM on the CPU, a Mix node in Vector mode
+    (``a (1 - t) + b t``) about 6 ns (docs/rendering.md, "Node costs"). So the node group assembles each
+    quad's RGB lanes as ``S_0 = mean_rgb``, ``S_{k+1} = mix(S_k, sigma_k B_k, t_k)``, which is the same sum
+    when ``t_k = c_k / (sigma_k P_k)``, ``P_k = prod_{j > k} (1 - t_j)``, ``mean_rgb = m / P_{-1}`` (solved
+    from the last component to the first). ``sigma_k`` scales table k so that ``|t_k| <= 1/2``: then every
+    ``1 - t`` lies in [1/2, 3/2] and nothing divides by a small number. The alpha lanes keep the plain sum,
+    one Math Multiply Add per table (about 4 ns) with the coefficients ``c_k / sigma_k``.
+
+    ``mean`` (H, W, C): the chains' start on the RGB lanes, the plain mean on the alpha lanes; ``mix`` and
+    ``plain`` (H, W, K): ``t_k`` and ``c_k / sigma_k``; ``sigma`` (K,): the factor of table k.
+    """
+
+    mean: np.ndarray
+    mix: np.ndarray
+    plain: np.ndarray
+    sigma: np.ndarray
+
+    @classmethod
+    def of(cls, tables: ClosureTables) -> MixChain:
+        h, w, c = tables.mean.shape
+        k = tables.rank
+        co = np.asarray(tables.coeffs, np.float64).reshape(-1, k)
+        prod = np.ones(co.shape[0])                      # P_k = prod_{j > k} (1 - t_j)
+        t = np.zeros_like(co)
+        sigma = np.ones(k)
+        for kk in reversed(range(k)):
+            ck = co[:, kk] / prod
+            big = float(np.max(np.abs(ck))) if ck.size else 0.0
+            sigma[kk] = 2.0 * big if big > 0.0 else 1.0
+            t[:, kk] = ck / sigma[kk]
+            prod *= 1.0 - t[:, kk]
+        mean = np.asarray(tables.mean, np.float64).reshape(-1, c).copy()
+        rgb = (np.arange(c) % 4) < 3
+        mean[:, rgb] /= prod[:, None]
+        return cls(mean.reshape(h, w, c), t.reshape(h, w, k), (co / sigma).reshape(h, w, k), sigma)
+
+    def assemble(self, basis_at: np.ndarray, texels: np.ndarray) -> np.ndarray:
+        """(N, C) channels as the nodes compute them, from the tables at the view (K, N, C) (the numpy
+        replay of the chains, for the tests)."""
+        c = self.mean.shape[2]
+        k = self.sigma.shape[0]
+        s = self.mean.reshape(-1, c)[texels].copy()
+        t = self.mix.reshape(-1, k)[texels]
+        plain = self.plain.reshape(-1, k)[texels]
+        rgb = (np.arange(c) % 4) < 3
+        for kk in range(k):
+            b = basis_at[kk] * self.sigma[kk]
+            s[:, rgb] = s[:, rgb] * (1.0 - t[:, kk:kk + 1]) + b[:, rgb] * t[:, kk:kk + 1]
+            s[:, ~rgb] += b[:, ~rgb] * plain[:, kk:kk + 1]
+        return s
 
 
 def closure_inputs(layout: TableLayout, ch: np.ndarray) -> dict[str, np.ndarray]:
