@@ -34,8 +34,7 @@ from lobe_assets import with_lobes  # noqa: E402
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--resolution", type=int, default=64)
-    p.add_argument("--samples", type=int, nargs=2, default=(4, 36), metavar=("S1", "S2"))
+    rc.add_arguments(p)
     p.add_argument("--lights", type=int, nargs="+", default=(1, 4, 16))
     p.add_argument("--latents", type=int, default=8)
     p.add_argument("--lobe-hidden", type=int, nargs="+", default=(32, 32),
@@ -43,8 +42,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ramps", type=int, default=1)
     p.add_argument("--key-hidden", type=int, nargs="+", default=(64, 64, 64),
                    help="the exact key-light decoder (default: the Balanced preset, 3 x 64)")
-    p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--rounds", type=int, default=3, help="interleaved rounds (benchmarks/render_cost.py)")
     p.add_argument("--markdown")
     return p
 

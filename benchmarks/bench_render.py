@@ -36,11 +36,8 @@ PCA_K = (8, 16, 32)
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--resolution", type=int, default=64, help="pixels (and texels) per side")
-    p.add_argument("--samples", type=int, nargs=2, default=(4, 36), metavar=("S1", "S2"))
+    rc.add_arguments(p)
     p.add_argument("--latents", type=int, default=8, help="latent dimension of the neural decoders")
-    p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--rounds", type=int, default=3, help="interleaved rounds (benchmarks/render_cost.py)")
     p.add_argument("--skip-pca", action="store_true")
     p.add_argument("--markdown", help="also write the table to this Markdown file")
     return p

@@ -32,11 +32,8 @@ import render_cost as rc  # noqa: E402
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--resolution", type=int, default=64)
-    p.add_argument("--samples", type=int, nargs=2, default=(4, 36), metavar=("S1", "S2"))
+    rc.add_arguments(p)
     p.add_argument("--chain", type=int, default=16, help="nodes per chain")
-    p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--rounds", type=int, default=3, help="interleaved rounds (benchmarks/render_cost.py)")
     p.add_argument("--markdown")
     return p
 
@@ -53,15 +50,18 @@ def _image(name: str, size: int, seed: int):
     return img
 
 
-def _vector_math(op):
+def _op(kind: str, op: str):
+    """A Vector Math (``kind`` "vector") or Math node of operation ``op``: the chain's value first, then the
+    UV (the unit normal for a cross or dot product, which would otherwise decay or vanish) or the scalar x."""
     def step(nt, acc, uv, n, x):
-        node = nt.nodes.new("ShaderNodeVectorMath")
+        node = nt.nodes.new("ShaderNodeVectorMath" if kind == "vector" else "ShaderNodeMath")
         node.operation = op
+        other = (n if op in ("CROSS_PRODUCT", "DOT_PRODUCT") else uv) if kind == "vector" else x
         nt.links.new(acc, node.inputs[0])
-        nt.links.new(n if op in ("CROSS_PRODUCT", "DOT_PRODUCT") else uv, node.inputs[1])
+        nt.links.new(other, node.inputs[1])
         if op == "MULTIPLY_ADD":
-            nt.links.new(uv, node.inputs[2])
-        return node.outputs["Value" if op == "DOT_PRODUCT" else "Vector"]
+            nt.links.new(other, node.inputs[2])
+        return node.outputs["Value" if op == "DOT_PRODUCT" else 0]
     return step
 
 
@@ -77,17 +77,6 @@ def _mix(non_uniform: bool):
         nt.links.new(acc, node.inputs[4])
         nt.links.new(uv, node.inputs[5])
         return node.outputs[1]
-    return step
-
-
-def _math(op):
-    def step(nt, acc, uv, n, x):
-        node = nt.nodes.new("ShaderNodeMath")
-        node.operation = op
-        nt.links.new(acc, node.inputs[0])
-        nt.links.new(x, node.inputs[1])
-        nt.links.new(x, node.inputs[2])
-        return node.outputs[0]
     return step
 
 
@@ -110,15 +99,15 @@ def _read(size: int, interpolation: str):
 
 
 KINDS = {   # name -> (step, what one step holds besides the node named)
-    "Vector Math Add": (_vector_math("ADD"), None),
-    "Vector Math Multiply Add": (_vector_math("MULTIPLY_ADD"), None),
-    "Vector Math Cross Product": (_vector_math("CROSS_PRODUCT"), None),
-    "Vector Math Dot Product": (_vector_math("DOT_PRODUCT"), None),
-    "Vector Math Normalize": (_vector_math("NORMALIZE"), None),
+    "Vector Math Add": (_op("vector", "ADD"), None),
+    "Vector Math Multiply Add": (_op("vector", "MULTIPLY_ADD"), None),
+    "Vector Math Cross Product": (_op("vector", "CROSS_PRODUCT"), None),
+    "Vector Math Dot Product": (_op("vector", "DOT_PRODUCT"), None),
+    "Vector Math Normalize": (_op("vector", "NORMALIZE"), None),
     "Mix (Vector)": (_mix(False), None),
     "Mix (Vector, non-uniform)": (_mix(True), None),
-    "Math Multiply": (_math("MULTIPLY"), None),
-    "Math Multiply Add": (_math("MULTIPLY_ADD"), None),
+    "Math Multiply": (_op("scalar", "MULTIPLY"), None),
+    "Math Multiply Add": (_op("scalar", "MULTIPLY_ADD"), None),
     "Combine XYZ": (_combine, None),
     "Image, Linear, 19 px": (_read(19, "Linear"), "Mix (Vector)"),
     "Image, Closest, 64 px": (_read(64, "Closest"), "Mix (Vector)"),

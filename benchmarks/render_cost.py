@@ -40,6 +40,15 @@ class Variant:
     osl: bool        # Cycles' shading system: OSL on or off
 
 
+def add_arguments(parser, resolution: int = 64, samples: tuple[int, int] = (4, 36)) -> None:
+    """The options every render-cost benchmark takes: ``--resolution``, ``--samples S1 S2``, ``--threads``,
+    ``--rounds``."""
+    parser.add_argument("--resolution", type=int, default=resolution, help="pixels (and texels) per side")
+    parser.add_argument("--samples", type=int, nargs=2, default=samples, metavar=("S1", "S2"))
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--rounds", type=int, default=3, help="interleaved rounds (benchmarks/render_cost.py)")
+
+
 def plane_copy(scene, plane, name: str):
     """A copy of ``plane`` (its own mesh, so its own material slots) at the same place, in ``scene``. The
     template stops rendering: every material under test sits on a copy, and the template would cover it."""
