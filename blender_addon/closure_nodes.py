@@ -63,12 +63,12 @@ def tile_size(tables: ClosureTables) -> int:
     return tables.views + 2
 
 
-def basis_tiles(tables: ClosureTables) -> dict[tuple[int, int], np.ndarray]:
+def basis_tiles(tables: ClosureTables, chain: MixChain) -> dict[tuple[int, int], np.ndarray]:
     """(k, q) -> (V + 2, V + 2, 4) float32, row 0 = top (as ``material.ensure_image`` takes it): the table of
-    component k for channel quad q, times the chains' factor ``sigma_k`` (``closure_tables.MixChain``), with
-    its one-pixel edge border."""
+    component k for channel quad q, times the chain's factor ``sigma_k`` (``MixChain.of(tables)``), with its
+    one-pixel edge border."""
     k, v, q = tables.rank, tables.views, tables.layout.n_quads
-    sigma = MixChain.of(tables).sigma
+    sigma = chain.sigma
     b = (np.asarray(tables.basis, np.float64) * sigma[:, None, None, None]).astype(np.float32)
     b = b.reshape(k, v, v, q, 4)                                               # [k, iy, ix, quad, lane]
     # grid row iy = 0 is the bottom row of the image (Blender's pixel order), so flip for row 0 = top
@@ -76,11 +76,10 @@ def basis_tiles(tables: ClosureTables) -> dict[tuple[int, int], np.ndarray]:
             for kk in range(k) for qq in range(q)}
 
 
-def texel_maps(tables: ClosureTables) -> dict[str, list[np.ndarray]]:
-    """The per-texel RGBA maps (row 0 = top) of ``closure_tables.MixChain``: ``mean`` (one per quad: the
-    chains' start on RGB, the plain mean on alpha), ``mix`` (the chains' factors t_k) and ``coeffs`` (the alpha
-    lanes' c_k / sigma_k), 4 components a map."""
-    chain = MixChain.of(tables)
+def texel_maps(tables: ClosureTables, chain: MixChain) -> dict[str, list[np.ndarray]]:
+    """The per-texel RGBA maps (row 0 = top) of ``chain`` (``MixChain.of(tables)``): ``mean`` (one per quad:
+    the chains' start on RGB, the plain mean on alpha), ``mix`` (the chains' factors t_k) and ``coeffs`` (the
+    alpha lanes' c_k / sigma_k), 4 components a map."""
     mean = chain.mean.astype(np.float32)
     h, w, k = chain.mix.shape
 
@@ -120,7 +119,8 @@ def build_group(asset, interpolation: str, created: list, image_dir=None):
     coordinates), ``Tangent``, ``Bitangent``, ``Rotation``; output ``BSDF``."""
     tables = check_tables(asset)
     base = f"{common.PREFIX} {asset.name}"
-    maps = texel_maps(tables)
+    chain = MixChain.of(tables)   # the texel maps and the tables' factors sigma_k, solved once
+    maps = texel_maps(tables, chain)
     mean_imgs = [common.ensure_image(f"{base} closure_mean{q}", m, created, image_dir)
                  for q, m in enumerate(maps["mean"])]
     coeff_imgs = [common.ensure_image(f"{base} closure_coeffs{g}", m, created, image_dir)
@@ -128,7 +128,7 @@ def build_group(asset, interpolation: str, created: list, image_dir=None):
     mix_imgs = [common.ensure_image(f"{base} closure_mix{g}", m, created, image_dir)
                 for g, m in enumerate(maps["mix"])]
     tiles = {kq: common.ensure_image(f"{base} closure_basis{kq[0]}_{kq[1]}", px, created, image_dir)
-             for kq, px in basis_tiles(tables).items()}
+             for kq, px in basis_tiles(tables, chain).items()}
     name = group_name(asset)
     ng = bpy.data.node_groups.get(name)
     if ng is None:
@@ -188,11 +188,12 @@ def _fill_group(ng, tables: ClosureTables, mean_imgs, coeff_imgs, mix_imgs, tile
     b = nb.scaled(nxt, handed)
     cr = nb.math("COSINE", gin.outputs["Rotation"])
     sr = nb.math("SINE", gin.outputs["Rotation"])
+    nsr = nb.math("MULTIPLY", sr, -1.0)
 
     def turned(x, y):
         """(x, y) in the turned frame (t_r = cr t - sr b, b_r = cr b + sr t) -> along (t, b)."""
         return (nb.math("MULTIPLY_ADD", x, cr, nb.math("MULTIPLY", y, sr)),
-                nb.math("MULTIPLY_ADD", y, cr, nb.math("MULTIPLY", nb.math("MULTIPLY", x, sr), -1.0)))
+                nb.math("MULTIPLY_ADD", y, cr, nb.math("MULTIPLY", x, nsr)))
 
     # view -> stereographic point s in the turned frame -> table coordinates (the same in every table)
     inc = geo.outputs["Incoming"]
@@ -202,11 +203,11 @@ def _fill_group(ng, tables: ClosureTables, mean_imgs, coeff_imgs, mix_imgs, tile
     half = (v - 1) / 2.0
     kx = nb.math("MULTIPLY", cr, half / p)
     ks = nb.math("MULTIPLY", sr, half / p)
+    nks = nb.math("MULTIPLY", nsr, half / p)
     # s_r = (cr x - sr y, sr x + cr y) / (1 + wz); |s_r| <= 1 (t, b, n orthonormal, wz >= 0), so the index
     # (s + 1) (V - 1) / 2 lies in [0, V - 1] without a clamp (a rounding step beyond reads the edge copy)
     off = (half + 1.5) / p
-    u = nb.math("MULTIPLY_ADD", nb.math("MULTIPLY_ADD", x, kx, nb.math("MULTIPLY", y, nb.math("MULTIPLY", ks, -1.0))),
-                inv, off)
+    u = nb.math("MULTIPLY_ADD", nb.math("MULTIPLY_ADD", x, kx, nb.math("MULTIPLY", y, nks)), inv, off)
     w = nb.math("MULTIPLY_ADD", nb.math("MULTIPLY_ADD", x, ks, nb.math("MULTIPLY", y, kx)), inv, off)
     uv = nb.combine(u, w, 0.0)
 
@@ -266,7 +267,7 @@ def _fill_group(ng, tables: ClosureTables, mean_imgs, coeff_imgs, mix_imgs, tile
         node.inputs["Rotation"].default_value = 0.0
         nb.feed(node.inputs["Normal"], tilted("ggx"))
         # t_r = cr t - sr b, up to its length (the closure takes only its direction about the normal)
-        nb.feed(node.inputs["Tangent"], nb.mix(nb.scaled(t, cr), nb.scaled(b, nb.math("MULTIPLY", sr, -1.0)), 0.5))
+        nb.feed(node.inputs["Tangent"], nb.mix(nb.scaled(t, cr), nb.scaled(b, nsr), 0.5))
         shaders.append(node.outputs[0])
     acc = shaders[0]
     for sh in shaders[1:]:

@@ -56,11 +56,14 @@ class Nodes:
             self.feed(node.inputs[2], c)
         return node.outputs[0]
 
-    def vmath(self, op: str, a, b=None, scale=None):
+    def vmath(self, op: str, a, b=None, scale=None, c=None):
+        """Vector Math ``op`` of ``a``, ``b`` and, for the three-operand ops (Multiply Add: ``a * b + c``), ``c``."""
         node = self.new("ShaderNodeVectorMath", operation=op)
         self.feed(node.inputs[0], a)
         if b is not None:
             self.feed(node.inputs[1], b)
+        if c is not None:
+            self.feed(node.inputs[2], c)
         if scale is not None:
             self.feed(node.inputs[3], scale)
         return node.outputs[1] if op in ("DOT_PRODUCT", "LENGTH", "DISTANCE") else node.outputs[0]

@@ -159,15 +159,6 @@ def _check_stack(k: int, lights, mode, area_samples, n_world) -> None:
             "samples, use a PCA asset of smaller k, or the neural OSL material")
 
 
-def _vfma(nb, a, scale, c):
-    """``a * scale + c`` in one Vector Math node (one, not a Scale and an Add)."""
-    node = nb.new("ShaderNodeVectorMath", operation="MULTIPLY_ADD")
-    nb.feed(node.inputs[0], a)
-    nb.feed(node.inputs[1], scale)
-    nb.feed(node.inputs[2], c)
-    return node.outputs[0]
-
-
 def _build_group(asset, lights, mode, uv_scale, uv_map, rotation, images, atlas_img, n, name, area_samples=2,
                  n_world=0):
     ng = bpy.data.node_groups.get(name)
@@ -272,9 +263,10 @@ def _build_group(asset, lights, mode, uv_scale, uv_map, rotation, images, atlas_
     (vys, fy), (vxs, fx) = view_axis(vy_c), view_axis(vx_c)
     view_corners = [(nb.math("MULTIPLY", vx, float(n)), nb.math("MULTIPLY", vy, float(n))) for vy in vys for vx in vxs]
 
-    prev = [None]   # the last atlas read's alpha (see light_value)
+    prev = None   # the last atlas read's alpha (see light_value)
 
     def light_value(wi_world):
+        nonlocal prev
         wi_l = local(wi_world)
         (lx, ly), wi_z = grid_coords_nodes(wi_l)
         # Linear interpolation between neighbouring pixels = bilinear over the light grid (lx, ly in [0, n - 1])
@@ -294,15 +286,15 @@ def _build_group(asset, lights, mode, uv_scale, uv_map, rotation, images, atlas_
                 # read's coordinates wait for the read before, so Cycles' SVM compiler, which compiles any node
                 # whose inputs are ready, cannot compute them all first and hold them all on its stack
                 # (pca_grid: that capped the earlier group)
-                row = ((2.0 * j * t / ct,) * 3 if prev[0] is None
-                       else nb.math("MULTIPLY_ADD", prev[0], 2.0 / ct, 2.0 * (j * t - 1.0) / ct))
+                row = ((2.0 * j * t / ct,) * 3 if prev is None
+                       else nb.math("MULTIPLY_ADD", prev, 2.0 / ct, 2.0 * (j * t - 1.0) / ct))
                 image = nb.image(atlas_img, nb.mix(corner, row, (0.0, 0.5, 0.0), non_uniform=True),
                                  interpolation="Linear")
-                prev[0] = image.outputs["Alpha"]
+                prev = image.outputs["Alpha"]
                 taps.append(image.outputs["Color"])
             # the bilinear blend as Mix nodes (a third of a Vector Math node's cost, benchmarks/bench_svm_nodes.py)
             col = taps[0] if fx is None else nb.mix(nb.mix(taps[0], taps[1], fx), nb.mix(taps[2], taps[3], fx), fy)
-            acc = col if j == 0 else _vfma(nb, col, coeffs[j - 1], acc)
+            acc = col if j == 0 else nb.vmath("MULTIPLY_ADD", col, coeffs[j - 1], c=acc)   # one node, not Scale + Add
         # de-whiten and inverse log, per channel, as trainer.core.preprocess.inverse_log
         value = node_math.inverse_log(nb, nb.vmath("ADD", nb.vmath("MULTIPLY", acc, stats["std"]), stats["mean"]))
         mask = nb.math("MULTIPLY", nb.math("GREATER_THAN", wi_z, 0.0), nb.math("GREATER_THAN", wo_z, 0.0))
