@@ -8,26 +8,29 @@ BSDF, which the renderer lights like any other material. ``trainer.core.closure_
 is its numpy twin.
 
 Images (float, Non-Color, channel-packed alpha), in the form the nodes sum them
-(``closure_tables.MixChain``: each quad's RGB lanes as a chain of Mix nodes,
-``S <- mix(S, sigma_k B_k, t_k)``, its alpha lane as Math Multiply Adds):
+(``closure_tables.MixChain``: every channel a chain of Mix nodes,
+``S <- mix(S, sigma_k B_k, t_k)``, a quad's RGB lanes in Vector Mixes, its
+alpha lane in Float Mixes):
 
-* ``closure_mean{q}``: per texel, the chains' start (RGB) and the plain mean
-  (alpha) of channel quad q; ``closure_mix{g}`` and ``closure_coeffs{g}``: the
-  chain factors t_k and the alpha lanes' coefficients c_k / sigma_k,
-  components 4g..4g+3. Read like the latent maps (the material's UV Map ->
+* ``closure_mean{q}``: per texel, the chains' start for channel quad q;
+  ``closure_mix{g}``: the chain factors t_k, components 4g..4g+3 (one set for
+  every channel). Read like the latent maps (the material's UV Map ->
   Mapping chain, its interpolation; with Linear the chains blend their
   factors, not the sums, between texel centres).
 * ``closure_basis{k}_{q}``: the table of component k, channel quad q, times
   sigma_k, ``V + 2`` pixels square: the V x V grid plus a one-pixel border
   copied from the edge, so Linear interpolation at the grid's edge reads the
   edge value (:func:`basis_tiles`). One image a table, so every read takes the
-  same coordinates.
+  same coordinates. A quad of scalars only whose tables fit in fewer images
+  (:func:`packed_quads`: ramps = 1 with GGX ends in one scalar, ggx_slope_y)
+  has them packed lane after lane, ``closure_basis_p_{q}_{j}``.
 
 Cost (docs/rendering.md, "Node costs"): under SVM on the CPU a Vector Math node
 costs about 20 ns a shading point, a Mix node in Vector mode about 6, a Math
 node 4-7, an image read about 16. So the vector arithmetic here is Mix nodes
-(``Nodes.mix``, ``scaled``, ``dot``); one Vector Math cross product and the
-three colour clamps remain.
+(``Nodes.mix``, ``mixf``, ``scaled``, ``dot``); one Vector Math cross product
+remains. The colours need no clamp at 0: Cycles and EEVEE clamp closure
+colours themselves (see ``color`` in :func:`_fill_group`).
 
 View lookup: ``wo = (I.t, I.b, I.n)`` in the closure shader's tangent frame
 (the UV tangent, the signed bitangent ``h (n x t)`` with the handedness of a
@@ -40,8 +43,7 @@ the disc.
 Closures: per diffuse_ramp lobe a Diffuse BSDF and a diffuse Toon BSDF (Size
 ``flat_size``, Smooth ``1 - flat_size``: the ramp's flat part,
 ``closure_tables.ramp_to_closures``), and a GGX Glossy BSDF; the view fade
-(where the asset's views stop short of the horizon) is one Mix Shader on
-their sum.
+(where the asset's views stop short of the horizon) scales their colours.
 """
 
 from __future__ import annotations
@@ -55,6 +57,7 @@ from . import material_common as common
 from .node_math import Nodes
 
 GROUP_SUFFIX = "Closures (nodes)"
+EEVEE_SUFFIX = "Closures (nodes, EEVEE)"
 REEXPORT_HINT = ("re-export the asset with this version's trainer: `python -m trainer tables ASSET` adds them "
                  "(seconds, from the lobe decoder the asset holds; no source BTF needed)")
 
@@ -63,40 +66,117 @@ def tile_size(tables: ClosureTables) -> int:
     return tables.views + 2
 
 
-def basis_tiles(tables: ClosureTables, chain: MixChain) -> dict[tuple[int, int], np.ndarray]:
-    """(k, q) -> (V + 2, V + 2, 4) float32, row 0 = top (as ``material.ensure_image`` takes it): the table of
-    component k for channel quad q, times the chain's factor ``sigma_k`` (``MixChain.of(tables)``), with its
-    one-pixel edge border."""
-    k, v, q = tables.rank, tables.views, tables.layout.n_quads
-    sigma = chain.sigma
-    b = (np.asarray(tables.basis, np.float64) * sigma[:, None, None, None]).astype(np.float32)
-    b = b.reshape(k, v, v, q, 4)                                               # [k, iy, ix, quad, lane]
-    # grid row iy = 0 is the bottom row of the image (Blender's pixel order), so flip for row 0 = top
-    return {(kk, qq): np.flipud(np.pad(b[kk, :, :, qq], ((1, 1), (1, 1), (0, 0)), mode="edge"))
-            for kk in range(k) for qq in range(q)}
+def atlas_shape(tables: ClosureTables) -> tuple[int, int]:
+    """(columns, rows) of tiles in every table image: one tile a cluster, cluster j at column ``j % columns``,
+    row ``j // columns`` from the bottom."""
+    m = tables.n_clusters
+    cols = int(np.ceil(np.sqrt(m)))
+    return cols, -(-m // cols)
+
+
+def _lanes(layout) -> dict[int, list[bool]]:
+    """quad -> which of its 4 lanes hold a channel."""
+    lanes: dict[int, list[bool]] = {}
+    i = 0
+    for name, width in layout.channels():
+        for j in range(width):
+            q, lane = divmod(i + j, 4)
+            lanes.setdefault(q, [False] * 4)[lane] = name != "unused"
+        i += width
+    return lanes
+
+
+def packed_quads(tables: ClosureTables) -> dict[int, int]:
+    """quad -> its used lanes u, for the quads of scalars only (no colour) whose K tables of u lanes fit in
+    fewer images packed lane after lane (``ceil(K u / 4) < K``): with 4 components, ramps = 1 with GGX ends in
+    a quad of one scalar (ggx_slope_y), whose 4 tables are then one image, not 4 (an image read costs about as
+    much as four Mix nodes, docs/rendering.md "Node costs")."""
+    k = tables.rank
+    colours = {tables.layout.offsets()[name] // 4 for name, w in tables.layout.channels() if w == 3}
+    out = {}
+    for q, used in _lanes(tables.layout).items():
+        u = sum(used)
+        if q not in colours and 0 < u and used[:u] == [True] * u and -(-k * u // 4) < k:
+            out[q] = u
+    return out
+
+
+def mix_places(tables: ClosureTables) -> list[tuple[str, int, int]]:
+    """Where the chain factor t_k of each component k lies: ``("mean", q, lane)``, a lane of the mean map of
+    quad q that holds no channel (ramps = 1 with GGX leaves 3 such lanes), else ``("mix", g, lane)``."""
+    free = [("mean", q, lane) for q, used in sorted(_lanes(tables.layout).items())
+            for lane in range(4) if not used[lane]]
+    rest = [("mix", i // 4, i % 4) for i in range(max(tables.rank - len(free), 0))]
+    return (free + rest)[:tables.rank]
+
+
+def basis_tiles(tables: ClosureTables, chain: MixChain) -> dict[tuple, np.ndarray]:
+    """Image key -> float32 RGBA atlas, row 0 = top (as ``material.ensure_image`` takes it): the tables times
+    the chain's factors ``sigma_k`` (``MixChain.of(tables)``), a tile of ``V + 2`` pixels square a cluster
+    (:func:`atlas_shape`), each with a one-pixel border copied from its edge. Key ``(k, q)``: component k of
+    channel quad q; ``("p", q, j)``: image j of a packed quad q (:func:`packed_quads`), whose lane ``i % 4``
+    of image ``i // 4`` holds component ``i // u``, lane ``i % u``."""
+    m, k, v, q = tables.n_clusters, tables.rank, tables.views, tables.layout.n_quads
+    p = tile_size(tables)
+    cols, rows = atlas_shape(tables)
+    b = (np.asarray(tables.basis, np.float64) * chain.sigma[None, :, None, None, None]).astype(np.float32)
+    b = b.reshape(m, k, v, v, q, 4)                                         # [m, k, iy, ix, quad, lane]
+
+    def atlas(px):
+        """(M, V, V, 4) grids -> the atlas; grid row iy = 0 is a tile's bottom row (Blender's pixel order),
+        built bottom-up and flipped for row 0 = top."""
+        out = np.zeros((rows * p, cols * p, 4), np.float32)
+        for j in range(m):
+            r, c = divmod(j, cols)
+            out[r * p:(r + 1) * p, c * p:(c + 1) * p] = np.pad(px[j], ((1, 1), (1, 1), (0, 0)), mode="edge")
+        return np.flipud(out)
+
+    packed = packed_quads(tables)
+    out = {(kk, qq): atlas(b[:, kk, :, :, qq]) for kk in range(k) for qq in range(q) if qq not in packed}
+    for qq, u in packed.items():
+        for j in range(-(-k * u // 4)):
+            px = np.zeros((m, v, v, 4), np.float32)
+            for lane in range(4):
+                i = 4 * j + lane
+                if i < k * u:
+                    px[..., lane] = b[:, i // u, :, :, qq, i % u]
+            out["p", qq, j] = atlas(px)
+    return out
+
+
+def tile_name(key: tuple) -> str:
+    """The image name of a :func:`basis_tiles` key."""
+    return f"closure_basis_p_{key[1]}_{key[2]}" if key[0] == "p" else f"closure_basis{key[0]}_{key[1]}"
 
 
 def texel_maps(tables: ClosureTables, chain: MixChain) -> dict[str, list[np.ndarray]]:
     """The per-texel RGBA maps (row 0 = top) of ``chain`` (``MixChain.of(tables)``): ``mean`` (one per quad:
-    the chains' start on RGB, the plain mean on alpha), ``mix`` (the chains' factors t_k) and ``coeffs`` (the
-    alpha lanes' c_k / sigma_k), 4 components a map."""
+    the chains' start, and the factors t_k :func:`mix_places` puts in its free lanes), ``mix`` (the other
+    factors, 4 a map) and, with more than one cluster, ``tile``: where the centre of each texel's tile lies in
+    the atlases (:func:`atlas_shape`), as fractions of the atlas (the view's offset from it is added by the
+    nodes), read Closest."""
     mean = chain.mean.astype(np.float32)
     h, w, k = chain.mix.shape
+    means = [mean[..., 4 * q:4 * q + 4].copy() for q in range(tables.layout.n_quads)]
+    places = mix_places(tables)
+    mix = [np.zeros((h, w, 4), np.float32) for _ in range(sum(1 for pl in places if pl[0] == "mix" and pl[2] == 0))]
+    for kk, (where, i, lane) in enumerate(places):
+        (means if where == "mean" else mix)[i][..., lane] = chain.mix[..., kk]
+    out = {"mean": means, "mix": mix, "tile": []}
+    if tables.n_clusters > 1:
+        cols, rows = atlas_shape(tables)
+        cl = np.asarray(tables.clusters)
+        p = tile_size(tables)
+        inner = (tables.views - 1) / 2.0 + 1.5   # a tile's centre, in pixels (the grid index's offset)
+        tile = np.zeros((h, w, 4), np.float32)
+        tile[..., 0] = ((cl % cols) * p + inner) / (cols * p)
+        tile[..., 1] = ((cl // cols) * p + inner) / (rows * p)
+        out["tile"] = [tile]
+    return out
 
-    def groups(a):
-        out = []
-        for g in range((k + 3) // 4):
-            m = np.zeros((h, w, 4), np.float32)
-            m[..., :min(4, k - 4 * g)] = a[..., 4 * g:4 * g + 4]
-            out.append(m)
-        return out
 
-    return {"mean": [mean[..., 4 * q:4 * q + 4] for q in range(tables.layout.n_quads)],
-            "mix": groups(chain.mix), "coeffs": groups(chain.plain)}
-
-
-def group_name(asset) -> str:
-    return f"{common.PREFIX} {asset.name} {GROUP_SUFFIX}"
+def group_name(asset, eevee: bool = False) -> str:
+    return f"{common.PREFIX} {asset.name} {EEVEE_SUFFIX if eevee else GROUP_SUFFIX}"
 
 
 def check_tables(asset):
@@ -115,40 +195,51 @@ def check_tables(asset):
 
 
 def build_group(asset, interpolation: str, created: list, image_dir=None):
-    """The images and the node group (reused and overwritten when they exist). Inputs: ``Vector`` (texel
-    coordinates), ``Tangent``, ``Bitangent``, ``Rotation``; output ``BSDF``."""
+    """The images and the node groups (reused and overwritten when they exist): ``(group, eevee_group)``.
+    Inputs: ``Vector`` (texel coordinates), ``Tangent``, ``Bitangent``, ``Rotation``; output ``BSDF``.
+
+    ``eevee_group`` (None with one cluster) reads the table atlases Closest, the nearest grid view: EEVEE
+    filters a Linear image read with mipmaps, and where a texel's tile jumps (a cluster boundary) the
+    screen-space derivative is the atlas' width, so it read a blur of every tile (the scene test's sun scene:
+    relative RMSE 0.93 against EEVEE's Principled BSDF; 0.06 read Closest). The material feeds it to an
+    EEVEE-only Material Output (``material_nodes.build_closure_nodes``)."""
     tables = check_tables(asset)
     base = f"{common.PREFIX} {asset.name}"
     chain = MixChain.of(tables)   # the texel maps and the tables' factors sigma_k, solved once
     maps = texel_maps(tables, chain)
     mean_imgs = [common.ensure_image(f"{base} closure_mean{q}", m, created, image_dir)
                  for q, m in enumerate(maps["mean"])]
-    coeff_imgs = [common.ensure_image(f"{base} closure_coeffs{g}", m, created, image_dir)
-                  for g, m in enumerate(maps["coeffs"])]
     mix_imgs = [common.ensure_image(f"{base} closure_mix{g}", m, created, image_dir)
                 for g, m in enumerate(maps["mix"])]
-    tiles = {kq: common.ensure_image(f"{base} closure_basis{kq[0]}_{kq[1]}", px, created, image_dir)
-             for kq, px in basis_tiles(tables, chain).items()}
-    name = group_name(asset)
-    ng = bpy.data.node_groups.get(name)
-    if ng is None:
-        ng = bpy.data.node_groups.new(name, "ShaderNodeTree")
-        created.append(ng)
-    ng.nodes.clear()
-    ng.interface.clear()
-    ng.interface.new_socket("BSDF", in_out="OUTPUT", socket_type="NodeSocketShader")
-    for sock, stype in (("Vector", "NodeSocketVector"), ("Tangent", "NodeSocketVector"),
-                        ("Bitangent", "NodeSocketVector"), ("Rotation", "NodeSocketFloat")):
-        ng.interface.new_socket(sock, in_out="INPUT", socket_type=stype)
+    tile_imgs = [common.ensure_image(f"{base} closure_tile", m, created, image_dir) for m in maps["tile"]]
+    tiles = {key: common.ensure_image(f"{base} {tile_name(key)}", px, created, image_dir)
+             for key, px in basis_tiles(tables, chain).items()}
     from ..trainer.core.decoder import fade_limits  # noqa: PLC0415
 
-    _fill_group(ng, tables, mean_imgs, coeff_imgs, mix_imgs, tiles, interpolation,
-                fade_limits(asset.sampling)[1])
-    return ng
+    groups = []
+    for eevee in (False, True):
+        if eevee and tables.n_clusters == 1:
+            groups.append(None)
+            continue
+        name = group_name(asset, eevee)
+        ng = bpy.data.node_groups.get(name)
+        if ng is None:
+            ng = bpy.data.node_groups.new(name, "ShaderNodeTree")
+            created.append(ng)
+        ng.nodes.clear()
+        ng.interface.clear()
+        ng.interface.new_socket("BSDF", in_out="OUTPUT", socket_type="NodeSocketShader")
+        for sock, stype in (("Vector", "NodeSocketVector"), ("Tangent", "NodeSocketVector"),
+                            ("Bitangent", "NodeSocketVector"), ("Rotation", "NodeSocketFloat")):
+            ng.interface.new_socket(sock, in_out="INPUT", socket_type=stype)
+        _fill_group(ng, tables, mean_imgs, mix_imgs, tile_imgs, tiles, interpolation,
+                    fade_limits(asset.sampling)[1], "Closest" if eevee else "Linear")
+        groups.append(ng)
+    return groups[0], groups[1]
 
 
-def _fill_group(ng, tables: ClosureTables, mean_imgs, coeff_imgs, mix_imgs, tiles, interpolation: str,
-                view_fade: float = 0.0) -> None:
+def _fill_group(ng, tables: ClosureTables, mean_imgs, mix_imgs, tile_imgs, tiles, interpolation: str,
+                view_fade: float = 0.0, table_interpolation: str = "Linear") -> None:
     """The group's nodes. Vector arithmetic is done with Mix nodes (``Nodes.mix``, ``scaled``, ``dot``: a third
     of a Vector Math node's cost), scalars with Math nodes; only the cross product stays a Vector Math node."""
     nb = Nodes(ng)
@@ -163,15 +254,20 @@ def _fill_group(ng, tables: ClosureTables, mean_imgs, coeff_imgs, mix_imgs, tile
         nb.feed(node.inputs["Vector"], gin.outputs["Vector"])
         return node
 
-    def components(imgs):
-        out = []
-        for img in imgs:
-            node = texel(img)
-            r, g, b = nb.separate(node.outputs["Color"])
-            out += [r, g, b, node.outputs["Alpha"]]
-        return out[:k]
+    # the per-texel maps, each read once; a map's lanes separated where a chain factor lies in them
+    mean_nodes = [texel(img) for img in mean_imgs]
+    mix_nodes = [texel(img) for img in mix_imgs]
+    lane_socks: dict[tuple[str, int], list] = {}
 
-    plain, mix = components(coeff_imgs), components(mix_imgs)
+    def lane_of(where, i, lane):
+        node = (mean_nodes if where == "mean" else mix_nodes)[i]
+        if lane == 3:
+            return node.outputs["Alpha"]
+        if (where, i) not in lane_socks:
+            lane_socks[where, i] = list(nb.separate(node.outputs["Color"]))
+        return lane_socks[where, i][lane]
+
+    mix = [lane_of(*place) for place in mix_places(tables)]
 
     # The closure shader's frame. Cycles' Tangent node already returns the UV tangent made orthogonal to the
     # shading normal and unit (svm_node_tangent), so t is its output. b = h (n x t) with the UV map's
@@ -201,41 +297,81 @@ def _fill_group(ng, tables: ClosureTables, mean_imgs, coeff_imgs, mix_imgs, tile
     wz = nb.math("MAXIMUM", nb.dot(inc, n), 0.0)
     inv = nb.math("DIVIDE", 1.0, nb.math("ADD", wz, 1.0))
     half = (v - 1) / 2.0
-    kx = nb.math("MULTIPLY", cr, half / p)
-    ks = nb.math("MULTIPLY", sr, half / p)
-    nks = nb.math("MULTIPLY", nsr, half / p)
     # s_r = (cr x - sr y, sr x + cr y) / (1 + wz); |s_r| <= 1 (t, b, n orthonormal, wz >= 0), so the index
     # (s + 1) (V - 1) / 2 lies in [0, V - 1] without a clamp (a rounding step beyond reads the edge copy)
     off = (half + 1.5) / p
-    u = nb.math("MULTIPLY_ADD", nb.math("MULTIPLY_ADD", x, kx, nb.math("MULTIPLY", y, nks)), inv, off)
-    w = nb.math("MULTIPLY_ADD", nb.math("MULTIPLY_ADD", x, ks, nb.math("MULTIPLY", y, kx)), inv, off)
+    # with clusters the tables are atlases: the texel's tile offset (ox, oy), read Closest (a cluster's tile,
+    # not a blend of two), plus the coordinates within a tile scaled to the atlas
+    cols, rows = atlas_shape(tables)
+    if tile_imgs:
+        node = nb.new("ShaderNodeTexImage", image=tile_imgs[0], interpolation="Closest", extension="REPEAT")
+        nb.feed(node.inputs["Vector"], gin.outputs["Vector"])
+        off_u, off_w, _ = nb.separate(node.outputs["Color"])   # the tile's centre (texel_maps)
+    else:
+        off_u, off_w = off, off
+    kxu, ksw, kxw = (nb.math("MULTIPLY", cr, half / (p * cols)), nb.math("MULTIPLY", sr, half / (p * rows)),
+                     nb.math("MULTIPLY", cr, half / (p * rows)))
+    nksu = nb.math("MULTIPLY", nsr, half / (p * cols))
+    u = nb.math("MULTIPLY_ADD", nb.math("MULTIPLY_ADD", x, kxu, nb.math("MULTIPLY", y, nksu)), inv, off_u)
+    w = nb.math("MULTIPLY_ADD", nb.math("MULTIPLY_ADD", x, ksw, nb.math("MULTIPLY", y, kxw)), inv, off_w)
     uv = nb.combine(u, w, 0.0)
 
-    quads = []
-    for q, img in enumerate(mean_imgs):
-        node = texel(img)
+    # each channel m + sum_k c_k B_k as a chain of Mix nodes (closure_tables.MixChain): a quad's RGB lanes in
+    # one Vector Mix a table, its alpha and a packed quad's lanes in Float Mixes
+    packed = packed_quads(tables)
+    used = _lanes(layout)
+    quads: dict[int, tuple] = {}
+    packed_lanes: dict[int, list] = {}
+    for q, node in enumerate(mean_nodes):
+        if q in packed:
+            nu = packed[q]
+            vals = []
+            for j in range(-(-k * nu // 4)):
+                tab = nb.image(tiles["p", q, j], uv, interpolation=table_interpolation)
+                vals += [*nb.separate(tab.outputs["Color"]), tab.outputs["Alpha"]]
+            chains = []
+            for lane in range(nu):
+                acc = lane_of("mean", q, lane)
+                for kk in range(k):
+                    acc = nb.mixf(acc, vals[kk * nu + lane], mix[kk])
+                chains.append(acc)
+            packed_lanes[q] = chains
+            continue
         rgb, alpha = node.outputs["Color"], node.outputs["Alpha"]
         for kk in range(k):
-            tab = nb.image(tiles[kk, q], uv, interpolation="Linear")
+            tab = nb.image(tiles[kk, q], uv, interpolation=table_interpolation)
             rgb = nb.mix(rgb, tab.outputs["Color"], mix[kk])
-            alpha = nb.math("MULTIPLY_ADD", tab.outputs["Alpha"], plain[kk], alpha)
-        quads.append((rgb, alpha))
+            if used[q][3]:
+                alpha = nb.mixf(alpha, tab.outputs["Alpha"], mix[kk])
+        quads[q] = (rgb, alpha)
 
     offsets = layout.offsets()
     lanes: dict[int, list] = {}
 
     def scalar(name):
         qq, lane = divmod(offsets[name], 4)
+        if qq in packed_lanes:
+            return packed_lanes[qq][lane]
         if lane == 3:
             return quads[qq][1]
         if qq not in lanes:
             lanes[qq] = list(nb.separate(quads[qq][0]))
         return lanes[qq][lane]
 
+    fade = None
+    if view_fade > 0.0:   # as the closure shader: smoothly to 0 at the view horizon beyond the sampled views
+        xf = nb.math("MINIMUM", nb.math("MULTIPLY", wz, 1.0 / view_fade), 1.0)
+        fade = nb.math("MULTIPLY", nb.math("MULTIPLY", xf, xf), nb.math("MULTIPLY_ADD", xf, -2.0, 3.0))
+
     def color(name):
+        """The colour times the view fade: every closure's colour scaled is the closures scaled, for a Mix node
+        a colour instead of a Mix Shader (about 90 ns). No clamp at 0: Cycles (kernel/closure/alloc.h,
+        bsdf_alloc: "No negative weights allowed") and EEVEE (its BSDF nodes' ``max(color, 0)``) clamp a
+        closure's colour themselves (test_node_group_clamps_colours_that_dip_below_zero), and the fade is
+        >= 0."""
         qq, lane = divmod(offsets[name], 4)
         assert lane == 0, name
-        return nb.vmath("MAXIMUM", quads[qq][0], (0.0, 0.0, 0.0))
+        return quads[qq][0] if fade is None else nb.scaled(quads[qq][0], fade)
 
     def tilted(prefix):
         """normalize(n + a t_r + c b_r) up to its length (the closures normalize their Normal): n + a' t + c' b
@@ -275,25 +411,18 @@ def _fill_group(ng, tables: ClosureTables, mean_imgs, coeff_imgs, mix_imgs, tile
         ng.links.new(acc, add.inputs[0])
         ng.links.new(sh, add.inputs[1])
         acc = add.outputs[0]
-    if view_fade > 0.0:   # as the closure shader: smoothly to 0 at the view horizon beyond the sampled views
-        xf = nb.math("MINIMUM", nb.math("MULTIPLY", wz, 1.0 / view_fade), 1.0)
-        fade = nb.math("MULTIPLY", nb.math("MULTIPLY", xf, xf), nb.math("MULTIPLY_ADD", xf, -2.0, 3.0))
-        # every closure's weight times the fade: a Mix Shader towards nothing (its weight, not three colours)
-        mixs = nb.new("ShaderNodeMixShader")
-        nb.feed(mixs.inputs["Fac"], nb.math("SUBTRACT", 1.0, fade))
-        ng.links.new(acc, mixs.inputs[1])
-        acc = mixs.outputs[0]
     ng.links.new(acc, gout.inputs["BSDF"])
     for node in ng.nodes:   # columns of 40 are unreadable for a group this size: spread them out
         node.location = (node.location[0] * 1.5, node.location[1])
 
 
-def add_group_node(nt, group, mapping, tangent, bitangent, rotation: float, location=(300, -500)):
+def add_group_node(nt, group, mapping, tangent, bitangent, rotation: float, location=(300, -500),
+                   eevee: bool = False):
     """A group node of ``group`` in the material tree ``nt``, fed the material's mapping and frame nodes."""
     node = nt.nodes.new("ShaderNodeGroup")
     node.node_tree = group
-    node.name = "NBTF Closure Nodes"
-    node.label = "Closure node group (GPU, EEVEE)"
+    node.name = "NBTF Closure Nodes EEVEE" if eevee else "NBTF Closure Nodes"
+    node.label = "Closure node group (EEVEE: nearest table view)" if eevee else "Closure node group (GPU, EEVEE)"
     node.location = location
     nt.links.new(mapping.outputs["Vector"], node.inputs["Vector"])
     nt.links.new(tangent.outputs["Tangent"], node.inputs["Tangent"])

@@ -128,8 +128,17 @@ def build_closure_nodes(asset, source, scale, uv_name, rotation, interpolation, 
     mat, nt = fresh_material(asset, created)
     out, mapping, tangent = _base_nodes(nt, uv_name, scale, rotation)
     bitangent = _bitangent_node(nt, uv_name)
-    group = closure_nodes.build_group(asset, interpolation, created, image_dir)
+    group, eevee_group = closure_nodes.build_group(asset, interpolation, created, image_dir)
     gnode = closure_nodes.add_group_node(nt, group, mapping, tangent, bitangent, rotation)
+    if eevee_group is not None:   # EEVEE mipmaps Linear reads: its own output, the atlases read Closest
+        out.target = "CYCLES"
+        enode = closure_nodes.add_group_node(nt, eevee_group, mapping, tangent, bitangent, rotation,
+                                             location=(300, -800), eevee=True)
+        eout = nt.nodes.new("ShaderNodeOutputMaterial")
+        eout.name = "NBTF Output EEVEE"
+        eout.target = "EEVEE"
+        eout.location = (900, -300)
+        nt.links.new(enode.outputs["BSDF"], eout.inputs["Surface"])
 
     switch = nt.nodes.new("ShaderNodeValue")
     switch.name = SWITCH_NODE

@@ -80,6 +80,14 @@ class Nodes:
         self.feed(node.inputs[5], b)
         return node.outputs[1]
 
+    def mixf(self, a, b, fac):
+        """Mix node, Float mode: ``a (1 - fac) + b fac``, factor unclamped (a Math node's cost)."""
+        node = self.new("ShaderNodeMix", data_type="FLOAT", clamp_factor=False)
+        self.feed(node.inputs[0], fac)
+        self.feed(node.inputs[2], a)
+        self.feed(node.inputs[3], b)
+        return node.outputs[0]
+
     def scaled(self, v, f):
         """``f v`` (a Mix node from 0)."""
         return self.mix(None, v, f)

@@ -186,7 +186,7 @@ def backend_line(scene) -> str:
             return "Cycles OSL: the lobe decoder's closures"
         return "Cycles without OSL: the closure node group (diffuse ramps as Diffuse + Toon)"
     if scene.render.engine.startswith("BLENDER_EEVEE"):
-        return "EEVEE: the closure node group (Toon as Diffuse; probes: indirect specular as diffuse)"
+        return "EEVEE: the closure node group (Toon as Diffuse; nearest table view; probes: specular as diffuse)"
     return f"{scene.render.engine}: no closure material support (black or default shading)"
 
 

@@ -75,17 +75,37 @@ def test_node_group_render_equals_its_numpy_twin(mods, tables_mod, tmp_path, the
     assert np.max(ref) > 1e-3
 
 
+@pytest.mark.parametrize("clusters,rank", [(1, 4), (7, 2)])
+def test_node_group_reads_one_table_set_or_an_atlas_of_clusters(mods, tables_mod, tmp_path, clusters, rank):
+    """One cluster of rank 4 (the tables of the previous version: one image a table, ramps = 3's last quad of
+    one scalar packed into one image) and 7 clusters of rank 2 (atlases of 3 x 3 tiles, two empty, that
+    quad packed into one; each
+    texel's tile read Closest; the factors t_k in the mean maps' free lanes): the render equals the twin."""
+    material, _ = mods
+    asset = lobe_asset(mods, seed=8, clusters=clusters, rank=rank)
+    tables = asset.closure_tables
+    assert (tables.n_clusters, tables.rank) == (clusters, rank)
+    scene, plane, _ = bs.reset_scene(8)
+    mat, wi = bs.build_under_sun(material, asset, scene, plane, 35.0, 70.0, strength=2.0)
+    group = next(n.node_tree for n in mat.node_tree.nodes if n.bl_idname == "ShaderNodeGroup")
+    names = {n.image.name.rsplit(" ", 1)[-1] for n in group.nodes if n.bl_idname == "ShaderNodeTexImage"}
+    assert ("closure_tile" in names) == (clusters > 1)
+    assert any(name.startswith("closure_basis_p_") for name in names) == (rank > 1)
+    _assert_close(bs.render_rgb(_svm(scene), tmp_path), node_reference(tables_mod, asset, wi, [0.0, 0.0, 1.0], 2.0))
+
+
 def test_node_group_does_its_vector_arithmetic_with_mix_nodes(mods):
     """A Vector Math node costs 3-5 Mix nodes under SVM (benchmarks/bench_svm_nodes.py), so the group keeps
-    only the ones Mix nodes cannot do: the frame's cross product and the colour clamps (one per colour)."""
+    only the one Mix nodes cannot do, the frame's cross product (no colour clamps: the closures clamp); the
+    view fade scales the colours, no Mix Shader."""
     material, _ = mods
     asset = lobe_asset(mods)
     scene, plane, _ = bs.reset_scene(8)
     mat = material.build_material(asset, plane)
     group = next(n.node_tree for n in mat.node_tree.nodes if n.bl_idname == "ShaderNodeGroup")
     ops = sorted(n.operation for n in group.nodes if n.bl_idname == "ShaderNodeVectorMath")
-    colours = 2 * asset.closure_tables.layout.ramps + 1
-    assert ops == ["CROSS_PRODUCT"] + ["MAXIMUM"] * colours
+    assert ops == ["CROSS_PRODUCT"]
+    assert not any(n.bl_idname == "ShaderNodeMixShader" for n in group.nodes)
     assert sum(n.bl_idname == "ShaderNodeMix" for n in group.nodes) > 4 * asset.closure_tables.rank
 
 
@@ -101,6 +121,27 @@ def test_node_group_follows_the_view_between_grid_points(mods, tables_mod, tmp_p
     ref = node_reference(tables_mod, asset, wi, wo)
     _assert_close(bs.render_rgb(_svm(scene), tmp_path), ref)
     assert not np.allclose(ref, node_reference(tables_mod, asset, wi, [0.0, 0.0, 1.0]), rtol=1e-2)
+
+
+def test_node_group_clamps_colours_that_dip_below_zero(mods, tables_mod, tmp_path):
+    """Where a factorized colour dips below 0 the closure takes it as 0, as the twin (closure_tables.
+    closure_inputs) does: the group has no clamp nodes, Cycles clamps closure weights itself (bsdf_alloc). The
+    red channel of every colour lowered on half the texels (green and blue keep the closures' weights
+    positive), so those add no negative red light."""
+    material, _ = mods
+    asset = lobe_asset(mods, seed=4)
+    tables = asset.closure_tables
+    mean = tables.mean.copy()
+    for i in tables.layout.colour_indices()[::3]:
+        mean[::2, :, i] -= 2.0 * np.abs(mean[..., i]).max()
+    tables.mean = mean
+    scene, plane, _ = bs.reset_scene(8)
+    mat, wi = bs.build_under_sun(material, asset, scene, plane, 30.0, 40.0, strength=2.0)
+    unclamped = tables_mod.lookup(tables, [0.0, 0.0, 1.0])[:, tables.layout.colour_indices()]
+    assert unclamped.min() < -0.1                       # the colours do dip below 0
+    img = bs.render_rgb(_svm(scene), tmp_path)
+    _assert_close(img, node_reference(tables_mod, asset, wi, [0.0, 0.0, 1.0], 2.0))
+    assert img.min() >= 0.0
 
 
 def test_node_group_mirrors_with_the_uv_map_and_on_back_faces(mods, tables_mod, tmp_path):

@@ -219,15 +219,17 @@ def test_mix_chains_sum_the_tables_exactly_with_bounded_factors(rank):
     t0 = a.closure_tables
     rng = np.random.default_rng(rank)
     h, w, c = t0.mean.shape
+    m = 3
     tables = ct.ClosureTables(t0.layout, t0.mean, rng.normal(0.0, 3.0, (h, w, rank)).astype(np.float32),
-                              rng.normal(0.0, 1.0, (rank,) + t0.basis.shape[1:]).astype(np.float32), t0.flat_size)
+                              rng.normal(0.0, 1.0, (m, rank) + t0.basis.shape[2:]).astype(np.float32), t0.flat_size,
+                              rng.integers(0, m, (h, w)).astype(np.int32))
     chain = ct.MixChain.of(tables)
     assert np.abs(chain.mix).max() <= 0.5 + 1e-12
     assert np.isclose(np.abs(chain.mix[..., -1]).max(), 0.5)   # the last factor's scale is set by its largest c
     wo = rng.normal(size=(h * w, 3)) * [1.0, 1.0, 0.0] + [0.0, 0.0, 0.6]
     wo /= np.linalg.norm(wo, axis=1, keepdims=True)
     texels = np.arange(h * w)
-    got = chain.assemble(ct.basis_at(tables, wo), texels)
+    got = chain.assemble(ct.basis_at(tables, wo, texels), texels)
     want = ct.lookup(tables, wo, texels)
     np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9 * np.abs(want).max())
 
@@ -268,15 +270,18 @@ def test_tables_command_adds_tables_to_an_old_asset(tmp_path):
     a = _asset(seed=5, tables=False)
     path = write_asset(a, tmp_path / "old.nbtf")
     assert read_asset(path).closure_tables is None
-    r = subprocess.run([sys.executable, "-m", "trainer", "tables", str(path), "--views", "7", "--rank", "3"],
-                       cwd=ROOT, capture_output=True, text=True, timeout=120)
+    r = subprocess.run([sys.executable, "-m", "trainer", "tables", str(path), "--views", "7", "--rank", "3",
+                        "--clusters", "5"], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
-    assert re.search(r"closure node group: 7 x 7 views, rank 3", r.stdout + r.stderr)
+    assert re.search(r"closure node group: 7 x 7 views, [1-5] texel clusters of rank 3", r.stdout + r.stderr)
     t = read_asset(path).closure_tables
-    assert (t.views, t.rank) == (7, 3)
+    assert (t.views, t.rank) == (7, 3) and 1 < t.n_clusters <= 5
     bad = subprocess.run([sys.executable, "-m", "trainer", "tables", str(path), "--rank", "99"],
                          cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert bad.returncode != 0 and "rank must be 1..16" in bad.stderr
+    bad = subprocess.run([sys.executable, "-m", "trainer", "tables", str(path), "--clusters", "0"],
+                         cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert bad.returncode != 0 and "clusters must be 1..1024" in bad.stderr
     assert read_asset(path).closure_tables.rank == 3   # nothing lost
 
 
@@ -309,3 +314,50 @@ def test_closure_shader_uses_only_what_osl_on_optix_has():
         text = template.read_text()
         for name in used:
             assert re.search(rf"OSL_CLOSURE_STRUCT_BEGIN\(\w+, {name}\)", text), name
+
+
+def test_clustered_tables_fit_texels_of_distinct_materials_where_one_global_set_cannot():
+    """Local PCA (factorize_clustered): 4 materials, each its own rank-1 view dependence times a per-texel
+    strength. 4 clusters of rank 1 reproduce them (up to float32) and group each material's texels; one
+    global rank-1 set cannot, and neither can rank 3."""
+    rng = np.random.default_rng(0)
+    n, g, c, m = 96, 25, 8, 4
+    kind = rng.permutation(np.arange(n) % m)
+    pattern = rng.normal(size=(m, g, c))
+    samples = (rng.normal(size=(n, 1, c)) + rng.uniform(0.5, 2.0, (n, 1, 1)) * pattern[kind]).astype(np.float32)
+    mean, coeffs, basis, labels = ct.factorize_clustered(samples, 1, m)
+    rec = mean[:, None] + coeffs[:, :, None, None].__mul__(basis[labels]).sum(axis=1)
+    assert np.abs(rec - samples).max() < 1e-4 * np.abs(samples).max()
+    assert len({(a, b) for a, b in zip(kind, labels)}) == m          # one cluster a material
+    for rank in (1, 3):
+        gm, gc, gb = ct.factorize(samples, rank)
+        glob = gm[:, None] + np.einsum("nk,kgc->ngc", gc, gb)
+        assert np.abs(glob - samples).max() > 0.1 * np.abs(samples).max()
+    again = ct.factorize_clustered(samples, 1, m)                     # a fixed seed: the same tables every run
+    np.testing.assert_array_equal(again[3], labels)
+    assert ct.factorize_clustered(samples, 1, 1000)[2].shape[0] <= n // ct.CLUSTER_TEXELS
+
+
+def test_tables_of_one_cluster_written_before_the_clusters_still_load(tmp_path):
+    """Assets of the previous version: a 4-D basis (rank, V, V, C), no clusters array, no manifest field. They
+    load as one cluster and look up what they did; a clusters array that names a cluster the basis lacks is
+    refused, naming the file."""
+    a = _asset(seed=6, clusters=1)
+    path = write_asset(a, tmp_path / "one.nbtf")
+    arrays = dict(np.load(path / "closure_tables.npz"))
+    want = ct.lookup(read_asset(path).closure_tables, [0.3, -0.2, 0.93])
+    arrays["basis"] = arrays["basis"][0]
+    del arrays["clusters"]
+    np.savez(path / "closure_tables.npz", **arrays)
+    man = json.loads((path / "manifest.json").read_text())
+    del man["files"]["closure_tables"]["clusters"]
+    (path / "manifest.json").write_text(json.dumps(man))
+    back = read_asset(path).closure_tables
+    assert back.n_clusters == 1 and back.basis.ndim == 5
+    np.testing.assert_allclose(ct.lookup(back, [0.3, -0.2, 0.93]), want, rtol=1e-6)
+
+    arrays["basis"] = arrays["basis"][None]
+    arrays["clusters"] = np.full(arrays["mean"].shape[:2], 3, np.int32)
+    np.savez(path / "closure_tables.npz", **arrays)
+    with pytest.raises(AssetError, match=r"closure_tables\.npz.*clusters holds 3\.\.3, the basis has 1"):
+        read_asset(path)

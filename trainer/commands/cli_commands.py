@@ -43,7 +43,7 @@ def tables_command(args) -> int:
     if out.resolve() != pathlib.Path(args.asset).resolve() and out.exists() and not args.overwrite:
         raise UsageError(f"{out}: already exists; pass --overwrite to replace it")
     try:
-        stats = attach_tables(asset, say, views=args.views, rank=args.rank)
+        stats = attach_tables(asset, say, views=args.views, rank=args.rank, clusters=args.clusters)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     asset.manifest.setdefault("training", {}).setdefault("fit", {})["closure_tables"] = stats
@@ -321,8 +321,11 @@ def add_subcommands(subparsers) -> None:
     tb = subparsers.add_parser("tables", help="(re)compute the closure node group's tables of an asset with lobes")
     tb.add_argument("asset", help="a neural NAME.nbtf with a lobe decoder")
     tb.add_argument("--out", default=None, help="write here instead of replacing ASSET")
-    tb.add_argument("--views", type=int, default=None, metavar="V", help="view grid size (default 9)")
-    tb.add_argument("--rank", type=int, default=None, metavar="K", help="factorization rank (default 4)")
+    tb.add_argument("--views", type=int, default=None, metavar="V", help="view grid size (default 17)")
+    tb.add_argument("--clusters", type=int, default=None, metavar="M",
+                    help="texel clusters, each with its own tables (default 64, at most texels / 4)")
+    tb.add_argument("--rank", type=int, default=None, metavar="K",
+                    help="components per cluster (default 1; each costs the node group 4 table reads)")
     tb.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
     tb.add_argument("--json", action="store_true")
     tb.set_defaults(func=tables_command)

@@ -317,22 +317,25 @@ def _fit_lobes(train, hold, latents, options: FitOptions, note, log, minutes: fl
     return res.decoder, stats
 
 
-def attach_tables(asset: Asset, note, log=None, views: int | None = None, rank: int | None = None) -> dict:
+def attach_tables(asset: Asset, note, log=None, views: int | None = None, rank: int | None = None,
+                  clusters: int | None = None) -> dict:
     """The closure node group's tables of ``asset``'s lobe decoder (trainer.core.closure_tables), attached to it."""
     from ..core import closure_tables as ct
 
     views = ct.DEFAULT_VIEWS if views is None else int(views)
     rank = ct.DEFAULT_RANK if rank is None else int(rank)
+    clusters = ct.DEFAULT_CLUSTERS if clusters is None else int(clusters)
     if log is not None:
         log({"event": "stage", "message": "tabulating the closure node group"})
     t0 = time.perf_counter()
     asset.closure_tables = ct.compute_tables(asset.lobe_decoder, asset.latents, asset.whitening.mean,
-                                             views=views, rank=rank)
+                                             views=views, rank=rank, clusters=clusters)
     seconds = time.perf_counter() - t0
     size = asset.closure_tables.flat_size
-    note(f"closure node group: {views} x {views} views, rank {rank}, Toon size {size:g}, "
+    made = asset.closure_tables.n_clusters
+    note(f"closure node group: {views} x {views} views, {made} texel clusters of rank {rank}, Toon size {size:g}, "
          f"{asset.closure_tables.nbytes() / 1024:.0f} KiB, {seconds:.1f} s")
-    return {"views": views, "rank": rank, "flat_size": size, "seconds": seconds}
+    return {"views": views, "rank": rank, "clusters": made, "flat_size": size, "seconds": seconds}
 
 
 def progress_jsonl_logger(options: FitOptions, lobes_only: bool = False):

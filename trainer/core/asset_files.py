@@ -93,7 +93,9 @@ def _map_files(prefix: str, maps: np.ndarray, half) -> list[tuple[str, dict, dic
 
 def _write_npz(path: pathlib.Path, arrays: dict) -> None:
     with open(path, "wb") as f:
-        np.savez_compressed(f, **{k: np.ascontiguousarray(v, dtype=np.float32) for k, v in arrays.items()})
+        np.savez_compressed(f, **{k: np.ascontiguousarray(v, dtype=np.int32 if np.issubdtype(np.asarray(v).dtype,
+                                                                                         np.integer) else np.float32)
+                                  for k, v in arrays.items()})
 
 
 
@@ -136,9 +138,11 @@ def _write_contents(asset: Asset, root: pathlib.Path, half) -> dict:
             tab = asset.closure_tables
             _write_npz(root / "closure_tables.npz", tab.to_arrays())
             files["closure_tables"] = {"file": "closure_tables.npz", "views": tab.views, "rank": tab.rank,
-                                       "flat_size": tab.flat_size, "layout": tab.layout.to_json(),
-                                       "arrays": "mean (H, W, C), coeffs (H, W, rank), basis (rank, views, views, C), "
-                                                 "float32; see trainer.core.closure_tables"}
+                                       "clusters": tab.n_clusters, "flat_size": tab.flat_size,
+                                       "layout": tab.layout.to_json(),
+                                       "arrays": "mean (H, W, C), coeffs (H, W, rank), basis (clusters, rank, views, "
+                                                 "views, C) float32, clusters (H, W) int32; see "
+                                                 "trainer.core.closure_tables"}
     else:
         arrays = {"basis": asset.pca_basis, "mean": asset.pca_mean}
         grid = asset.pca_grid  # computed by the fit (compute_pca_grid); written as it is, if present
@@ -325,13 +329,17 @@ def _read_closure_tables(root: pathlib.Path, entry, lobe: LobeDecoderWeights | N
     missing = [a for a in ("mean", "coeffs", "basis") if a not in arrays]
     if missing:
         raise AssetError(tpath, f"needs arrays {', '.join(missing)} (has {', '.join(sorted(arrays))})")
+    clusters = arrays.get("clusters")   # absent: tables of one cluster, written before the clusters
+    if clusters is not None and not np.issubdtype(clusters.dtype, np.integer):
+        raise AssetError(tpath, f"clusters must be integers, got {clusters.dtype}")
     try:
         tables = ClosureTables(TableLayout.for_lobes(lobe.layout), *(arrays[a].astype(np.float32)
                                                                      for a in ("mean", "coeffs", "basis")),
-                               flat_size=entry["flat_size"])
+                               flat_size=entry["flat_size"], clusters=clusters)
     except ValueError as exc:
         raise AssetError(tpath, str(exc)) from None
-    for field, value in (("views", tables.views), ("rank", tables.rank)):
+    for field, value in (("views", tables.views), ("rank", tables.rank),
+                         *((("clusters", tables.n_clusters),) if "clusters" in entry else ())):
         if entry.get(field) != value:
             raise AssetError(mpath, f"files.closure_tables.{field} {entry.get(field)!r} disagrees with "
                                     f"{tpath.name} ({value})")

@@ -52,9 +52,13 @@ import numpy as np
 from .lobes import RAMP_KNOTS, LobeDecoderWeights, LobeLayout, evaluate_raw, lobe_params
 
 DEFAULT_VIEWS = 17    # odd: the grid holds the normal direction
-DEFAULT_RANK = 4
+DEFAULT_RANK = 1      # components per cluster
+DEFAULT_CLUSTERS = 64
 MAX_VIEWS = 33
 MAX_RANK = 16
+MAX_CLUSTERS = 1024
+CLUSTER_TEXELS = 2    # at least this many texels a cluster: at most N / 2 clusters
+CLUSTER_FEATURES = 32  # texels are clustered by their first 32 global components (docs/rendering.md)
 ANISO_MAX = 0.99      # Cycles clamps the Glossy BSDF's anisotropy to +-0.99
 ANISO_ISO = 1e-4      # ... and treats |a| <= 1e-4 as isotropic
 TABLE_CHUNK = 512     # texels per decoder evaluation (memory: chunk x views^2 x hidden width)
@@ -199,9 +203,11 @@ class TableLayout:
 class ClosureTables:
     """The factorized SVM closure parameters of one asset (see the module docstring).
 
-    ``mean`` (H, W, C) float32 and ``coeffs`` (H, W, K) float32 per texel; ``basis`` (K, V, V, C) float32 on
-    the view grid (index [k, iy, ix, c], stereographic x fastest); ``layout`` names the C channels;
-    ``flat_size`` is the Size of the Toon BSDFs (their Smooth is ``1 - flat_size``).
+    ``mean`` (H, W, C) float32 and ``coeffs`` (H, W, K) float32 per texel; ``clusters`` (H, W) int32, each
+    texel's cluster; ``basis`` (M, K, V, V, C) float32, cluster m's K tables on the view grid (index
+    [m, k, iy, ix, c], stereographic x fastest); ``layout`` names the C channels; ``flat_size`` is the Size of
+    the Toon BSDFs (their Smooth is ``1 - flat_size``). A 4-D ``basis`` (K, V, V, C) without ``clusters`` is
+    one cluster (tables written before the clusters).
     """
 
     layout: TableLayout
@@ -209,27 +215,39 @@ class ClosureTables:
     coeffs: np.ndarray
     basis: np.ndarray
     flat_size: float
+    clusters: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         try:
             self.flat_size = float(self.flat_size)
         except (TypeError, ValueError):
             raise ValueError(f"closure tables: flat_size must be a number, got {self.flat_size!r}") from None
+        if np.ndim(self.basis) == 4 and self.clusters is None:   # one cluster
+            self.basis = np.asarray(self.basis)[None]
+        if self.clusters is None:
+            self.clusters = np.zeros(np.shape(self.mean)[:2], np.int32)
         self.validate()
 
     def validate(self) -> None:
         c = self.layout.n_channels
         m, co, b = (np.asarray(a) for a in (self.mean, self.coeffs, self.basis))
+        cl = np.asarray(self.clusters)
         if m.ndim != 3 or m.shape[2] != c:
             raise ValueError(f"closure tables: mean has shape {m.shape}, expected (H, W, {c})")
         if co.ndim != 3 or co.shape[:2] != m.shape[:2] or not 1 <= co.shape[2] <= MAX_RANK:
             raise ValueError(f"closure tables: coeffs has shape {co.shape}, expected {m.shape[:2]} x rank "
                              f"1..{MAX_RANK}")
         k = co.shape[2]
-        if b.ndim != 4 or b.shape[0] != k or b.shape[1] != b.shape[2] or b.shape[3] != c \
-                or not 2 <= b.shape[1] <= MAX_VIEWS:
-            raise ValueError(f"closure tables: basis has shape {b.shape}, expected ({k}, V, V, {c}), "
-                             f"V in 2..{MAX_VIEWS}")
+        if b.ndim != 5 or b.shape[1] != k or b.shape[2] != b.shape[3] or b.shape[4] != c \
+                or not 2 <= b.shape[2] <= MAX_VIEWS or not 1 <= b.shape[0] <= MAX_CLUSTERS:
+            raise ValueError(f"closure tables: basis has shape {b.shape}, expected (clusters, {k}, V, V, {c}), "
+                             f"V in 2..{MAX_VIEWS}, clusters 1..{MAX_CLUSTERS}")
+        if cl.shape != m.shape[:2] or not np.issubdtype(cl.dtype, np.integer):
+            raise ValueError(f"closure tables: clusters has shape {cl.shape} ({cl.dtype}), expected integers "
+                             f"of shape {m.shape[:2]}")
+        if cl.size and (cl.min() < 0 or cl.max() >= b.shape[0]):
+            raise ValueError(f"closure tables: clusters holds {cl.min()}..{cl.max()}, the basis has "
+                             f"{b.shape[0]} clusters")
         for name, a in (("mean", m), ("coeffs", co), ("basis", b)):
             if not np.all(np.isfinite(a)):
                 raise ValueError(f"closure tables: {name} holds NaN or Inf")
@@ -242,11 +260,15 @@ class ClosureTables:
 
     @property
     def views(self) -> int:
-        return int(self.basis.shape[1])
+        return int(self.basis.shape[2])
+
+    @property
+    def n_clusters(self) -> int:
+        return int(self.basis.shape[0])
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         return {"mean": np.asarray(self.mean, np.float32), "coeffs": np.asarray(self.coeffs, np.float32),
-                "basis": np.asarray(self.basis, np.float32)}
+                "basis": np.asarray(self.basis, np.float32), "clusters": np.asarray(self.clusters, np.int32)}
 
     def nbytes(self) -> int:
         return sum(a.nbytes for a in self.to_arrays().values())
@@ -409,12 +431,57 @@ def factorize(samples: np.ndarray, rank: int, chunk: int = 1024,
     return mean, coeffs, basis
 
 
+def cluster_texels(features: np.ndarray, clusters: int, seed: int = 0) -> np.ndarray:
+    """(N,) cluster labels 0..M'-1 of texels by k-means (scipy, k-means++ seeding, a fixed seed, so the tables are
+    the same every run) on ``features`` (N, F); empty clusters are dropped, so M' <= ``clusters``."""
+    from scipy.cluster.vq import kmeans2  # noqa: PLC0415 (the trainer's, never Blender's)
+
+    n = features.shape[0]
+    m = max(1, min(int(clusters), n))
+    if m == 1:
+        return np.zeros(n, np.int32)
+    scale = float(np.abs(features).max()) or 1.0
+    import warnings  # noqa: PLC0415
+
+    with warnings.catch_warnings():   # an empty cluster is dropped below
+        warnings.simplefilter("ignore")
+        _, labels = kmeans2(np.asarray(features, np.float64) / scale, m, iter=20, minit="++",
+                            rng=np.random.default_rng(seed))
+    return np.unique(labels, return_inverse=True)[1].astype(np.int32).reshape(n)
+
+
+def factorize_clustered(samples: np.ndarray, rank: int, clusters: int, chunk: int = 1024,
+                        weights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(N, G, C) samples -> mean (N, C), coeffs (N, K), basis (M, K, G, C), labels (N,): local PCA. The texels
+    are clustered by their first ``CLUSTER_FEATURES`` components of the global :func:`factorize` (k-means,
+    :func:`cluster_texels`), at most ``N / CLUSTER_TEXELS`` clusters; each cluster gets its own rank-K
+    :func:`factorize`. Measured on the demo fabric (docs/rendering.md, "Closure node group"): 64 clusters of
+    rank 1 leave 1.6 % of the view-dependent variance unexplained where one global table set of rank 4 leaves
+    25 %, and the node group reads 4 tables instead of 13."""
+    n = samples.shape[0]
+    m = max(1, min(int(clusters), n // CLUSTER_TEXELS))
+    if m == 1:
+        mean, coeffs, basis = factorize(samples, rank, chunk, weights)
+        return mean, coeffs, basis[None], np.zeros(n, np.int32)
+    _, features, _ = factorize(samples, CLUSTER_FEATURES, chunk, weights)
+    labels = cluster_texels(features, m)
+    g, c = samples.shape[1:]
+    m = int(labels.max()) + 1
+    mean = np.empty((n, c))
+    coeffs = np.empty((n, int(rank)))
+    basis = np.empty((m, int(rank), g, c))
+    for j in range(m):
+        idx = np.flatnonzero(labels == j)
+        mean[idx], coeffs[idx], basis[j] = factorize(samples[idx], rank, chunk, weights)
+    return mean, coeffs, basis, labels
+
+
 DEBIAS_ROUNDS = 4
 
 
 def debias_colours(samples: np.ndarray, layout: TableLayout, mean: np.ndarray, coeffs: np.ndarray,
-                   basis: np.ndarray, rounds: int = DEBIAS_ROUNDS, chunk: int = 1024,
-                   weights: np.ndarray | None = None) -> np.ndarray:
+                   basis: np.ndarray, labels: np.ndarray | None = None, rounds: int = DEBIAS_ROUNDS,
+                   chunk: int = 1024, weights: np.ndarray | None = None) -> np.ndarray:
     """The per-texel means of the colour channels shifted so that the colours the nodes clamp at 0 keep each
     texel's average over the grid views, weighted by ``weights`` (``compute_tables``: :func:`view_weights`; default
     equal). The clamp of a factorized colour that dips below 0 adds light: the scene test's node group rendered
@@ -422,8 +489,12 @@ def debias_colours(samples: np.ndarray, layout: TableLayout, mean: np.ndarray, c
     points steer the means (0.985-0.994, and 0.030 against the OSL closures in the sun scene, where the weighted
     averages measure 1.004-1.008 and 0.000). ``rounds`` Newton steps, each divided by the weighted share of
     unclamped views (at least 1/4, so a texel whose colour is clamped almost everywhere moves slowly rather than
-    far). Returns the new mean (N, C)."""
+    far). ``basis`` (M, K, G, C) with each texel's cluster in ``labels`` (N,), or (K, G, C) and no labels.
+    Returns the new mean (N, C)."""
     cols = layout.colour_indices()
+    if labels is None:
+        basis, labels = np.asarray(basis)[None], np.zeros(samples.shape[0], np.int64)
+    basis = np.asarray(basis)[..., cols]
     out = np.array(mean, np.float64)
     g = samples.shape[1]
     w = (np.ones(g) if weights is None else np.asarray(weights, np.float64)).reshape(1, g, 1)
@@ -431,7 +502,8 @@ def debias_colours(samples: np.ndarray, layout: TableLayout, mean: np.ndarray, c
     want = np.mean(samples[:, :, cols] * w, axis=1, dtype=np.float64)
     for _ in range(rounds):
         for s in range(0, samples.shape[0], chunk):
-            rec = out[s:s + chunk, None, cols] + np.einsum("nk,kgc->ngc", coeffs[s:s + chunk], basis[:, :, cols])
+            rec = out[s:s + chunk, None, cols] + np.einsum("nk,nkgc->ngc", coeffs[s:s + chunk],
+                                                           basis[labels[s:s + chunk]])
             got = np.mean(np.maximum(rec, 0.0) * w, axis=1)
             slope = np.maximum(np.mean((rec > 0.0) * w, axis=1), 0.25)   # Newton: d got / d mean, the unclamped share
             out[s:s + chunk, cols] += (want[s:s + chunk] - got) / slope
@@ -439,23 +511,27 @@ def debias_colours(samples: np.ndarray, layout: TableLayout, mean: np.ndarray, c
 
 
 def compute_tables(dec: LobeDecoderWeights, latents: np.ndarray, whitening_mean: np.ndarray,
-                   views: int = DEFAULT_VIEWS, rank: int = DEFAULT_RANK) -> ClosureTables:
+                   views: int = DEFAULT_VIEWS, rank: int = DEFAULT_RANK,
+                   clusters: int = DEFAULT_CLUSTERS) -> ClosureTables:
     """The tables of an asset's lobe decoder: latents (H, W, k), whitening mean (H, W, 3)."""
     if not 2 <= int(views) <= MAX_VIEWS:
         raise ValueError(f"closure tables: views must be 2..{MAX_VIEWS}, got {views}")
     if not 1 <= int(rank) <= MAX_RANK:
         raise ValueError(f"closure tables: rank must be 1..{MAX_RANK}, got {rank}")
+    if not 1 <= int(clusters) <= MAX_CLUSTERS:
+        raise ValueError(f"closure tables: clusters must be 1..{MAX_CLUSTERS}, got {clusters}")
     h, w, k = latents.shape
     lat, wm = latents.reshape(-1, k), whitening_mean.reshape(-1, 3)
     size = fit_flat_size(dec, lat, wm, int(views))
     samples = sample_channels(dec, lat, wm, int(views), size)
     weights = view_weights(int(views))
-    mean, coeffs, basis = factorize(samples, int(rank), weights=weights)
-    mean = debias_colours(samples, TableLayout.for_lobes(dec.layout), mean, coeffs, basis, weights=weights)
+    mean, coeffs, basis, labels = factorize_clustered(samples, int(rank), int(clusters), weights=weights)
+    mean = debias_colours(samples, TableLayout.for_lobes(dec.layout), mean, coeffs, basis, labels, weights=weights)
     c = samples.shape[2]
     return ClosureTables(TableLayout.for_lobes(dec.layout), mean.reshape(h, w, c).astype(np.float32),
                          coeffs.reshape(h, w, -1).astype(np.float32),
-                         basis.reshape(-1, views, views, c).astype(np.float32), size)
+                         basis.reshape(basis.shape[0], -1, views, views, c).astype(np.float32), size,
+                         labels.reshape(h, w).astype(np.int32))
 
 
 # -- the node group's numpy twin ----------------------------------------------------------------------
@@ -466,29 +542,33 @@ def grid_coords(wo: np.ndarray, views: int) -> np.ndarray:
     return np.clip((s + 1.0) * (views - 1) / 2.0, 0.0, views - 1.0)
 
 
-def basis_at(tables: ClosureTables, wo: np.ndarray) -> np.ndarray:
-    """(K, N, C) the tables at views wo (N, 3), bilinear in the grid index as the node group's Linear reads."""
-    wo = np.atleast_2d(np.asarray(wo, np.float64))
+def basis_at(tables: ClosureTables, wo: np.ndarray, texels: np.ndarray | None = None) -> np.ndarray:
+    """(K, N, C) the tables of each texel's cluster (flat indices ``texels``, default all; one view wo (3,) or
+    one a texel (N, 3)), bilinear in the grid index as the node group's Linear reads."""
+    n_tex = tables.mean.shape[0] * tables.mean.shape[1]
+    idx = np.arange(n_tex) if texels is None else np.asarray(texels)
+    wo = np.broadcast_to(np.asarray(wo, np.float64), (idx.shape[0], 3))
     v = tables.views
     gc = grid_coords(wo, v)
     x0 = np.minimum(np.floor(gc).astype(np.int64), v - 1)
     f = gc - x0
     x1 = np.minimum(x0 + 1, v - 1)
-    b = np.asarray(tables.basis, np.float64)                                  # (K, V, V, C)
-    return (b[:, x0[:, 1], x0[:, 0]] * ((1 - f[:, 0]) * (1 - f[:, 1]))[None, :, None]
-            + b[:, x0[:, 1], x1[:, 0]] * (f[:, 0] * (1 - f[:, 1]))[None, :, None]
-            + b[:, x1[:, 1], x0[:, 0]] * ((1 - f[:, 0]) * f[:, 1])[None, :, None]
-            + b[:, x1[:, 1], x1[:, 0]] * (f[:, 0] * f[:, 1])[None, :, None])
+    cl = np.asarray(tables.clusters).reshape(-1)[idx]
+    b = np.asarray(tables.basis, np.float64)                                  # (M, K, V, V, C)
+    out = (b[cl, :, x0[:, 1], x0[:, 0]] * ((1 - f[:, 0]) * (1 - f[:, 1]))[:, None, None]
+           + b[cl, :, x0[:, 1], x1[:, 0]] * (f[:, 0] * (1 - f[:, 1]))[:, None, None]
+           + b[cl, :, x1[:, 1], x0[:, 0]] * ((1 - f[:, 0]) * f[:, 1])[:, None, None]
+           + b[cl, :, x1[:, 1], x1[:, 0]] * (f[:, 0] * f[:, 1])[:, None, None])   # (N, K, C)
+    return np.moveaxis(out, 1, 0)
 
 
 def lookup(tables: ClosureTables, wo: np.ndarray, texels: np.ndarray | None = None) -> np.ndarray:
     """(N, C) channels the node group assembles: per texel (flat index, default all) at view wo (N, 3) or (3,).
 
-    Bilinear in the grid index, as the node group's Linear image reads (see ``closure_nodes``)."""
+    Bilinear in the grid index, as the node group's Linear reads (see ``closure_nodes``)."""
     h, w, c = tables.mean.shape
     idx = np.arange(h * w) if texels is None else np.asarray(texels)
-    n = idx.shape[0]
-    interp = basis_at(tables, np.broadcast_to(np.asarray(wo, np.float64), (n, 3)))
+    interp = basis_at(tables, wo, idx)
     mean = np.asarray(tables.mean, np.float64).reshape(-1, c)[idx]
     co = np.asarray(tables.coeffs, np.float64).reshape(-1, tables.rank)[idx]
     return mean + np.einsum("nk,knc->nc", co, interp)
@@ -499,20 +579,19 @@ class MixChain:
     """The tables as the node group sums them: ``m + sum_k c_k B_k`` as a chain of Mix nodes.
 
     A Vector Math node costs about 20 ns per shading point under SVM on the CPU, a Mix node in Vector mode
-    (``a (1 - t) + b t``) about 6 ns (docs/rendering.md, "Node costs"). So the node group assembles each
-    quad's RGB lanes as ``S_0 = mean_rgb``, ``S_{k+1} = mix(S_k, sigma_k B_k, t_k)``, which is the same sum
-    when ``t_k = c_k / (sigma_k P_k)``, ``P_k = prod_{j > k} (1 - t_j)``, ``mean_rgb = m / P_{-1}`` (solved
-    from the last component to the first). ``sigma_k`` scales table k so that ``|t_k| <= 1/2``: then every
-    ``1 - t`` lies in [1/2, 3/2] and nothing divides by a small number. The alpha lanes keep the plain sum,
-    one Math Multiply Add per table (about 4 ns) with the coefficients ``c_k / sigma_k``.
+    (``a (1 - t) + b t``) about 6 (docs/rendering.md, "Node costs"). So the node group assembles every channel
+    as ``S_0 = m / P_{-1}``, ``S_{k+1} = mix(S_k, sigma_k B_k, t_k)`` (a quad's RGB lanes in one Vector Mix, its
+    alpha lane and the lanes of a packed scalar quad in Float Mixes), which is the same sum when
+    ``t_k = c_k / (sigma_k P_k)``, ``P_k = prod_{j > k} (1 - t_j)`` (solved from the last component to the
+    first). ``sigma_k`` scales table k so that ``|t_k| <= 1/2``: then every ``1 - t`` lies in [1/2, 3/2] and
+    nothing divides by a small number. One set of factors serves every lane, so the texels carry no other
+    coefficients.
 
-    ``mean`` (H, W, C): the chains' start on the RGB lanes, the plain mean on the alpha lanes; ``mix`` and
-    ``plain`` (H, W, K): ``t_k`` and ``c_k / sigma_k``; ``sigma`` (K,): the factor of table k.
+    ``mean`` (H, W, C): the chains' start; ``mix`` (H, W, K): ``t_k``; ``sigma`` (K,): the factor of table k.
     """
 
     mean: np.ndarray
     mix: np.ndarray
-    plain: np.ndarray
     sigma: np.ndarray
 
     @classmethod
@@ -529,10 +608,8 @@ class MixChain:
             sigma[kk] = 2.0 * big if big > 0.0 else 1.0
             t[:, kk] = ck / sigma[kk]
             prod *= 1.0 - t[:, kk]
-        mean = np.asarray(tables.mean, np.float64).reshape(-1, c).copy()
-        rgb = (np.arange(c) % 4) < 3
-        mean[:, rgb] /= prod[:, None]
-        return cls(mean.reshape(h, w, c), t.reshape(h, w, k), (co / sigma).reshape(h, w, k), sigma)
+        mean = np.asarray(tables.mean, np.float64).reshape(-1, c) / prod[:, None]
+        return cls(mean.reshape(h, w, c), t.reshape(h, w, k), sigma)
 
     def assemble(self, basis_at: np.ndarray, texels: np.ndarray) -> np.ndarray:
         """(N, C) channels as the nodes compute them, from the tables at the view (K, N, C) (the numpy
@@ -541,12 +618,8 @@ class MixChain:
         k = self.sigma.shape[0]
         s = self.mean.reshape(-1, c)[texels].copy()
         t = self.mix.reshape(-1, k)[texels]
-        plain = self.plain.reshape(-1, k)[texels]
-        rgb = (np.arange(c) % 4) < 3
         for kk in range(k):
-            b = basis_at[kk] * self.sigma[kk]
-            s[:, rgb] = s[:, rgb] * (1.0 - t[:, kk:kk + 1]) + b[:, rgb] * t[:, kk:kk + 1]
-            s[:, ~rgb] += b[:, ~rgb] * plain[:, kk:kk + 1]
+            s = s * (1.0 - t[:, kk:kk + 1]) + basis_at[kk] * self.sigma[kk] * t[:, kk:kk + 1]
         return s
 
 
