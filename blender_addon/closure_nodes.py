@@ -101,13 +101,30 @@ def packed_quads(tables: ClosureTables) -> dict[int, int]:
     return out
 
 
+def _free_lanes(tables: ClosureTables) -> list[tuple[str, int, int]]:
+    return [("mean", q, lane) for q, used in sorted(_lanes(tables.layout).items()) for lane in range(4)
+            if not used[lane]]
+
+
 def mix_places(tables: ClosureTables) -> list[tuple[str, int, int]]:
     """Where the chain factor t_k of each component k lies: ``("mean", q, lane)``, a lane of the mean map of
     quad q that holds no channel (ramps = 1 with GGX leaves 3 such lanes), else ``("mix", g, lane)``."""
-    free = [("mean", q, lane) for q, used in sorted(_lanes(tables.layout).items())
-            for lane in range(4) if not used[lane]]
+    free = _free_lanes(tables)
     rest = [("mix", i // 4, i % 4) for i in range(max(tables.rank - len(free), 0))]
     return (free + rest)[:tables.rank]
+
+
+def tile_places(tables: ClosureTables, interpolation: str) -> list[tuple[str, int, int]]:
+    """Where each texel's tile centre (u, v) lies (none with one cluster): read Closest, so in the mean maps'
+    free lanes after the chain factors when the material reads its maps Closest (the default) and two are
+    left, saving an image read; else in a map of its own, ``("tile", 0, lane)``, read Closest whatever the
+    material's interpolation (a blend of two tiles' centres points between them)."""
+    if tables.n_clusters == 1:
+        return []
+    free = _free_lanes(tables)[tables.rank:]
+    if interpolation == "Closest" and len(free) >= 2:
+        return free[:2]
+    return [("tile", 0, 0), ("tile", 0, 1)]
 
 
 def basis_tiles(tables: ClosureTables, chain: MixChain) -> dict[tuple, np.ndarray]:
@@ -149,12 +166,12 @@ def tile_name(key: tuple) -> str:
     return f"closure_basis_p_{key[1]}_{key[2]}" if key[0] == "p" else f"closure_basis{key[0]}_{key[1]}"
 
 
-def texel_maps(tables: ClosureTables, chain: MixChain) -> dict[str, list[np.ndarray]]:
+def texel_maps(tables: ClosureTables, chain: MixChain, interpolation: str = "Closest") -> dict[str, list[np.ndarray]]:
     """The per-texel RGBA maps (row 0 = top) of ``chain`` (``MixChain.of(tables)``): ``mean`` (one per quad:
-    the chains' start, and the factors t_k :func:`mix_places` puts in its free lanes), ``mix`` (the other
-    factors, 4 a map) and, with more than one cluster, ``tile``: where the centre of each texel's tile lies in
-    the atlases (:func:`atlas_shape`), as fractions of the atlas (the view's offset from it is added by the
-    nodes), read Closest."""
+    the chains' start, and in its free lanes the factors t_k :func:`mix_places` puts there), ``mix`` (the
+    other factors, 4 a map) and ``tile`` (a map of its own, or none: :func:`tile_places`) with where the centre
+    of each texel's tile lies in the atlases (:func:`atlas_shape`), as fractions of the atlas (the nodes add
+    the view's offset from it)."""
     mean = chain.mean.astype(np.float32)
     h, w, k = chain.mix.shape
     means = [mean[..., 4 * q:4 * q + 4].copy() for q in range(tables.layout.n_quads)]
@@ -163,15 +180,17 @@ def texel_maps(tables: ClosureTables, chain: MixChain) -> dict[str, list[np.ndar
     for kk, (where, i, lane) in enumerate(places):
         (means if where == "mean" else mix)[i][..., lane] = chain.mix[..., kk]
     out = {"mean": means, "mix": mix, "tile": []}
-    if tables.n_clusters > 1:
+    tplaces = tile_places(tables, interpolation)
+    if tplaces:
         cols, rows = atlas_shape(tables)
         cl = np.asarray(tables.clusters)
         p = tile_size(tables)
         inner = (tables.views - 1) / 2.0 + 1.5   # a tile's centre, in pixels (the grid index's offset)
-        tile = np.zeros((h, w, 4), np.float32)
-        tile[..., 0] = ((cl % cols) * p + inner) / (cols * p)
-        tile[..., 1] = ((cl // cols) * p + inner) / (rows * p)
-        out["tile"] = [tile]
+        centre = (((cl % cols) * p + inner) / (cols * p), ((cl // cols) * p + inner) / (rows * p))
+        if tplaces[0][0] == "tile":
+            out["tile"] = [np.zeros((h, w, 4), np.float32)]
+        for (where, i, lane), value in zip(tplaces, centre):
+            (out["tile"] if where == "tile" else means)[i][..., lane] = value
     return out
 
 
@@ -206,7 +225,7 @@ def build_group(asset, interpolation: str, created: list, image_dir=None):
     tables = check_tables(asset)
     base = f"{common.PREFIX} {asset.name}"
     chain = MixChain.of(tables)   # the texel maps and the tables' factors sigma_k, solved once
-    maps = texel_maps(tables, chain)
+    maps = texel_maps(tables, chain, interpolation)
     mean_imgs = [common.ensure_image(f"{base} closure_mean{q}", m, created, image_dir)
                  for q, m in enumerate(maps["mean"])]
     mix_imgs = [common.ensure_image(f"{base} closure_mix{g}", m, created, image_dir)
@@ -259,8 +278,10 @@ def _fill_group(ng, tables: ClosureTables, mean_imgs, mix_imgs, tile_imgs, tiles
     mix_nodes = [texel(img) for img in mix_imgs]
     lane_socks: dict[tuple[str, int], list] = {}
 
+    tile_nodes: list = []
+
     def lane_of(where, i, lane):
-        node = (mean_nodes if where == "mean" else mix_nodes)[i]
+        node = {"mean": mean_nodes, "mix": mix_nodes, "tile": tile_nodes}[where][i]
         if lane == 3:
             return node.outputs["Alpha"]
         if (where, i) not in lane_socks:
@@ -303,10 +324,13 @@ def _fill_group(ng, tables: ClosureTables, mean_imgs, mix_imgs, tile_imgs, tiles
     # with clusters the tables are atlases: the texel's tile offset (ox, oy), read Closest (a cluster's tile,
     # not a blend of two), plus the coordinates within a tile scaled to the atlas
     cols, rows = atlas_shape(tables)
-    if tile_imgs:
-        node = nb.new("ShaderNodeTexImage", image=tile_imgs[0], interpolation="Closest", extension="REPEAT")
+    for img in tile_imgs:
+        node = nb.new("ShaderNodeTexImage", image=img, interpolation="Closest", extension="REPEAT")
         nb.feed(node.inputs["Vector"], gin.outputs["Vector"])
-        off_u, off_w, _ = nb.separate(node.outputs["Color"])   # the tile's centre (texel_maps)
+        tile_nodes.append(node)
+    places = tile_places(tables, interpolation)
+    if places:   # the tile's centre (texel_maps)
+        off_u, off_w = (lane_of(*pl) for pl in places)
     else:
         off_u, off_w = off, off
     kxu, ksw, kxw = (nb.math("MULTIPLY", cr, half / (p * cols)), nb.math("MULTIPLY", sr, half / (p * rows)),
@@ -360,8 +384,11 @@ def _fill_group(ng, tables: ClosureTables, mean_imgs, mix_imgs, tile_imgs, tiles
 
     fade = None
     if view_fade > 0.0:   # as the closure shader: smoothly to 0 at the view horizon beyond the sampled views
-        xf = nb.math("MINIMUM", nb.math("MULTIPLY", wz, 1.0 / view_fade), 1.0)
-        fade = nb.math("MULTIPLY", nb.math("MULTIPLY", xf, xf), nb.math("MULTIPLY_ADD", xf, -2.0, 3.0))
+        node = nb.new("ShaderNodeMapRange", data_type="FLOAT", interpolation_type="SMOOTHSTEP")
+        nb.feed(node.inputs["Value"], wz)   # smoothstep(0, view_fade, wz): decoder.smooth_fade in one node
+        node.inputs["From Min"].default_value = 0.0
+        node.inputs["From Max"].default_value = float(view_fade)
+        fade = node.outputs["Result"]
 
     def color(name):
         """The colour times the view fade: every closure's colour scaled is the closures scaled, for a Mix node

@@ -75,21 +75,25 @@ def test_node_group_render_equals_its_numpy_twin(mods, tables_mod, tmp_path, the
     assert np.max(ref) > 1e-3
 
 
-@pytest.mark.parametrize("clusters,rank", [(1, 4), (7, 2)])
-def test_node_group_reads_one_table_set_or_an_atlas_of_clusters(mods, tables_mod, tmp_path, clusters, rank):
+@pytest.mark.parametrize("clusters,rank,interpolation", [(1, 4, "Closest"), (7, 2, "Closest"), (16, 1, "Closest"),
+                                                        (16, 1, "Linear")])
+def test_node_group_reads_one_table_set_or_an_atlas_of_clusters(mods, tables_mod, tmp_path, clusters, rank,
+                                                                interpolation):
     """One cluster of rank 4 (the tables of the previous version: one image a table, ramps = 3's last quad of
-    one scalar packed into one image) and 7 clusters of rank 2 (atlases of 3 x 3 tiles, two empty, that
-    quad packed into one; each
-    texel's tile read Closest; the factors t_k in the mean maps' free lanes): the render equals the twin."""
+    one scalar packed into one image); 7 clusters of rank 2 (atlases of 3 x 3 tiles, two empty, that quad
+    packed into one; the factors t_k in the mean maps' free lanes, each texel's tile centre in a map of its
+    own: one free lane is left); 16 of rank 1, the tile centre in the mean maps' free lanes when they are read
+    Closest, in a map of its own, read Closest, when they are read Linear. The render equals the twin."""
     material, _ = mods
     asset = lobe_asset(mods, seed=8, clusters=clusters, rank=rank)
     tables = asset.closure_tables
     assert (tables.n_clusters, tables.rank) == (clusters, rank)
     scene, plane, _ = bs.reset_scene(8)
-    mat, wi = bs.build_under_sun(material, asset, scene, plane, 35.0, 70.0, strength=2.0)
+    mat, wi = bs.build_under_sun(material, asset, scene, plane, 35.0, 70.0, strength=2.0,
+                                 interpolation=interpolation)
     group = next(n.node_tree for n in mat.node_tree.nodes if n.bl_idname == "ShaderNodeGroup")
     names = {n.image.name.rsplit(" ", 1)[-1] for n in group.nodes if n.bl_idname == "ShaderNodeTexImage"}
-    assert ("closure_tile" in names) == (clusters > 1)
+    assert ("closure_tile" in names) == (clusters > 1 and (rank > 1 or interpolation == "Linear"))
     assert any(name.startswith("closure_basis_p_") for name in names) == (rank > 1)
     _assert_close(bs.render_rgb(_svm(scene), tmp_path), node_reference(tables_mod, asset, wi, [0.0, 0.0, 1.0], 2.0))
 
@@ -164,6 +168,13 @@ def test_node_group_mirrors_with_the_uv_map_and_on_back_faces(mods, tables_mod, 
     material.build_material(asset, plane)
     ref = node_reference(tables_mod, asset, wi, [0, 0, 1], mirror_v=True)
     _assert_close(bs.render_rgb(_svm(scene), tmp_path, "b"), ref)
+
+    scene, plane, _ = bs.reset_scene(8)
+    plane.scale = (-1.0, 1.0, 1.0)               # mirrored in world x: texel columns reversed, +u along world -x
+    bs.add_sun(scene, wi, strength=1.0)
+    material.build_material(asset, plane)
+    ref = node_reference(tables_mod, asset, wi, [0, 0, 1], mirror_u=True)
+    _assert_close(bs.render_rgb(_svm(scene), tmp_path, "s"), ref)
 
 
 def test_rotation_turns_the_node_group_like_the_shader(mods, tables_mod, tmp_path):
