@@ -5,10 +5,12 @@ read images and do node math. So, per texel x, the parameters of the SVM
 closures that stand in for closure mode's lobes are written as functions of
 the view direction wo (tangent frame) and factorized:
 
-    p(x, wo) ~= m(x) + sum_k c_k(x) B_k(wo)                  (k = 0 .. rank-1)
+    p(x, wo) ~= m(x) + sum_k c_k(x) B_{cl(x),k}(wo)           (k = 0 .. rank-1)
 
-``m`` (one value per channel) and ``c_k`` are per-texel maps; the ``B_k`` are
-small tables over the stereographic view disc (``views`` x ``views`` grid,
+``m`` (one value per channel), ``c_k`` and the cluster ``cl`` are per-texel
+maps: local PCA, each cluster of texels with its own tables
+(:func:`factorize_clustered`). The ``B`` are small tables over the
+stereographic view disc (``views`` x ``views`` grid,
 ``trainer.core.asset.pca_grid_directions``: points outside the unit disc sit on the
 horizon), read with bilinear filtering. The node group
 (``blender_addon.closure_nodes``) assembles the channels and feeds Cycles'
@@ -36,7 +38,7 @@ multiply and clamp:
   :func:`glossy_inputs` inverts exactly.
 
 Channels are packed in RGBA quads (colours on RGB, so one image read gives a
-vector); the factorization is a truncated SVD of the per-texel residuals
+vector); each cluster's factorization is a truncated SVD of the per-texel residuals
 ``p - m`` with every channel divided by its spread over the whole asset, so no
 channel's unit dominates, and every grid view weighted by what a camera sees
 of a surface from it (:func:`view_weights`); then the colour channels' means
