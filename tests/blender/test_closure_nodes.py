@@ -21,6 +21,7 @@ pytestmark = [pytest.mark.bpy, pytest.mark.skipif(not bs.have_bpy_osl(), reason=
 
 REL = 2e-3
 ABS = 1e-5
+JUMP = 1e-3   # view continuity: a step's change between neighbouring pixels (log luminance)
 _assert_close = functools.partial(bs.assert_close, rel=REL, abs_=ABS)
 
 
@@ -278,3 +279,28 @@ def test_panel_representation_switches_the_closure_material_live(mods, tables_mo
     assert mat["nbtf_mode"] == "closure" and mat[material.SWITCH_PROP] == 1.0
     mat.nbtf.representation = "NEURAL"
     _assert_close(bs.render_rgb(scene, tmp_path, "osl"), lobe_reference(mods, asset, wi, [0, 0, 1]))
+
+
+def test_view_lookups_are_continuous_along_a_row_seen_in_perspective(mods, tmp_path):
+    """A perspective camera 0.25 m above uniform texels, a 96 px row seeing them from -60 to +60 degrees: the
+    view's grid index sweeps 9 cells. The node group's row (log luminance) has no jump at a cell boundary:
+    each step between neighbouring pixels is within JUMP of the mean of the steps beside it. Measured: 0.0002
+    with the bilinear reads; with the tables read at the nearest grid view, 0.003 at the cell boundaries."""
+    import bpy
+
+    material, _ = mods
+    asset = lobe_asset(mods, seed=6, uniform=True)
+    scene, plane, cam = bs.reset_scene(96)
+    scene.render.resolution_y = 4
+    cam.data.type = "PERSP"
+    cam.data.sensor_fit = "HORIZONTAL"
+    cam.data.lens = 18.0 / math.tan(math.radians(60.0))   # 36 mm sensor: +-60 degrees across the row
+    cam.location = (0.0, 0.0, 0.25)
+    bs.add_sun(scene, bs.direction(30.0, 0.0), strength=2.0)   # the GGX highlight inside the row's views
+    material.build_material(asset, plane)
+    assert bpy.data.node_groups[f"NBTF {asset.name} Closures (nodes)"]
+    lum = bs.render_rgb(_svm(scene), tmp_path).mean(axis=-1).astype(np.float64)
+    assert np.all(lum > 0.0) and np.all(lum.max(axis=1) / lum.min(axis=1) > 1.1)   # the BTF changes with view
+    step = np.diff(np.log(lum), axis=1)
+    bend = np.abs(step[:, 1:-1] - 0.5 * (step[:, :-2] + step[:, 2:]))
+    assert bend.max() <= JUMP, f"largest step change {bend.max():.4f} at {np.unravel_index(bend.argmax(), bend.shape)}"
