@@ -268,17 +268,17 @@ def _fill_group(ng, tables: ClosureTables, mean_imgs, mix_imgs, tile_imgs, tiles
     k, v = tables.rank, tables.views
     p = tile_size(tables)
 
-    def texel(img):
-        node = nb.new("ShaderNodeTexImage", image=img, interpolation=interpolation, extension="REPEAT")
+    def texel(img, how=interpolation):
+        node = nb.new("ShaderNodeTexImage", image=img, interpolation=how, extension="REPEAT")
         nb.feed(node.inputs["Vector"], gin.outputs["Vector"])
         return node
 
-    # the per-texel maps, each read once; a map's lanes separated where a chain factor lies in them
+    # the per-texel maps, each read once (a tile map Closest: a blend of two tiles' centres points between
+    # them); a map's lanes separated where a chain factor or the tile centre lies in them
     mean_nodes = [texel(img) for img in mean_imgs]
     mix_nodes = [texel(img) for img in mix_imgs]
+    tile_nodes = [texel(img, "Closest") for img in tile_imgs]
     lane_socks: dict[tuple[str, int], list] = {}
-
-    tile_nodes: list = []
 
     def lane_of(where, i, lane):
         node = {"mean": mean_nodes, "mix": mix_nodes, "tile": tile_nodes}[where][i]
@@ -321,13 +321,9 @@ def _fill_group(ng, tables: ClosureTables, mean_imgs, mix_imgs, tile_imgs, tiles
     # s_r = (cr x - sr y, sr x + cr y) / (1 + wz); |s_r| <= 1 (t, b, n orthonormal, wz >= 0), so the index
     # (s + 1) (V - 1) / 2 lies in [0, V - 1] without a clamp (a rounding step beyond reads the edge copy)
     off = (half + 1.5) / p
-    # with clusters the tables are atlases: the texel's tile offset (ox, oy), read Closest (a cluster's tile,
-    # not a blend of two), plus the coordinates within a tile scaled to the atlas
+    # with clusters the tables are atlases: the texel's tile centre plus the coordinates within a tile scaled
+    # to the atlas
     cols, rows = atlas_shape(tables)
-    for img in tile_imgs:
-        node = nb.new("ShaderNodeTexImage", image=img, interpolation="Closest", extension="REPEAT")
-        nb.feed(node.inputs["Vector"], gin.outputs["Vector"])
-        tile_nodes.append(node)
     places = tile_places(tables, interpolation)
     if places:   # the tile's centre (texel_maps)
         off_u, off_w = (lane_of(*pl) for pl in places)

@@ -323,7 +323,7 @@ def add_subcommands(subparsers) -> None:
     tb.add_argument("--out", default=None, help="write here instead of replacing ASSET")
     tb.add_argument("--views", type=int, default=None, metavar="V", help="view grid size (default 17)")
     tb.add_argument("--clusters", type=int, default=None, metavar="M",
-                    help="texel clusters, each with its own tables (default 64, at most texels / 4)")
+                    help="texel clusters, each with its own tables (default 64, at most texels / 2)")
     tb.add_argument("--rank", type=int, default=None, metavar="K",
                     help="components per cluster (default 1; each costs the node group 4 table reads)")
     tb.add_argument("--overwrite", action="store_true", help="replace --out if it exists")

@@ -48,6 +48,7 @@ are de-biased for the clamp at 0 the nodes apply (:func:`debias_colours`).
 from __future__ import annotations
 
 import dataclasses
+import warnings
 
 import numpy as np
 
@@ -184,7 +185,7 @@ class TableLayout:
         return out
 
     def colour_indices(self) -> list[int]:
-        """The flat indices of every colour channel (the ones the nodes clamp at 0)."""
+        """The flat indices of every colour channel (the ones the closures clamp at 0)."""
         off = self.offsets()
         return [off[name] + i for name, w in self.channels() if w == 3 for i in range(3)]
 
@@ -443,8 +444,6 @@ def cluster_texels(features: np.ndarray, clusters: int, seed: int = 0) -> np.nda
     if m == 1:
         return np.zeros(n, np.int32)
     scale = float(np.abs(features).max()) or 1.0
-    import warnings  # noqa: PLC0415
-
     with warnings.catch_warnings():   # an empty cluster is dropped below
         warnings.simplefilter("ignore")
         _, labels = kmeans2(np.asarray(features, np.float64) / scale, m, iter=20, minit="++",
@@ -484,7 +483,7 @@ DEBIAS_ROUNDS = 4
 def debias_colours(samples: np.ndarray, layout: TableLayout, mean: np.ndarray, coeffs: np.ndarray,
                    basis: np.ndarray, labels: np.ndarray | None = None, rounds: int = DEBIAS_ROUNDS,
                    chunk: int = 1024, weights: np.ndarray | None = None) -> np.ndarray:
-    """The per-texel means of the colour channels shifted so that the colours the nodes clamp at 0 keep each
+    """The per-texel means of the colour channels shifted so that the colours the closures clamp at 0 keep each
     texel's average over the grid views, weighted by ``weights`` (``compute_tables``: :func:`view_weights`; default
     equal). The clamp of a factorized colour that dips below 0 adds light: the scene test's node group rendered
     1.4-1.9 % brighter than closure mode without this; matching equal-weight averages instead let the horizon
@@ -626,7 +625,7 @@ class MixChain:
 
 
 def closure_inputs(layout: TableLayout, ch: np.ndarray) -> dict[str, np.ndarray]:
-    """Flat channels (N, C) -> the SVM closures' inputs as the nodes clamp them (tangent frame).
+    """Flat channels (N, C) -> the SVM closures' inputs as the closures clamp them (tangent frame).
 
     ``diffuse_colors`` and ``toon_colors`` (N, R, 3) >= 0, ``diffuse_normals`` (N, R, 3) (the Toon BSDFs'
     too); ``ggx_color`` (N, 3) >= 0,
