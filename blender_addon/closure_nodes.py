@@ -28,9 +28,11 @@ alpha lane in Float Mixes):
 Cost (docs/rendering.md, "Node costs"): under SVM on the CPU a Vector Math node
 costs about 20 ns a shading point, a Mix node in Vector mode about 6, a Math
 node 4-7, an image read about 16. So the vector arithmetic here is Mix nodes
-(``Nodes.mix``, ``mixf``, ``scaled``, ``dot``); one Vector Math cross product
-remains. The colours need no clamp at 0: Cycles and EEVEE clamp closure
-colours themselves (see ``color`` in :func:`_fill_group`).
+(``Nodes.mix``, ``mixf``, ``scaled``, ``third_dot``); one Vector Math cross
+product remains, and an Add for the turned GGX tangent, which Cycles folds
+away with Rotation 0 (as it folds every rotation step here). The colours need
+no clamp at 0: Cycles and EEVEE clamp closure colours themselves (see
+``color`` in :func:`_fill_group`).
 
 View lookup: ``wo = (I.t, I.b, I.n)`` in the closure shader's tangent frame
 (the UV tangent, the signed bitangent ``h (n x t)`` with the handedness of a
@@ -259,8 +261,9 @@ def build_group(asset, interpolation: str, created: list, image_dir=None):
 
 def _fill_group(ng, tables: ClosureTables, mean_imgs, mix_imgs, tile_imgs, tiles, interpolation: str,
                 view_fade: float = 0.0, table_interpolation: str = "Linear") -> None:
-    """The group's nodes. Vector arithmetic is done with Mix nodes (``Nodes.mix``, ``scaled``, ``dot``: a third
-    of a Vector Math node's cost), scalars with Math nodes; only the cross product stays a Vector Math node."""
+    """The group's nodes. Vector arithmetic is done with Mix nodes (``Nodes.mix``, ``scaled``, ``third_dot``: a
+    third of a Vector Math node's cost), scalars with Math nodes; the cross product stays a Vector Math node,
+    and the turned GGX tangent's Add (folded away with Rotation 0)."""
     nb = Nodes(ng)
     gin = nb.new("NodeGroupInput")
     gout = nb.new("NodeGroupOutput")
@@ -299,24 +302,26 @@ def _fill_group(ng, tables: ClosureTables, mean_imgs, mix_imgs, tile_imgs, tiles
     n = geo.outputs["Normal"]
     t = gin.outputs["Tangent"]
     nxt = nb.vmath("CROSS_PRODUCT", n, t)
-    mirrored = nb.math("LESS_THAN", nb.dot(nxt, gin.outputs["Bitangent"]), 0.0)
-    handed = nb.math("MULTIPLY", nb.math("MULTIPLY_ADD", mirrored, -2.0, 1.0),
-                     nb.math("MULTIPLY_ADD", geo.outputs["Backfacing"], -2.0, 1.0))
-    b = nb.scaled(nxt, handed)
+    # h = +1 where the UV map is not mirrored (nxt . B >= 0) and the face is seen from the front, or mirrored
+    # and seen from behind: Compare (epsilon 1/2) of the two 0 / 1 flags
+    mirrored = nb.math("LESS_THAN", nb.third_dot(nxt, gin.outputs["Bitangent"]), 0.0)
+    same = nb.math("COMPARE", mirrored, geo.outputs["Backfacing"], 0.5)
+    b = nb.scaled(nxt, nb.math("MULTIPLY_ADD", same, 2.0, -1.0))
     cr = nb.math("COSINE", gin.outputs["Rotation"])
     sr = nb.math("SINE", gin.outputs["Rotation"])
     nsr = nb.math("MULTIPLY", sr, -1.0)
 
     def turned(x, y):
-        """(x, y) in the turned frame (t_r = cr t - sr b, b_r = cr b + sr t) -> along (t, b)."""
-        return (nb.math("MULTIPLY_ADD", x, cr, nb.math("MULTIPLY", y, sr)),
-                nb.math("MULTIPLY_ADD", y, cr, nb.math("MULTIPLY", x, nsr)))
+        """(x, y) in the turned frame (t_r = cr t - sr b, b_r = cr b + sr t) -> along (t, b). Multiplications
+        and an Add, which Cycles folds away with Rotation 0 (x * 1, y * 0, + 0), not Multiply Adds."""
+        return (nb.math("ADD", nb.math("MULTIPLY", x, cr), nb.math("MULTIPLY", y, sr)),
+                nb.math("ADD", nb.math("MULTIPLY", y, cr), nb.math("MULTIPLY", x, nsr)))
 
-    # view -> stereographic point s in the turned frame -> table coordinates (the same in every table)
+    # view -> stereographic point s in the turned frame -> table coordinates (the same in every table). The
+    # view's coordinates are thirds (Nodes.third_dot); the factor 3 goes into the constants.
     inc = geo.outputs["Incoming"]
-    x, y = nb.dot(inc, t), nb.dot(inc, b)
-    wz = nb.math("MAXIMUM", nb.dot(inc, n), 0.0)
-    inv = nb.math("DIVIDE", 1.0, nb.math("ADD", wz, 1.0))
+    x3, y3 = nb.third_dot(inc, t), nb.third_dot(inc, b)
+    wz3 = nb.math("MAXIMUM", nb.third_dot(inc, n), 0.0)
     half = (v - 1) / 2.0
     # s_r = (cr x - sr y, sr x + cr y) / (1 + wz); |s_r| <= 1 (t, b, n orthonormal, wz >= 0), so the index
     # (s + 1) (V - 1) / 2 lies in [0, V - 1] without a clamp (a rounding step beyond reads the edge copy)
@@ -329,12 +334,12 @@ def _fill_group(ng, tables: ClosureTables, mean_imgs, mix_imgs, tile_imgs, tiles
         off_u, off_w = (lane_of(*pl) for pl in places)
     else:
         off_u, off_w = off, off
-    kxu, ksw, kxw = (nb.math("MULTIPLY", cr, half / (p * cols)), nb.math("MULTIPLY", sr, half / (p * rows)),
-                     nb.math("MULTIPLY", cr, half / (p * rows)))
-    nksu = nb.math("MULTIPLY", nsr, half / (p * cols))
-    u = nb.math("MULTIPLY_ADD", nb.math("MULTIPLY_ADD", x, kxu, nb.math("MULTIPLY", y, nksu)), inv, off_u)
-    w = nb.math("MULTIPLY_ADD", nb.math("MULTIPLY_ADD", x, ksw, nb.math("MULTIPLY", y, kxw)), inv, off_w)
-    uv = nb.combine(u, w, 0.0)
+    den = nb.math("MULTIPLY_ADD", wz3, 3.0, 1.0)   # 1 + wz
+    qu = nb.math("DIVIDE", 3.0 * half / (p * cols), den)
+    qw = qu if rows == cols else nb.math("DIVIDE", 3.0 * half / (p * rows), den)
+    xr, yr = (nb.math("ADD", nb.math("MULTIPLY", x3, cr), nb.math("MULTIPLY", y3, nsr)),
+              nb.math("ADD", nb.math("MULTIPLY", x3, sr), nb.math("MULTIPLY", y3, cr)))
+    uv = nb.combine(nb.math("MULTIPLY_ADD", xr, qu, off_u), nb.math("MULTIPLY_ADD", yr, qw, off_w), 0.0)
 
     # each channel m + sum_k c_k B_k as a chain of Mix nodes (closure_tables.MixChain): a quad's RGB lanes in
     # one Vector Mix a table, its alpha and a packed quad's lanes in Float Mixes
@@ -381,9 +386,9 @@ def _fill_group(ng, tables: ClosureTables, mean_imgs, mix_imgs, tile_imgs, tiles
     fade = None
     if view_fade > 0.0:   # as the closure shader: smoothly to 0 at the view horizon beyond the sampled views
         node = nb.new("ShaderNodeMapRange", data_type="FLOAT", interpolation_type="SMOOTHSTEP")
-        nb.feed(node.inputs["Value"], wz)   # smoothstep(0, view_fade, wz): decoder.smooth_fade in one node
+        nb.feed(node.inputs["Value"], wz3)   # smoothstep(0, view_fade, wz): decoder.smooth_fade in one node
         node.inputs["From Min"].default_value = 0.0
-        node.inputs["From Max"].default_value = float(view_fade)
+        node.inputs["From Max"].default_value = float(view_fade) / 3.0
         fade = node.outputs["Result"]
 
     def color(name):
@@ -425,8 +430,9 @@ def _fill_group(ng, tables: ClosureTables, mean_imgs, mix_imgs, tile_imgs, tiles
         nb.feed(node.inputs["Anisotropy"], scalar("ggx_anisotropy"))
         node.inputs["Rotation"].default_value = 0.0
         nb.feed(node.inputs["Normal"], tilted("ggx"))
-        # t_r = cr t - sr b, up to its length (the closure takes only its direction about the normal)
-        nb.feed(node.inputs["Tangent"], nb.mix(nb.scaled(t, cr), nb.scaled(b, nsr), 0.5))
+        # t_r = cr t - sr b (the closure takes only its direction about the normal): a Vector Math Add, which
+        # Cycles folds to t with Rotation 0 (t * 1 + b * 0)
+        nb.feed(node.inputs["Tangent"], nb.vmath("ADD", nb.scaled(t, cr), nb.scaled(b, nsr)))
         shaders.append(node.outputs[0])
     acc = shaders[0]
     for sh in shaders[1:]:

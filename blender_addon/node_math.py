@@ -92,10 +92,12 @@ class Nodes:
         """``f v`` (a Mix node from 0)."""
         return self.mix(None, v, f)
 
-    def dot(self, a, b):
-        """``a . b``: the product by components (a Mix node from 0) summed (about 16 ns; Dot Product 26)."""
-        x, y, z = self.separate(self.mix(None, a, b, non_uniform=True))
-        return self.math("ADD", self.math("ADD", x, y), z)
+    def third_dot(self, a, b):
+        """``a . b / 3`` wherever a float input takes it: the product by components (a non-uniform Mix from 0),
+        a vector socket, which Cycles (SVM's vector-to-float conversion) and EEVEE turn into a float by the mean
+        of its components. One Mix and one conversion, where the product's components separated and added
+        compile to six SVM instructions (docs/rendering.md, "Closure node group")."""
+        return self.mix(None, a, b, non_uniform=True)
 
     def combine(self, x, y, z):
         node = self.new("ShaderNodeCombineXYZ")

@@ -101,15 +101,23 @@ def test_node_group_reads_one_table_set_or_an_atlas_of_clusters(mods, tables_mod
 
 def test_node_group_does_its_vector_arithmetic_with_mix_nodes(mods):
     """A Vector Math node costs 3-5 Mix nodes under SVM (benchmarks/bench_svm_nodes.py), so the group keeps
-    only the one Mix nodes cannot do, the frame's cross product (no colour clamps: the closures clamp); the
-    view fade scales the colours, no Mix Shader."""
+    only the frame's cross product, which Mix nodes cannot do, and the turned GGX tangent's Add, which Cycles
+    folds away with Rotation 0 (no colour clamps: the closures clamp); the dot products are non-uniform Mixes
+    read as floats (the mean of the components, Nodes.third_dot), no Separate XYZ; the view fade scales the
+    colours, no Mix Shader."""
     material, _ = mods
     asset = lobe_asset(mods)
     scene, plane, _ = bs.reset_scene(8)
     mat = material.build_material(asset, plane)
     group = next(n.node_tree for n in mat.node_tree.nodes if n.bl_idname == "ShaderNodeGroup")
-    ops = sorted(n.operation for n in group.nodes if n.bl_idname == "ShaderNodeVectorMath")
-    assert ops == ["CROSS_PRODUCT"]
+    ops = {n.name: n.operation for n in group.nodes if n.bl_idname == "ShaderNodeVectorMath"}
+    assert sorted(ops.values()) == ["ADD", "CROSS_PRODUCT"]
+    add = next(n for n in group.nodes if n.bl_idname == "ShaderNodeVectorMath" and n.operation == "ADD")
+    assert [link.to_socket.name for link in add.outputs[0].links] == ["Tangent"]
+    # the view's three coordinates and the handedness test: products read straight into Math nodes
+    products = [n for n in group.nodes if n.bl_idname == "ShaderNodeMix" and n.factor_mode == "NON_UNIFORM"]
+    assert len(products) == 4
+    assert all(link.to_node.bl_idname == "ShaderNodeMath" for n in products for link in n.outputs[1].links)
     assert not any(n.bl_idname == "ShaderNodeMixShader" for n in group.nodes)
     assert sum(n.bl_idname == "ShaderNodeMix" for n in group.nodes) > 4 * asset.closure_tables.rank
 
