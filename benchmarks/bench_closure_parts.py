@@ -38,7 +38,6 @@ import bench_closure_render as bcr  # noqa: E402
 import bench_output  # noqa: E402
 import bpy_scene as bs  # noqa: E402
 import render_cost as rc  # noqa: E402
-from lobe_assets import with_lobes  # noqa: E402
 
 VARIANTS = ("as built", "one sum per output", "sums of 4 outputs", "frame from the nodes", "no frame",
             "OSL closures only", "no lobe decoder", "Lambert for the ramp", "no GGX lobe")
@@ -89,9 +88,8 @@ def _edit_source(script, variant: str, dec) -> None:
 
 
 def _variant(material, lobes_mod, plane, args, variant: str) -> None:
-    asset = with_lobes(bs.random_asset(args.resolution, latent_dim=8, hidden=(64, 64, 64), seed=1,
-                                       name=f"parts {variant}"), lobes_mod, seed=1, hidden=tuple(args.lobe_hidden),
-                       ramps=args.ramps)
+    asset = bcr.closure_asset(lobes_mod, args.resolution, name=f"parts {variant}", lobe_hidden=args.lobe_hidden,
+                              ramps=args.ramps)
     mat = material.build_material(asset, plane, mode="closure")
     mat.name = f"parts {variant}"
     nt = mat.node_tree

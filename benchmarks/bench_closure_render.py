@@ -46,6 +46,13 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def closure_asset(lobes_mod, resolution: int, name: str = "bench closure", latents: int = 8,
+                  key_hidden=(64, 64, 64), lobe_hidden=(32, 32), ramps: int = 1):
+    """The benchmark's closure-mode asset: random latents and decoder (seed 1) with a lobe decoder (seed 1)."""
+    return with_lobes(bs.random_asset(resolution, latent_dim=latents, hidden=tuple(key_hidden), seed=1, name=name),
+                      lobes_mod, seed=1, hidden=tuple(lobe_hidden), ramps=ramps)
+
+
 def _scene(r: int, n_lights: int, threads: int):
     scene, plane, _ = bs.reset_scene(r)
     scene.render.threads = threads
@@ -69,9 +76,8 @@ def run(argv: list[str] | None = None) -> int:
         base_plane = rc.plane_copy(scene, plane, "principled")
         rc.principled(base_plane)
         closure_plane = rc.plane_copy(scene, plane, "closure")
-        asset = with_lobes(bs.random_asset(r, latent_dim=args.latents, hidden=tuple(args.key_hidden), seed=1,
-                                           name="bench closure"), lobes_mod, seed=1,
-                           hidden=tuple(args.lobe_hidden), ramps=args.ramps)
+        asset = closure_asset(lobes_mod, r, latents=args.latents, key_hidden=args.key_hidden,
+                              lobe_hidden=args.lobe_hidden, ramps=args.ramps)
         material.build_material(asset, closure_plane, mode="closure")
         key_plane = rc.plane_copy(scene, plane, "key lights")
         asset = bs.random_asset(r, latent_dim=args.latents, hidden=tuple(args.key_hidden), seed=1,

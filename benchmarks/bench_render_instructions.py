@@ -91,7 +91,6 @@ def _save_variants(args, workdir: str) -> dict[str, str]:
     import bpy  # noqa: PLC0415
     import bpy_scene as bs  # noqa: PLC0415
     import render_cost as rc  # noqa: PLC0415
-    from lobe_assets import with_lobes  # noqa: PLC0415
 
     material = bs.load("blender_addon.material")
     lobes_mod = bs.load("trainer.core.lobes")
@@ -102,9 +101,7 @@ def _save_variants(args, workdir: str) -> dict[str, str]:
         if name == "principled":
             rc.principled(obj)
         else:
-            asset = with_lobes(bs.random_asset(args.resolution, latent_dim=8, hidden=(64, 64, 64), seed=1,
-                                               name="bench closure"), lobes_mod, seed=1, hidden=(32, 32), ramps=1)
-            material.build_material(asset, obj, mode="closure")
+            material.build_material(bcr.closure_asset(lobes_mod, args.resolution), obj, mode="closure")
         scene.cycles.shading_system = False   # the node group, as GPU Cycles renders it
         for img in bpy.data.images:
             if img.has_data and not img.packed_file and img.source in ("GENERATED", "FILE"):

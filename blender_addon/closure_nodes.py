@@ -311,11 +311,12 @@ def _fill_group(ng, tables: ClosureTables, mean_imgs, mix_imgs, tile_imgs, tiles
     sr = nb.math("SINE", gin.outputs["Rotation"])
     nsr = nb.math("MULTIPLY", sr, -1.0)
 
-    def turned(x, y):
-        """(x, y) in the turned frame (t_r = cr t - sr b, b_r = cr b + sr t) -> along (t, b). Multiplications
-        and an Add, which Cycles folds away with Rotation 0 (x * 1, y * 0, + 0), not Multiply Adds."""
-        return (nb.math("ADD", nb.math("MULTIPLY", x, cr), nb.math("MULTIPLY", y, sr)),
-                nb.math("ADD", nb.math("MULTIPLY", y, cr), nb.math("MULTIPLY", x, nsr)))
+    def rotated(x, y, s, ns):
+        """``(cr x + s y, cr y + ns x)``: with ``(sr, nsr)`` from the turned frame (t_r = cr t - sr b,
+        b_r = cr b + sr t) to along (t, b), with ``(nsr, sr)`` back. Multiplications and an Add, which Cycles
+        folds away with Rotation 0 (x * 1, y * 0, + 0), not Multiply Adds."""
+        return (nb.math("ADD", nb.math("MULTIPLY", x, cr), nb.math("MULTIPLY", y, s)),
+                nb.math("ADD", nb.math("MULTIPLY", y, cr), nb.math("MULTIPLY", x, ns)))
 
     # view -> stereographic point s in the turned frame -> table coordinates (the same in every table). The
     # view's coordinates are thirds (Nodes.third_dot); the factor 3 goes into the constants.
@@ -337,8 +338,7 @@ def _fill_group(ng, tables: ClosureTables, mean_imgs, mix_imgs, tile_imgs, tiles
     den = nb.math("MULTIPLY_ADD", wz3, 3.0, 1.0)   # 1 + wz
     qu = nb.math("DIVIDE", 3.0 * half / (p * cols), den)
     qw = qu if rows == cols else nb.math("DIVIDE", 3.0 * half / (p * rows), den)
-    xr, yr = (nb.math("ADD", nb.math("MULTIPLY", x3, cr), nb.math("MULTIPLY", y3, nsr)),
-              nb.math("ADD", nb.math("MULTIPLY", x3, sr), nb.math("MULTIPLY", y3, cr)))
+    xr, yr = rotated(x3, y3, nsr, sr)   # s_r's coordinates, thirds
     uv = nb.combine(nb.math("MULTIPLY_ADD", xr, qu, off_u), nb.math("MULTIPLY_ADD", yr, qw, off_w), 0.0)
 
     # each channel m + sum_k c_k B_k as a chain of Mix nodes (closure_tables.MixChain): a quad's RGB lanes in
@@ -404,7 +404,7 @@ def _fill_group(ng, tables: ClosureTables, mean_imgs, mix_imgs, tile_imgs, tiles
     def tilted(prefix):
         """normalize(n + a t_r + c b_r) up to its length (the closures normalize their Normal): n + a' t + c' b
         in three Mix nodes, (n + a' t) / 2 then 2/3 of it plus c' b / 3."""
-        a, c = turned(scalar(f"{prefix}_slope_x"), scalar(f"{prefix}_slope_y"))
+        a, c = rotated(scalar(f"{prefix}_slope_x"), scalar(f"{prefix}_slope_y"), sr, nsr)
         return nb.mix(nb.mix(n, nb.scaled(t, a), 0.5), nb.scaled(b, c), 1.0 / 3.0)
 
     shaders = []
