@@ -49,6 +49,37 @@ def have_bpy_osl() -> bool:
     return bool(getattr(bpy.app.build_options, "cycles_osl", False))
 
 
+DEVICE_ENV = "NBTF_CYCLES_DEVICE"   # e.g. OPTIX: the scene test's renders on that GPU back end (docs/rendering.md)
+GPU_BACKENDS = ("OPTIX", "CUDA", "HIP", "ONEAPI", "METAL")
+
+
+def use_cycles_device(scene, backend: str | None = None) -> str:
+    """Render ``scene`` on the GPUs of ``backend`` (default ``$NBTF_CYCLES_DEVICE``; unset or ``CPU``: the CPU,
+    as every test does). Returns what renders, e.g. ``"OPTIX: NVIDIA H100"``. Raises RuntimeError naming the
+    variable where the back end is unknown or Cycles finds no device of it (a GPU run never falls back to the
+    CPU unnoticed). Call it after each factory reset: the reset restores the preferences too."""
+    import bpy  # noqa: PLC0415
+
+    backend = (os.environ.get(DEVICE_ENV, "") if backend is None else backend).strip().upper() or "CPU"
+    if backend == "CPU":
+        scene.cycles.device = "CPU"
+        return "CPU"
+    if backend not in GPU_BACKENDS:
+        raise RuntimeError(f"{DEVICE_ENV}={backend}: not a Cycles device; use CPU or one of {', '.join(GPU_BACKENDS)}")
+    prefs = bpy.context.preferences.addons["cycles"].preferences
+    prefs.compute_device_type = backend
+    prefs.refresh_devices()
+    gpus = [d for d in prefs.devices if d.type == backend]
+    if not gpus:
+        found = ", ".join(f"{d.name} ({d.type})" for d in prefs.devices) or "none"
+        raise RuntimeError(f"{DEVICE_ENV}={backend}: Cycles finds no {backend} device on this machine "
+                           f"(devices: {found})")
+    for d in prefs.devices:
+        d.use = d.type == backend
+    scene.cycles.device = "GPU"
+    return f"{backend}: {', '.join(d.name for d in gpus)}"
+
+
 def reset_scene(resolution: int = 8, plane_size: float = 2.0):
     """Empty factory scene with the plane and the camera; returns (scene, plane, camera)."""
     import bpy  # noqa: PLC0415

@@ -159,6 +159,7 @@ def build_scene(name: str, resolution: int = RESOLUTION):
         raise ValueError(f"unknown scene {name!r}; known: {sorted(SCENES)}")
     spec = SCENES[name]
     scene, plane, cam = bs.reset_scene(resolution)
+    bs.use_cycles_device(scene)   # the CPU unless $NBTF_CYCLES_DEVICE names a GPU back end
     bpy.data.objects.remove(plane)
     scene.cycles.filter_width = 1.5
     scene.cycles.max_bounces = spec["max_bounces"]

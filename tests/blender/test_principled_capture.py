@@ -175,3 +175,25 @@ def test_harness_self_vs_diffuse_baseline(pb, sh, scene_name):
           f"Diffuse baseline {baseline:.4f}")
     assert same < SELF_MAX
     assert baseline > DIFFUSE_MIN and baseline > 3 * same
+
+
+def test_harness_renders_on_the_device_named_and_never_falls_back_unnoticed(sh, monkeypatch):
+    """$NBTF_CYCLES_DEVICE moves the harness scenes to a GPU back end (the OptiX run of docs/rendering.md);
+    a back end Cycles does not find here is an error naming the variable, not a CPU render."""
+    monkeypatch.delenv(bs.DEVICE_ENV, raising=False)
+    scene, _ = sh.build_scene("sun", 8)
+    assert scene.cycles.device == "CPU"
+    import bpy  # noqa: PLC0415
+
+    prefs = bpy.context.preferences.addons["cycles"].preferences
+    prefs.refresh_devices()
+    if any(d.type == "OPTIX" for d in prefs.devices):
+        pytest.skip("this machine has an OptiX device: the missing-device error cannot be provoked")
+    monkeypatch.setenv(bs.DEVICE_ENV, "optix")
+    with pytest.raises(RuntimeError, match=r"NBTF_CYCLES_DEVICE=OPTIX: Cycles finds no OPTIX device"):
+        sh.build_scene("sun", 8)
+    monkeypatch.setenv(bs.DEVICE_ENV, "VULKAN")
+    with pytest.raises(RuntimeError, match="not a Cycles device; use CPU or one of OPTIX"):
+        sh.build_scene("sun", 8)
+    monkeypatch.setenv(bs.DEVICE_ENV, "cpu")
+    assert sh.build_scene("sun", 8)[0].cycles.device == "CPU"

@@ -288,6 +288,9 @@ _ROWS: dict = {}
 
 @pytest.fixture(scope="module")
 def fitted(tmp_path_factory):
+    import bpy  # noqa: PLC0415
+
+    device = bs.use_cycles_device(bpy.context.scene)   # before the fit: a GPU named but missing fails at once
     info = fit_principled_asset(tmp_path_factory.mktemp("scene_closure"), size=TEST_SIZE, spec=TEST_SPEC,
                                 texel_size_mm=TEST_TEXEL_MM, fit=TEST_FIT)
     print(f"\ncapture {info['n_configs']} configurations: {info['seconds_capture']:.1f} s; "
@@ -295,7 +298,8 @@ def fitted(tmp_path_factory):
           f"closure mode {info['holdout_closure']['rmse']:.5g}")
     yield info
     if _ROWS:
-        print("\n" + format_table([_ROWS[n] for n in SCENE_NAMES if n in _ROWS]))
+        print(f"\nscenes rendered on {device} (${bs.DEVICE_ENV})\n"
+              + format_table([_ROWS[n] for n in SCENE_NAMES if n in _ROWS]))
 
 
 @pytest.mark.parametrize("name", SCENE_NAMES)
