@@ -16,7 +16,7 @@ from trainer.core.decoder import DecoderWeights, evaluate
 from trainer.core.errors import AssetError
 from trainer.core.preprocess import Whitening
 from trainer.core.reconstruct import reconstruct
-from trainer.core.sampling import directions_from_angles, parse_spec
+from trainer.core.sampling import AngularSampling, directions_from_angles, parse_spec
 from trainer.fitting.pca import fit_pca
 from trainer.fitting.prepare import prepare
 
@@ -82,6 +82,20 @@ def test_neural_round_trip(tmp_path, rng):
     wi = directions_from_angles([0.2, 0.5, 1.0], [0.0, 1.0, -2.0])
     wo = directions_from_angles([0.4, 0.1, 0.7], [3.0, 0.2, 1.0])
     np.testing.assert_allclose(reconstruct(b, ty, tx, wi, wo), reconstruct(a, ty, tx, wi, wo), rtol=2e-2, atol=1e-5)
+
+
+def test_manifest_writes_each_list_of_numbers_on_one_line_and_leaves_strings_alone(tmp_path, rng):
+    a = neural_asset(rng)
+    a.sampling = AngularSampling.explicit_degrees(parse_spec("grid:4,3").degrees(), name="twelve")
+    a.manifest = {"training": {"note": "[3,4] and [1,\n2]", "steps": [10, -2.5e-07, 3]}}
+    path = write_asset(a, tmp_path / "n.nbtf")
+    text = (path / "manifest.json").read_text()
+    configs = read_asset(path).manifest["sampling"]["configs_deg"]
+    assert len(configs) == 12 and read_asset(path).sampling == a.sampling
+    lines = {line.strip().rstrip(",") for line in text.splitlines()}
+    assert all("[" + ", ".join(json.dumps(v) for v in row) + "]" in lines for row in configs)   # one a line
+    assert '"steps": [10, -2.5e-07, 3]' in text
+    assert read_asset(path).manifest["training"]["note"] == "[3,4] and [1,\n2]"
 
 
 def test_float_storage_when_half_would_lose_precision(tmp_path, rng):

@@ -236,10 +236,30 @@ def test_mix_chains_sum_the_tables_exactly_with_bounded_factors(rank):
 
 def test_tables_round_trip_through_the_asset_and_bad_files_are_named(tmp_path):
     a = _asset(seed=4, ramps=2)
-    path = write_asset(a, tmp_path / "t.nbtf")
+    exact = read_asset(write_asset(a, tmp_path / "f.nbtf", half=False))
+    path = write_asset(a, tmp_path / "t.nbtf")         # half="auto": float16 where each channel allows
     back = read_asset(path)
+    storage = json.loads((path / "manifest.json").read_text())["files"]["closure_tables"]["storage"]
     for name in ("mean", "coeffs", "basis"):
-        np.testing.assert_array_equal(getattr(back.closure_tables, name), getattr(a.closure_tables, name))
+        want = getattr(a.closure_tables, name)
+        np.testing.assert_array_equal(getattr(exact.closure_tables, name), want)
+        assert storage[name]["dtype"] == "float16" and np.load(path / "closure_tables.npz")[name].dtype == np.float16
+        got = getattr(back.closure_tables, name)
+        assert got.dtype == np.float32 and not np.array_equal(got, want)
+        for c in range(want.shape[-1]):   # within 1e-3 of each channel's own scale
+            w = want[..., c].astype(np.float64)
+            scale = max(float(np.ptp(w)), float(np.max(np.abs(w))), 1e-12)
+            assert float(np.max(np.abs(got[..., c] - w))) <= 1e-3 * scale
+        assert storage[name]["half_max_abs_error"] == pytest.approx(float(np.max(np.abs(got - want))), rel=1e-6)
+    big = _asset(seed=4, ramps=2)
+    big.closure_tables.basis[..., 0] *= 1e8                # past float16's 65504: that array stays float32
+    kept = json.loads((write_asset(big, tmp_path / "b.nbtf") / "manifest.json").read_text())
+    assert kept["files"]["closure_tables"]["storage"]["basis"]["dtype"] == "float32"
+    assert kept["files"]["closure_tables"]["storage"]["mean"]["dtype"] == "float16"
+    small = _asset(seed=4, ramps=2)
+    small.closure_tables.mean[..., 1] *= 1e-6   # half's subnormals: fine for the array's scale, not the channel's
+    kept = json.loads((write_asset(small, tmp_path / "s.nbtf") / "manifest.json").read_text())
+    assert kept["files"]["closure_tables"]["storage"]["mean"]["dtype"] == "float32"
     assert back.closure_tables.layout == ct.TableLayout(2, True)
     assert back.closure_tables.flat_size == a.closure_tables.flat_size
     man = json.loads((path / "manifest.json").read_text())
@@ -253,6 +273,9 @@ def test_tables_round_trip_through_the_asset_and_bad_files_are_named(tmp_path):
     (path / "manifest.json").write_text(json.dumps(man))
 
     arrays = dict(np.load(path / "closure_tables.npz"))
+    np.savez(path / "closure_tables.npz", **{**arrays, "coeffs": arrays["coeffs"].astype(np.int16)})
+    with pytest.raises(AssetError, match=r"closure_tables\.npz.*coeffs must be float16 or float32, got int16"):
+        read_asset(path)
     arrays["basis"][0, 0, 0, 0] = np.nan
     np.savez(path / "closure_tables.npz", **arrays)
     with pytest.raises(AssetError, match=r"closure_tables\.npz.*NaN"):

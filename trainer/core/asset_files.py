@@ -91,11 +91,28 @@ def _map_files(prefix: str, maps: np.ndarray, half) -> list[tuple[str, dict, dic
     return out
 
 
-def _write_npz(path: pathlib.Path, arrays: dict) -> None:
+def _write_npz(path: pathlib.Path, arrays: dict, half: frozenset = frozenset()) -> None:
+    """Integers as int32, the arrays named in ``half`` as float16, the rest as float32."""
+    def dtype(k, v):
+        return np.int32 if np.issubdtype(np.asarray(v).dtype, np.integer) else np.float16 if k in half else np.float32
+
     with open(path, "wb") as f:
-        np.savez_compressed(f, **{k: np.ascontiguousarray(v, dtype=np.int32 if np.issubdtype(np.asarray(v).dtype,
-                                                                                         np.integer) else np.float32)
-                                  for k, v in arrays.items()})
+        np.savez_compressed(f, **{k: np.ascontiguousarray(v, dtype=dtype(k, v)) for k, v in arrays.items()})
+
+
+def _table_storage(arrays: dict, half) -> dict:
+    """Per table array (``mean``, ``coeffs``, ``basis``): float16 where every channel (last axis) rounds within
+    the latent maps' tolerance of that channel's own scale (the channels mix colours, slopes and roughness),
+    else float32; ``half`` as ``write_asset``'s. Returns {name: manifest entry}."""
+    out = {}
+    for name in ("mean", "coeffs", "basis"):
+        a = np.asarray(arrays[name], np.float32)
+        per = [_half_decision("maps", a[..., c], half) for c in range(a.shape[-1])]
+        use = all(u for u, _, _ in per) if half == "auto" else bool(half) and all(math.isfinite(e) for _, e, _ in per)
+        out[name] = {"dtype": "float16" if use else "float32",
+                     "half_max_abs_error": max((e for _, e, _ in per), default=0.0),
+                     "tolerance_kind": "per channel: 1e-3 x max(value range, max abs value)"}
+    return out
 
 
 
@@ -136,13 +153,16 @@ def _write_contents(asset: Asset, root: pathlib.Path, half) -> dict:
                                                    "outputs as trainer.core.lobes.LobeLayout.slices()"}
         if asset.closure_tables is not None:
             tab = asset.closure_tables
-            _write_npz(root / "closure_tables.npz", tab.to_arrays())
+            arrays = tab.to_arrays()
+            storage = _table_storage(arrays, half)
+            _write_npz(root / "closure_tables.npz", arrays,
+                       half=frozenset(k for k, e in storage.items() if e["dtype"] == "float16"))
             files["closure_tables"] = {"file": "closure_tables.npz", "views": tab.views, "rank": tab.rank,
                                        "clusters": tab.n_clusters, "flat_size": tab.flat_size,
-                                       "layout": tab.layout.to_json(),
+                                       "layout": tab.layout.to_json(), "storage": storage,
                                        "arrays": "mean (H, W, C), coeffs (H, W, rank), basis (clusters, rank, views, "
-                                                 "views, C) float32, clusters (H, W) int32; see "
-                                                 "trainer.core.closure_tables"}
+                                                 "views, C) float16 or float32 (storage), clusters (H, W) int32; "
+                                                 "see trainer.core.closure_tables"}
     else:
         arrays = {"basis": asset.pca_basis, "mean": asset.pca_mean}
         grid = asset.pca_grid  # computed by the fit (compute_pca_grid); written as it is, if present
@@ -329,6 +349,9 @@ def _read_closure_tables(root: pathlib.Path, entry, lobe: LobeDecoderWeights | N
     missing = [a for a in ("mean", "coeffs", "basis") if a not in arrays]
     if missing:
         raise AssetError(tpath, f"needs arrays {', '.join(missing)} (has {', '.join(sorted(arrays))})")
+    for name in ("mean", "coeffs", "basis"):
+        if arrays[name].dtype not in (np.float16, np.float32):
+            raise AssetError(tpath, f"{name} must be float16 or float32, got {arrays[name].dtype}")
     clusters = arrays.get("clusters")   # absent: tables of one cluster, written before the clusters
     if clusters is not None and not np.issubdtype(clusters.dtype, np.integer):
         raise AssetError(tpath, f"clusters must be integers, got {clusters.dtype}")

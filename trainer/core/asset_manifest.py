@@ -9,6 +9,7 @@ import hashlib
 import json
 import math
 import os
+import re
 
 import numpy as np
 
@@ -137,6 +138,18 @@ def build_summary(manifest: dict, stored_bytes: int) -> dict:
     }
 
 
+# a list of numbers as json.dumps(indent=2) writes it, one number a line; JSON strings hold no raw newline,
+# so this matches only the document's own structure
+_NUMBER_LIST = re.compile(r"\[\n\s*(-?[0-9][0-9.eE+-]*(?:,\n\s*-?[0-9][0-9.eE+-]*)*)\n\s*\]")
+
+
+def manifest_json(manifest: dict) -> str:
+    """The manifest's JSON, indented, with each list of numbers on one line: a sampling's configurations one
+    a line (a fit on 2,080 configurations: 82 KB, where one number a line took 169 KB)."""
+    text = json.dumps(manifest, indent=2, allow_nan=False)
+    return _NUMBER_LIST.sub(lambda m: "[" + ", ".join(v.strip() for v in m.group(1).split(",")) + "]", text)
+
+
 def _manifest_text(manifest: dict, data_bytes: int) -> str:
     """The manifest's JSON text with ``summary.stored_bytes`` = the folder's size *including* this text.
 
@@ -145,7 +158,7 @@ def _manifest_text(manifest: dict, data_bytes: int) -> str:
     guess = int(data_bytes)
     for _ in range(16):
         manifest[SUMMARY_KEY] = build_summary(manifest, guess)
-        text = json.dumps(manifest, indent=2, allow_nan=False) + "\n"
+        text = manifest_json(manifest) + "\n"
         total = int(data_bytes) + len(text.encode("utf-8"))
         if total == guess:
             return text
