@@ -112,7 +112,7 @@ def run(argv=None) -> int:
                                 train_latents=how != "frozen",
                                 val=(hold.values, hold.light_dirs, hold.view_dirs))
                 asset = dataclasses.replace(neural, lobe_decoder=fit.decoder, latents=fit.latents)
-                r = evaluate_asset(asset, hold_ds, closure=True)
+                r = evaluate_asset(asset, hold_ds, mode="closure")
                 r["fit_s"] = time.perf_counter() - t1
                 r["steps"] = fit.stats["steps"]
                 res[f"closure {spec} {hidden} {how} ({r['steps']} steps)"] = r

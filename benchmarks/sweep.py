@@ -1,8 +1,8 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
 """Speed / accuracy sweep: decoder sizes, latent counts and PCA ranks on the default fabric.
 
-    .venv/bin/python benchmarks/sweep.py [--size 32] [--sampling ubo2014:every=3] [--minutes 1.5]
-                                         [--out sweep_out] [--quick]
+    .venv/bin/python benchmarks/sweep.py [--size 32] [--sampling ubo2014:every=3] [--steps 1500]
+                                         [--lobe-steps 1500] [--out sweep_out] [--quick]
 
 For every representation it measures, in one run on this machine:
 storage (stored coefficients as the paper's Table 1 counts them, bytes on
@@ -12,9 +12,13 @@ sample on a plane with the real asset's maps (see benchmarks/bench_render.py
 for the method), relative to a Principled BSDF measured in the same run.
 Neural entries are fitted as ``fit`` fits them by default, the paper's
 decoder and then closure mode's lobe decoder on its latents (the preset's
-lobe size, LOBES); each gets a closure-mode row beside it: closure mode's
-held-out RMSE (``trainer eval``'s ``closure`` keys) and the render cost of its
-closure material.
+lobe size, LOBES), in step budgets (``--steps``, ``--lobe-steps``; the
+training times are measured, the accuracies reproduce on any machine with the
+same torch thread count); each gets a closure-mode row beside it (closure
+mode's held-out RMSE, ``trainer eval``'s ``closure`` keys, and the render cost
+of its closure material under OSL) and a node-group row (the closure node
+group's held-out RMSE, ``nodes`` keys, and the same material's cost under SVM,
+as GPU Cycles and EEVEE render it; its coefficients are its tables').
 It prints a markdown table, marks the Pareto front (no other entry is both
 cheaper to render and more accurate), writes sweep.json, sweep.md and
 sweep.png, and prints the preset dict the add-on's presets.py is built from.
@@ -45,11 +49,18 @@ PRESET_OF = {"N(8) 2x32": "FAST", "N(8) 3x64": "BALANCED", "N(8) 4x106": "ACCURA
 LOBES = {32: (2, 16, 1), 64: (2, 32, 1), 106: (2, 64, 3)}   # decoder width -> lobe (layers, width, ramps): presets.py
 
 
+def torch_threads() -> int:
+    import torch
+    return torch.get_num_threads()
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--size", type=int, default=32)
     p.add_argument("--sampling", default="ubo2014:every=3")
-    p.add_argument("--minutes", type=float, default=1.5, help="training budget per neural entry")
+    p.add_argument("--steps", type=int, default=1500, help="the paper's decoder: step budget per neural entry")
+    p.add_argument("--lobe-steps", type=int, default=1500, help="closure mode's lobe decoder: step budget")
+    p.add_argument("--minutes", type=float, default=10.0, help="safety cap per neural entry (minutes)")
     p.add_argument("--holdout", type=float, default=0.2)
     p.add_argument("--render-res", type=int, default=64, help="benchmark plane pixels per side")
     p.add_argument("--samples", type=int, nargs=2, default=(4, 36))
@@ -69,16 +80,17 @@ def fit_all(args, out: pathlib.Path) -> list[dict]:
     ds = make_synthetic("fabric", args.size, parse_spec(args.sampling), seed=0)
     neural = NEURAL[1:3] if args.quick else NEURAL
     pca = PCA[1:3] if args.quick else PCA
-    minutes = min(args.minutes, 0.3) if args.quick else args.minutes
+    steps, lobe_steps = (min(args.steps, 100), min(args.lobe_steps, 100)) if args.quick else \
+        (args.steps, args.lobe_steps)
     rows = []
     jobs = [("pca", f"PCA({k})", k, None, None) for k in pca] + [("neural", *n) for n in neural]
     for method, label, k, layers, width in jobs:
-        opts = FitOptions(latent=k, holdout=args.holdout, seed=0, max_minutes=minutes, quiet=True,
+        opts = FitOptions(latent=k, holdout=args.holdout, seed=0, max_minutes=args.minutes, quiet=True,
                           name=label.replace(" ", "_").replace("(", "").replace(")", ""))
         if method == "neural":
             opts.layers, opts.width = layers, width
             opts.lobe_layers, opts.lobe_width, opts.lobe_ramps = LOBES[width]
-            opts.max_minutes = minutes / (1.0 - opts.lobe_share)   # the paper's decoder keeps its budget
+            opts.max_steps, opts.lobe_steps = steps, lobe_steps
             opts.neural = {"progress": False}
         print(f"fitting {label}", file=sys.stderr, flush=True)
         t0 = time.perf_counter()
@@ -92,7 +104,8 @@ def fit_all(args, out: pathlib.Path) -> list[dict]:
                      "holdout_psnr": hold["psnr"], "coefficients": counts["total"],
                      "decoder_coefficients": counts["decoder"], "bytes_on_disk": bytes_on_disk(path),
                      "input_coefficients": ds.n_texels * ds.n_configs * 3})
-        closure = asset.manifest["training"].get("holdout_closure")
+        training = asset.manifest["training"]
+        closure, nodes = training.get("holdout_closure"), training.get("holdout_nodes")
         if closure is not None:
             lob = asset.lobe_decoder
             coeffs = counts["maps"] + lob.n_parameters
@@ -101,6 +114,13 @@ def fit_all(args, out: pathlib.Path) -> list[dict]:
                          "coefficients": coeffs, "decoder_coefficients": lob.n_parameters})
             rows[-2]["coefficients"] -= lob.n_parameters   # each row counts the decoder its mode renders
             rows[-2]["decoder_coefficients"] -= lob.n_parameters
+        if nodes is not None:   # the tables alone: the node group reads neither latents nor decoders
+            tab = asset.closure_tables
+            rows.append({**rows[-1], "label": f"node group {label} ({tab.n_clusters} x {tab.rank}, "
+                                              f"{tab.views}x{tab.views} views)",
+                         "method": "nodes", "holdout_rmse": nodes["rmse"], "holdout_psnr": nodes["psnr"],
+                         "coefficients": int(sum(a.size for a in tab.to_arrays().values())),
+                         "decoder_coefficients": int(tab.basis.size)})
     return rows
 
 
@@ -122,7 +142,7 @@ def render_costs(args, rows: list[dict]) -> dict:
         obj = rc.plane_copy(scene, plane, row["label"])
         asset = asset_mod.read_asset(row["asset"])
         # the asset's own maps, tiled over the plane: the inputs vary per pixel, as in a real render
-        if row["method"] == "closure":
+        if row["method"] in ("closure", "nodes"):   # one material: OSL renders its closures, SVM its node group
             material.build_material(asset, obj, uv_scale=1.0, mode="closure")
         else:
             material.build_material(asset, obj, representation=row["method"], uv_scale=1.0, mode="key_lights")
@@ -148,8 +168,9 @@ def pareto(rows: list[dict], cost_key: str) -> None:
 
 def table(rows: list[dict], base: dict | None, args) -> str:
     lines = [f"Sweep on the synthetic fabric, {args.size} x {args.size} texels, sampling {args.sampling}, "
-             f"{int(args.holdout * 100)} % of configurations held out; neural budget {args.minutes:g} min each; "
-             f"2 CPU cores.", ""]
+             f"{int(args.holdout * 100)} % of configurations held out; neural budget {args.steps:,} + "
+             f"{args.lobe_steps:,} steps (the paper's decoder + closure mode's lobe decoder) each; "
+             f"{torch_threads()} torch threads.", ""]
     if base:
         lines.append(f"Principled BSDF: {base['OSL']:.3f} us/sample (OSL), {base['SVM']:.3f} us/sample (SVM), "
                      f"{args.render_res} x {args.render_res} px, samples {args.samples[0]} -> {args.samples[1]}. "
@@ -180,7 +201,7 @@ def plot(rows: list[dict], path: pathlib.Path) -> None:
     if has_render:
         keys.insert(0, ("render_us_per_sample", "render cost per sample (us, CPU)"))
     for ax, (key, xlabel) in zip(axes[0], keys):
-        for method, marker in (("neural", "o"), ("closure", "^"), ("pca", "s")):
+        for method, marker in (("neural", "o"), ("closure", "^"), ("nodes", "v"), ("pca", "s")):
             sel = [r for r in rows if r["method"] == method]
             ax.scatter([r[key] for r in sel], [r["holdout_rmse"] for r in sel], marker=marker, label=method)
             for r in sel:
@@ -204,12 +225,13 @@ def presets(rows: list[dict]) -> dict:
     out = {}
     for r in rows:
         key = PRESET_OF.get(r["label"])
-        if r["method"] == "closure":
-            base = r["label"].split(" (lobes")[0].replace("closure ", "")
+        if r["method"] in ("closure", "nodes"):
+            base = r["label"].split(" (")[0].replace("closure ", "").replace("node group ", "")
             if PRESET_OF.get(base) in out:
-                out[PRESET_OF[base]].update({"closure_psnr_db": round(r["holdout_psnr"], 2),
-                                             "closure_holdout_rmse": round(r["holdout_rmse"], 5),
-                                             "closure_render_us_per_sample": round(
+                m = r["method"]
+                out[PRESET_OF[base]].update({f"{m}_psnr_db": round(r["holdout_psnr"], 2),
+                                             f"{m}_holdout_rmse": round(r["holdout_rmse"], 5),
+                                             f"{m}_render_us_per_sample": round(
                                                  r.get("render_us_per_sample", float("nan")), 2)})
             continue
         if key:

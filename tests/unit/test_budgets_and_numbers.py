@@ -56,7 +56,12 @@ def test_summary_line_format():
                               "holdout_configs": 130, "holdout_psnr_db": 31.24, "holdout_relative_rmse": 0.05,
                               "closure_holdout_psnr_db": 27.04, "closure_holdout_relative_rmse": 0.08}}
     assert summary_line(a) == "1.2 MiB stored, 38 x smaller, held-out 31.2 dB (closures 27.0 dB)"
-    a.manifest["summary"].update(holdout_psnr_db=None, closure_holdout_psnr_db=None, compression_ratio=4.25)
+    a.manifest["summary"]["nodes_holdout_psnr_db"] = 26.55
+    assert summary_line(a) == "1.2 MiB stored, 38 x smaller, held-out 31.2 dB (closures 27.0 dB, node group 26.6 dB)"
+    a.manifest["summary"]["holdout_psnr_db"] = None
+    assert summary_line(a) == "1.2 MiB stored, 38 x smaller, held-out closures 27.0 dB, node group 26.6 dB"
+    a.manifest["summary"].update(holdout_psnr_db=None, closure_holdout_psnr_db=None, nodes_holdout_psnr_db=None,
+                                 compression_ratio=4.25)
     assert summary_line(a) == "1.2 MiB stored, 4.2 x smaller, no held-out error (nothing held out)"
 
 

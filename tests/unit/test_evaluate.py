@@ -5,13 +5,17 @@ from __future__ import annotations
 
 import math
 
+import bpy_scene as bs
 import numpy as np
 import pytest
+from lobe_assets import with_lobes
 from test_asset import neural_asset, pca_asset
 
 from trainer.commands.compare import compare_assets, markdown_table, plot_tradeoff
+from trainer.core import closure_tables, lobes
 from trainer.core.asset import write_asset
 from trainer.core.dataset import DatasetInfo, DenseDataset
+from trainer.core.decoder import fade_limits, horizon_mask
 from trainer.core.errors import UsageError
 from trainer.core.reconstruct import reconstruct
 from trainer.core.sampling import parse_spec
@@ -46,6 +50,38 @@ def test_matches_brute_force_reconstruction_at_unseen_directions(rng, kind):
     assert res["compression_ratio"] == pytest.approx(res["input_coefficients"] / res["coefficients"]["total"])
     assert res["bytes_on_disk"] is None
     assert res["rmse_preprocessed"] > 0
+
+
+def test_node_group_mode_is_the_node_groups_twin_at_every_sample(rng):
+    """``mode="nodes"``: the closure node group's tables and SVM closures at each (texel, light, view), with the
+    view fade the material gives it, as GPU Cycles and EEVEE render the asset."""
+    a = with_lobes(bs.random_asset(6, width=5, latent_dim=4, hidden=(8,), seed=3), lobes, seed=3, hidden=(12,))
+    a.sampling = parse_spec("grid:3,3")               # fitted on views down to cos 0.31:
+    ds = unseen_dataset(rng, a)                       # then the dataset's grazing views are faded
+    res = evaluate_asset(a, ds, rows=2, mode="nodes")
+    light, view = ds.sampling.light_dirs, ds.sampling.view_dirs
+    fade = fade_limits(a.sampling)[1]
+    assert fade < 1.0 and np.min(view[:, 2]) < fade
+    pred = np.stack([closure_tables.reflectance(a.closure_tables, light[c], view[c], view_fade=fade)
+                     for c in range(ds.n_configs)], axis=1)            # (texels, C, 3), texels row-major
+    pred = pred * horizon_mask(light, view)[None, :, None]
+    ref = ds.to_array().reshape(pred.shape)
+    assert res["mode"] == "nodes"
+    assert res["rmse"] == pytest.approx(float(np.sqrt(np.mean((pred - ref) ** 2))), rel=1e-5)
+    closure = evaluate_asset(a, ds, mode="closure")
+    assert closure["mode"] == "closure" and closure["rmse"] != res["rmse"]   # tables approximate the decoder
+
+
+def test_modes_the_asset_lacks_are_usage_errors(rng):
+    a = with_lobes(bs.random_asset(4, latent_dim=4, hidden=(8,), seed=1), lobes, seed=1, tables=False)
+    ds = unseen_dataset(rng, a)
+    with pytest.raises(UsageError, match="no closure node group tables.*trainer tables"):
+        evaluate_asset(a, ds, mode="nodes")
+    a.lobe_decoder = None
+    with pytest.raises(UsageError, match="no lobe decoder"):
+        evaluate_asset(a, ds, mode="closure")
+    with pytest.raises(ValueError, match="mode must be one of"):
+        evaluate_asset(a, ds, mode="lobes")
 
 
 def test_pca_full_rank_on_training_configs_is_nearly_exact(rng):

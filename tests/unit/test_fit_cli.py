@@ -12,7 +12,7 @@ import pytest
 
 from trainer.commands.cli_fit import FitOptions, add_subcommands, fit_asset
 from trainer.core import asset_files
-from trainer.core.asset import read_asset, write_asset
+from trainer.core.asset import read_asset, summary_line, write_asset
 from trainer.core.dataset import DatasetInfo, DenseDataset
 from trainer.core.errors import BTFFormatError, UsageError
 from trainer.core.sampling import AngularSampling, parse_spec
@@ -212,13 +212,24 @@ def test_default_fit_carries_closure_mode_and_eval_reports_it(src, tmp_path, cap
                 "--holdout", "0.2"]) == 0
     a = read_asset(out)
     assert a.lobe_decoder is not None and a.lobe_decoder.latent_dim == 3
-    closure = a.manifest["training"]["holdout_closure"]
-    assert set(closure) == set(a.manifest["training"]["holdout"]) and closure["rmse"] > 0
+    training, summ = a.manifest["training"], a.manifest["summary"]
+    closure, nodes = training["holdout_closure"], training["holdout_nodes"]
+    assert set(closure) == set(nodes) == set(training["holdout"]) and closure["rmse"] > 0
+    assert nodes["rmse"] != closure["rmse"]        # the node group's tables approximate the lobe decoder
+    assert summ["nodes_holdout_psnr_db"] == pytest.approx(nodes["psnr"])
+    assert f"node group {nodes['psnr']:.1f} dB" in summary_line(a)
     capsys.readouterr()
     assert run(["eval", out, src, "--json"]) == 0
     doc = json.loads(capsys.readouterr().out)
-    assert {"rmse", "rmse_preprocessed", "psnr", "relative_rmse"} <= set(doc["closure"])
+    assert {"rmse", "rmse_preprocessed", "psnr", "relative_rmse"} <= set(doc["closure"]) & set(doc["nodes"])
     assert doc["closure"]["rmse"] != doc["rmse"]   # two decoders, two answers
+    assert doc["closure"]["rmse"] != doc["nodes"]["rmse"]
+    # new tables, no source to measure them on: the old tables' figures go, with a word
+    assert run(["tables", out, "--views", "5"]) == 0
+    assert "held-out figures were of the old tables" in capsys.readouterr().err
+    b = read_asset(out)
+    assert "holdout_nodes" not in b.manifest["training"] and b.manifest["summary"]["nodes_holdout_psnr_db"] is None
+    assert b.manifest["training"]["holdout_closure"] == closure
 
 
 @pytest.mark.skipif(not HAS_NEURAL, reason="trainer.training.neural (torch) not available")
@@ -233,7 +244,7 @@ def test_lobes_command_adds_closure_mode_in_place(src, tmp_path):
     assert after.lobe_decoder is not None and after.lobe_decoder.hidden_widths == [16]
     np.testing.assert_array_equal(after.latents, before.latents)   # one set of maps for both modes
     np.testing.assert_array_equal(after.whitening.mean, before.whitening.mean)
-    assert "holdout_closure" in after.manifest["training"]
+    assert {"holdout_closure", "holdout_nodes"} <= set(after.manifest["training"])
 
 
 def test_lobes_command_refuses_pca_and_a_foreign_source(src, tmp_path, rng):

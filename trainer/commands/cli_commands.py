@@ -24,11 +24,11 @@ from ..fitting.prepare import prepare, split_configs
 from .cli_fit import (
     FitOptions,
     _fit_lobes,
-    _holdout_closure,
     attach_tables,
     fit_asset,
     parse_crop,
     progress_jsonl_logger,
+    record_holdouts,
     say,
 )
 
@@ -46,7 +46,11 @@ def tables_command(args) -> int:
         stats = attach_tables(asset, say, views=args.views, rank=args.rank, clusters=args.clusters)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
-    asset.manifest.setdefault("training", {}).setdefault("fit", {})["closure_tables"] = stats
+    training = asset.manifest.setdefault("training", {})
+    training.setdefault("fit", {})["closure_tables"] = stats
+    if training.pop("holdout_nodes", None) is not None:   # measured on the old tables; this has no source
+        say("the node group's held-out figures were of the old tables and are dropped; "
+            "`python -m trainer eval ASSET SRC` measures the new ones")
     return _write_and_report(asset, out, True, None, args.json)
 
 
@@ -169,10 +173,12 @@ def lobes_command(args) -> int:
     training = asset.manifest.setdefault("training", {})
     training.setdefault("fit", {})["lobes"] = stats
     training["fit"]["closure_tables"] = attach_tables(asset, say, log)
-    if hold_idx.size:
-        training["holdout_closure"] = _holdout_closure(asset, dataset, hold_idx, say)
+    record_holdouts(asset, dataset, hold_idx, say)
     asset.manifest["coefficients"] = coefficient_counts(asset)
     return _write_and_report(asset, out, True, log, args.json)
+
+
+EVAL_KEYS = ("rmse", "rmse_preprocessed", "psnr", "relative_rmse", "mae", "n_samples", "seconds")
 
 
 def eval_command(args) -> int:
@@ -186,17 +192,21 @@ def eval_command(args) -> int:
     res = evaluate_asset(asset, dataset)
     if asset.lobe_decoder is not None:   # closure mode, under the same keys
         say("evaluating closure mode (the lobe decoder)")
-        closure = evaluate_asset(asset, dataset, closure=True)
-        res["closure"] = {k: closure[k] for k in ("rmse", "rmse_preprocessed", "psnr", "relative_rmse", "mae",
-                                                  "n_samples", "seconds")}
+        closure = evaluate_asset(asset, dataset, mode="closure")
+        res["closure"] = {k: closure[k] for k in EVAL_KEYS}
+    if asset.closure_tables is not None:   # the closure node group (GPU Cycles, EEVEE), under the same keys
+        say("evaluating the closure node group (its tables)")
+        nodes = evaluate_asset(asset, dataset, mode="nodes")
+        res["nodes"] = {k: nodes[k] for k in EVAL_KEYS}
     if args.json:
         _emit(res)
     else:
         for key in ("rmse", "rmse_preprocessed", "psnr", "relative_rmse", "compression_ratio", "bytes_on_disk"):
             print(f"{key:20s} {res[key]}")
         print(f"{'coefficients':20s} {res['coefficients']}")
-        for key, val in res.get("closure", {}).items():
-            print(f"{'closure ' + key:20s} {val}")
+        for mode in ("closure", "nodes"):
+            for key, val in res.get(mode, {}).items():
+                print(f"{mode + ' ' + key:20s} {val}")
     return 0
 
 

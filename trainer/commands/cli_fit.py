@@ -250,8 +250,7 @@ def fit_asset(dataset, method: str, options: FitOptions | None = None, log=None)
             training["sanitized_values"] += int(res["skipped_nonfinite"])
         training["holdout"] = {k: res[k] for k in HOLDOUT_KEYS}
         note(f"held-out configurations: rmse {res['rmse']:.5g}, preprocessed {res['rmse_preprocessed']:.5g}")
-        if asset.lobe_decoder is not None:
-            training["holdout_closure"] = _holdout_closure(asset, dataset, hold_idx, note)
+        record_holdouts(asset, dataset, hold_idx, note)
     if plan is not None:   # held out on the crop it was fitted on; then the whole tile
         from ..fitting.focus_fit import pad_to_tile
         pad_to_tile(asset, plan)
@@ -271,13 +270,25 @@ def _warn_time_cap(stage: str, max_steps, stats: dict, note) -> None:
 HOLDOUT_KEYS = ("rmse", "rmse_preprocessed", "psnr", "relative_rmse", "n_samples")
 
 
-def _holdout_closure(asset: Asset, dataset, hold_idx, note) -> dict:
-    """Closure mode's metrics on the held-out configurations, under the keys of ``training.holdout``."""
+HOLDOUT_OF = {"closure": ("holdout_closure", "closure mode"), "nodes": ("holdout_nodes", "closure node group")}
+
+
+def record_holdouts(asset: Asset, dataset, hold_idx, note) -> None:
+    """``training.holdout_closure`` and ``training.holdout_nodes``: closure mode's and the closure node group's
+    metrics on the held-out configurations (those the asset has), under the keys of ``training.holdout``.
+    Figures of an earlier decoder or earlier tables are dropped, also where nothing is held out."""
     from ..fitting.evaluate import evaluate_asset
 
-    res = evaluate_asset(asset, dataset.with_sampling_subset(hold_idx), closure=True)
-    note(f"held-out configurations, closure mode: rmse {res['rmse']:.5g}, preprocessed {res['rmse_preprocessed']:.5g}")
-    return {k: res[k] for k in HOLDOUT_KEYS}
+    training = asset.manifest.setdefault("training", {})
+    held = dataset.with_sampling_subset(hold_idx) if len(hold_idx) else None
+    for mode, present in (("closure", asset.lobe_decoder), ("nodes", asset.closure_tables)):
+        key, what = HOLDOUT_OF[mode]
+        training.pop(key, None)
+        if present is None or held is None:
+            continue
+        res = evaluate_asset(asset, held, mode=mode)
+        note(f"held-out configurations, {what}: rmse {res['rmse']:.5g}, preprocessed {res['rmse_preprocessed']:.5g}")
+        training[key] = {k: res[k] for k in HOLDOUT_KEYS}
 
 
 def _fit_lobes(train, hold, latents, options: FitOptions, note, log, minutes: float | None = None,

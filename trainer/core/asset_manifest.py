@@ -105,14 +105,17 @@ def build_manifest(asset: Asset, files: dict) -> dict:
 SUMMARY_KEY = "summary"
 _SUMMARY_INTS = ("stored_bytes", "source_float32_bytes", "holdout_configs")
 _SUMMARY_FLOATS = ("compression_ratio", "holdout_psnr_db", "holdout_relative_rmse",
-                   "closure_holdout_psnr_db", "closure_holdout_relative_rmse")
+                   "closure_holdout_psnr_db", "closure_holdout_relative_rmse",
+                   "nodes_holdout_psnr_db", "nodes_holdout_relative_rmse")
+_SUMMARY_PSNRS = ("holdout_psnr_db", "closure_holdout_psnr_db", "nodes_holdout_psnr_db")   # may be negative
 
 
 def build_summary(manifest: dict, stored_bytes: int) -> dict:
     """``manifest["summary"]``: stored size, compression against the source as float32, held-out error.
 
-    The held-out figures are copied from ``training.holdout`` (the paper's decoder or PCA) and
-    ``training.holdout_closure`` (closure mode); None where the fit held nothing out."""
+    The held-out figures are copied from ``training.holdout`` (the paper's decoder or PCA),
+    ``training.holdout_closure`` (closure mode) and ``training.holdout_nodes`` (the closure node group);
+    None where the fit held nothing out."""
     training = manifest.get("training") or {}
     shape = (manifest.get("source") or {}).get("shape")
     source_bytes = None
@@ -120,6 +123,7 @@ def build_summary(manifest: dict, stored_bytes: int) -> dict:
         source_bytes = int(np.prod(shape, dtype=np.int64)) * 4
     hold = training.get("holdout") or {}
     closure = training.get("holdout_closure") or {}
+    nodes = training.get("holdout_nodes") or {}
 
     def num(d, key):
         v = d.get(key)
@@ -135,6 +139,8 @@ def build_summary(manifest: dict, stored_bytes: int) -> dict:
         "holdout_relative_rmse": num(hold, "relative_rmse"),
         "closure_holdout_psnr_db": num(closure, "psnr"),
         "closure_holdout_relative_rmse": num(closure, "relative_rmse"),
+        "nodes_holdout_psnr_db": num(nodes, "psnr"),
+        "nodes_holdout_relative_rmse": num(nodes, "relative_rmse"),
     }
 
 
@@ -182,7 +188,7 @@ def read_summary(man: dict, where=None) -> dict | None:
     for key in _SUMMARY_FLOATS:
         v = summ.get(key)
         if v is not None and (not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v)
-                              or (key != "holdout_psnr_db" and key != "closure_holdout_psnr_db" and v < 0)):
+                              or (key not in _SUMMARY_PSNRS and v < 0)):
             raise AssetError(where, f"summary.{key} must be a finite number or null, got {v!r}")
     if not isinstance(summ.get("stored_bytes"), int):
         raise AssetError(where, "summary.stored_bytes is missing")
@@ -207,14 +213,14 @@ def summary_line(asset: Asset) -> str:
     ratio = summ.get("compression_ratio")
     if ratio:
         parts.append(f"{ratio:.0f} x smaller" if ratio >= 10 else f"{ratio:.1f} x smaller")
-    psnr, closure = summ.get("holdout_psnr_db"), summ.get("closure_holdout_psnr_db")
+    psnr = summ.get("holdout_psnr_db")
+    modes = [f"{what} {summ[key]:.1f} dB" for key, what in (("closure_holdout_psnr_db", "closures"),
+                                                            ("nodes_holdout_psnr_db", "node group"))
+             if summ.get(key) is not None]
     if psnr is not None:
-        text = f"held-out {psnr:.1f} dB"
-        if closure is not None:
-            text += f" (closures {closure:.1f} dB)"
-        parts.append(text)
-    elif closure is not None:
-        parts.append(f"held-out closures {closure:.1f} dB")
+        parts.append(f"held-out {psnr:.1f} dB" + (f" ({', '.join(modes)})" if modes else ""))
+    elif modes:
+        parts.append(f"held-out {', '.join(modes)}")
     else:
         parts.append("no held-out error (nothing held out)")
     return ", ".join(parts)

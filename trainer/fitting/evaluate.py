@@ -38,6 +38,12 @@ from ..core.preprocess import Whitening
 from ..core.reconstruct import pca_at_directions
 
 BAND_ELEMENTS = 1 << 21   # hidden activations per decoder chunk (floats)
+MODES = ("asset", "closure", "nodes")   # what evaluate_asset evaluates (see there)
+
+
+def _check_mode(mode: str) -> None:
+    if mode not in MODES:
+        raise ValueError(f"evaluate: mode must be one of {', '.join(MODES)}, got {mode!r}")
 
 
 class _NeuralBatch:
@@ -104,18 +110,59 @@ class _LobeBatch:
         return out
 
 
+class _TableBatch:
+    """The closure node group's f_cos over (texels x configurations): its tables read once per (texel, view),
+    its closures (``trainer.core.closure_tables.reflectance``, the numpy twin of the nodes) per light."""
+
+    def __init__(self, tables, light_dirs: np.ndarray, view_dirs: np.ndarray, view_fade: float):
+        self.tables = tables
+        self.light = np.asarray(light_dirs, np.float64)
+        self.view = np.asarray(view_dirs, np.float64)
+        self.view_fade = float(view_fade)
+        self.views, self.inverse = np.unique(np.round(self.view, 6), axis=0, return_inverse=True)
+        self.inverse = self.inverse.reshape(-1)
+
+    def __call__(self, texels: np.ndarray) -> np.ndarray:
+        """flat texel indices (n,) -> linear f_cos (n, C, 3) float32."""
+        from ..core.closure_tables import lookup, reflectance  # noqa: PLC0415
+
+        n, C = texels.shape[0], self.light.shape[0]
+        out = np.empty((n, C, 3), dtype=np.float32)
+        for v in range(self.views.shape[0]):
+            cfg = np.flatnonzero(self.inverse == v)
+            wo = self.view[cfg[0]]
+            ch = lookup(self.tables, wo, texels)
+            for c in cfg:
+                out[:, c] = reflectance(self.tables, self.light[c], wo, texels, channels=ch,
+                                        view_fade=self.view_fade)
+        return out
+
+
+def _table_batch(asset, light: np.ndarray, view: np.ndarray) -> _TableBatch:
+    if getattr(asset, "closure_tables", None) is None:
+        raise UsageError(f"eval: {asset.path or asset.name} has no closure node group tables; make them with "
+                         "`python -m trainer tables ASSET`")
+    from ..core.decoder import fade_limits  # noqa: PLC0415
+
+    # the fade the material gives the node group (blender_addon.material)
+    return _TableBatch(asset.closure_tables, light, view, fade_limits(asset.sampling)[1])
+
+
 def predict_texels(asset, rows, cols, light_dirs: np.ndarray, view_dirs: np.ndarray,
-                   closure: bool = False) -> np.ndarray:
+                   mode: str = "asset") -> np.ndarray:
     """Linear RGB (n, C, 3) float32 of ``asset`` at texels (rows, cols) (n,) for the C configurations
-    (light_dirs, view_dirs) (C, 3): the paper's decoder, PCA (interpolated) or, with ``closure``, closure
-    mode; 0 below the horizon. The same evaluation as ``evaluate_asset``."""
+    (light_dirs, view_dirs) (C, 3) in ``mode`` (see ``MODES``); 0 below the horizon. The same evaluation as
+    ``evaluate_asset``."""
+    _check_mode(mode)
     rows = np.asarray(rows, np.int64).reshape(-1)
     cols = np.asarray(cols, np.int64).reshape(-1)
     light = np.asarray(light_dirs, np.float64).reshape(-1, 3)
     view = np.asarray(view_dirs, np.float64).reshape(-1, 3)
     mask = horizon_mask(light, view).astype(np.float32)
     wh = Whitening(asset.whitening.mean[rows, cols], asset.whitening.std[rows, cols])
-    if closure:
+    if mode == "nodes":
+        pred = _table_batch(asset, light, view)(rows * asset.width + cols)
+    elif mode == "closure":
         if getattr(asset, "lobe_decoder", None) is None:
             raise UsageError(f"{asset.path or asset.name} has no lobe decoder (closure mode)")
         pred = _LobeBatch(asset.lobe_decoder, light, view)(asset.latents[rows, cols],
@@ -129,12 +176,14 @@ def predict_texels(asset, rows, cols, light_dirs: np.ndarray, view_dirs: np.ndar
     return (pred * mask[None, :, None]).astype(np.float32)
 
 
-def evaluate_asset(asset, dataset, rows: int | None = None, progress=None, closure: bool = False) -> dict:
+def evaluate_asset(asset, dataset, rows: int | None = None, progress=None, mode: str = "asset") -> dict:
     """Metrics of ``asset`` against every sample of ``dataset`` (see the module docstring).
 
-    ``closure``: evaluate closure mode (the asset's lobe decoder) instead of the paper's decoder or PCA;
-    the same keys, ``"mode": "closure"``.
+    ``mode`` (``MODES``): ``"asset"`` the paper's decoder or PCA, ``"closure"`` closure mode (the asset's lobe
+    decoder), ``"nodes"`` the closure node group (its tables and SVM closures, as GPU Cycles and EEVEE render
+    it); the same keys, ``"mode"`` the one evaluated (the method for ``"asset"``).
     """
+    _check_mode(mode)
     if (dataset.height, dataset.width) != (asset.height, asset.width):
         raise UsageError(f"eval: {dataset.source or 'the source'} has {dataset.width} x {dataset.height} texels, "
                          f"the asset {asset.width} x {asset.height}; evaluate on the texel grid the asset was "
@@ -144,8 +193,11 @@ def evaluate_asset(asset, dataset, rows: int | None = None, progress=None, closu
     light, view = dataset.sampling.light_dirs, dataset.sampling.view_dirs
     mask = horizon_mask(light, view).astype(np.float32)           # (C,)
     above = mask > 0
-    lobes = None
-    if closure:
+    lobes = tables = None
+    if mode == "nodes":
+        tables = _table_batch(asset, light, view)
+        neural = None
+    elif mode == "closure":
         if getattr(asset, "lobe_decoder", None) is None:
             raise UsageError(f"eval: {asset.path or asset.name} has no lobe decoder (closure mode); fit one with "
                              "`python -m trainer fit` (lobes are on by default) or evaluate the exact key-light mode")
@@ -166,7 +218,10 @@ def evaluate_asset(asset, dataset, rows: int | None = None, progress=None, closu
         h = min(rows, H - y)
         ref = dataset.block(y, 0, h, W)                            # (h, W, C, 3)
         wh = Whitening(asset.whitening.mean[y:y + h], asset.whitening.std[y:y + h])
-        if lobes is not None:
+        if tables is not None:
+            pred_lin = tables(np.arange(y * W, (y + h) * W))
+            pred_w = wh.forward(pred_lin.reshape(h, W, C, 3))
+        elif lobes is not None:
             pred_lin = lobes(asset.latents[y:y + h].reshape(h * W, -1),
                              asset.whitening.mean[y:y + h].reshape(h * W, 3)).reshape(h, W, C, 3)
             pred_w = wh.forward(pred_lin)
@@ -174,7 +229,8 @@ def evaluate_asset(asset, dataset, rows: int | None = None, progress=None, closu
             pred_w = pmean + np.einsum("hwk,knc->hwnc", asset.pca_coeffs[y:y + h].astype(np.float32), pbasis)
         else:
             pred_w = neural(asset.latents[y:y + h].reshape(h * W, -1)).reshape(h, W, C, 3)
-        pred = (pred_lin if lobes is not None else wh.inverse(pred_w)) * mask[None, None, :, None]
+        linear = tables is not None or lobes is not None
+        pred = (pred_lin.reshape(h, W, C, 3) if linear else wh.inverse(pred_w)) * mask[None, None, :, None]
         finite = np.isfinite(ref)
         nbad = int(ref.size - np.count_nonzero(finite))
         if nbad:
@@ -203,7 +259,7 @@ def evaluate_asset(asset, dataset, rows: int | None = None, progress=None, closu
     return {
         "asset": str(asset.path) if asset.path is not None else asset.name,
         "method": asset.method,
-        "mode": "closure" if closure else asset.method,
+        "mode": asset.method if mode == "asset" else mode,
         "k": asset.k,
         "source": dataset.source,
         "texels": [int(H), int(W)],

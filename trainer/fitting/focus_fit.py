@@ -209,7 +209,7 @@ def _predict_at_level(asset, plan: FocusPlan, rows, cols, configs, sampling, clo
     for dy in range(f):
         for dx in range(f):
             acc = acc + predict_texels(asset, rows * f + dy, cols * f + dx, light, view,
-                                       closure=closure).astype(np.float64)
+                                       mode="closure" if closure else "asset").astype(np.float64)
     return acc / (f * f)
 
 
