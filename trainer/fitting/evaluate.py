@@ -219,8 +219,8 @@ def evaluate_asset(asset, dataset, rows: int | None = None, progress=None, mode:
         ref = dataset.block(y, 0, h, W)                            # (h, W, C, 3)
         wh = Whitening(asset.whitening.mean[y:y + h], asset.whitening.std[y:y + h])
         if tables is not None:
-            pred_lin = tables(np.arange(y * W, (y + h) * W))
-            pred_w = wh.forward(pred_lin.reshape(h, W, C, 3))
+            pred_lin = tables(np.arange(y * W, (y + h) * W)).reshape(h, W, C, 3)
+            pred_w = wh.forward(pred_lin)
         elif lobes is not None:
             pred_lin = lobes(asset.latents[y:y + h].reshape(h * W, -1),
                              asset.whitening.mean[y:y + h].reshape(h * W, 3)).reshape(h, W, C, 3)
@@ -229,8 +229,8 @@ def evaluate_asset(asset, dataset, rows: int | None = None, progress=None, mode:
             pred_w = pmean + np.einsum("hwk,knc->hwnc", asset.pca_coeffs[y:y + h].astype(np.float32), pbasis)
         else:
             pred_w = neural(asset.latents[y:y + h].reshape(h * W, -1)).reshape(h, W, C, 3)
-        linear = tables is not None or lobes is not None
-        pred = (pred_lin.reshape(h, W, C, 3) if linear else wh.inverse(pred_w)) * mask[None, None, :, None]
+        linear = tables is not None or lobes is not None   # they predict linear RGB, the others whitened
+        pred = (pred_lin if linear else wh.inverse(pred_w)) * mask[None, None, :, None]
         finite = np.isfinite(ref)
         nbad = int(ref.size - np.count_nonzero(finite))
         if nbad:
