@@ -49,6 +49,10 @@ PRESET_OF = {"N(8) 2x32": "FAST", "N(8) 3x64": "BALANCED", "N(8) 4x106": "ACCURA
 LOBES = {32: (2, 16, 1), 64: (2, 32, 1), 106: (2, 64, 3)}   # decoder width -> lobe (layers, width, ramps): presets.py
 
 
+MODE_NAMES = {"neural": "neural, exact key lights (OSL)", "closure": "closure mode (OSL)",
+              "nodes": "closure node group (SVM: GPU, EEVEE)", "pca": "PCA (SVM)"}
+
+
 def torch_threads() -> int:
     import torch
     return torch.get_num_threads()
@@ -200,11 +204,18 @@ def plot(rows: list[dict], path: pathlib.Path) -> None:
     keys = [("coefficients", "stored coefficients (log)")]
     if has_render:
         keys.insert(0, ("render_us_per_sample", "render cost per sample (us, CPU)"))
+    fits: dict = {}
+    for r in rows:
+        fits.setdefault(r["asset"], []).append(r)
     for ax, (key, xlabel) in zip(axes[0], keys):
+        for same in fits.values():   # one fit's three renderings, joined; only the fit is labelled
+            if len(same) > 1:
+                ax.plot([r[key] for r in same], [r["holdout_rmse"] for r in same], color="0.75", lw=0.8, zorder=0)
         for method, marker in (("neural", "o"), ("closure", "^"), ("nodes", "v"), ("pca", "s")):
             sel = [r for r in rows if r["method"] == method]
-            ax.scatter([r[key] for r in sel], [r["holdout_rmse"] for r in sel], marker=marker, label=method)
-            for r in sel:
+            ax.scatter([r[key] for r in sel], [r["holdout_rmse"] for r in sel], marker=marker,
+                       label=MODE_NAMES[method])
+            for r in sel if method in ("neural", "pca") else ():
                 ax.annotate(r["label"], (r[key], r["holdout_rmse"]), fontsize=7, xytext=(3, 3),
                             textcoords="offset points")
         front = sorted((r for r in rows if r.get(f"pareto_{key}")), key=lambda r: r[key])
@@ -214,9 +225,10 @@ def plot(rows: list[dict], path: pathlib.Path) -> None:
         if key == "coefficients":
             ax.set_xscale("log")
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
     fig.suptitle("Speed / accuracy / storage on the default fabric")
-    fig.tight_layout()
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=len(labels), fontsize=8, frameon=False)
+    fig.tight_layout(rect=(0, 0.07, 1, 1))
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
