@@ -224,6 +224,9 @@ def test_default_fit_carries_closure_mode_and_eval_reports_it(src, tmp_path, cap
     assert {"rmse", "rmse_preprocessed", "psnr", "relative_rmse"} <= set(doc["closure"]) & set(doc["nodes"])
     assert doc["closure"]["rmse"] != doc["rmse"]   # two decoders, two answers
     assert doc["closure"]["rmse"] != doc["nodes"]["rmse"]
+    assert run(["asset-info", out, "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["holdout_closure"] == closure and info["holdout_nodes"] == nodes
     # new tables, no source to measure them on: the old tables' figures go, with a word
     assert run(["tables", out, "--views", "5"]) == 0
     assert "held-out figures were of the old tables" in capsys.readouterr().err

@@ -219,7 +219,8 @@ def info_document(asset: Asset) -> dict:
             "architecture": man.get("architecture"), "cosine_included": asset.cosine_included,
             "texel_size_mm": asset.texel_size_mm, "coefficients": coefficient_counts(asset),
             "files": man.get("files"), "source": man.get("source"),
-            "holdout": training.get("holdout"), "seconds_fit": training.get("seconds_fit"),
+            "holdout": training.get("holdout"), "holdout_closure": training.get("holdout_closure"),
+            "holdout_nodes": training.get("holdout_nodes"), "seconds_fit": training.get("seconds_fit"),
             "bytes_on_disk": _bytes(asset)}
 
 
@@ -235,8 +236,9 @@ def asset_info_command(args) -> int:
         _emit(doc)
     else:
         for key in ("path", "method", "k", "texels", "n_configs", "sampling", "architecture", "coefficients",
-                    "holdout", "bytes_on_disk"):
-            print(f"{key:14s} {doc[key]}")
+                    "holdout", "holdout_closure", "holdout_nodes", "bytes_on_disk"):
+            if doc[key] is not None or key in ("holdout", "bytes_on_disk"):
+                print(f"{key:15s} {doc[key]}")
     return 0
 
 
