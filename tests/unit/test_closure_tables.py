@@ -246,9 +246,9 @@ def test_tables_round_trip_through_the_asset_and_bad_files_are_named(tmp_path):
         assert storage[name]["dtype"] == "float16" and np.load(path / "closure_tables.npz")[name].dtype == np.float16
         got = getattr(back.closure_tables, name)
         assert got.dtype == np.float32 and not np.array_equal(got, want)
-        for c in range(want.shape[-1]):   # within 1e-3 of each channel's own scale
+        for c in range(want.shape[-1]):   # within 1e-3 of each channel's own scale (at least 0.01)
             w = want[..., c].astype(np.float64)
-            scale = max(float(np.ptp(w)), float(np.max(np.abs(w))), 1e-12)
+            scale = max(float(np.ptp(w)), float(np.max(np.abs(w))), 1e-2)
             assert float(np.max(np.abs(got[..., c] - w))) <= 1e-3 * scale
         assert storage[name]["half_max_abs_error"] == pytest.approx(float(np.max(np.abs(got - want))), rel=1e-6)
     big = _asset(seed=4, ramps=2)
@@ -256,10 +256,13 @@ def test_tables_round_trip_through_the_asset_and_bad_files_are_named(tmp_path):
     kept = json.loads((write_asset(big, tmp_path / "b.nbtf") / "manifest.json").read_text())
     assert kept["files"]["closure_tables"]["storage"]["basis"]["dtype"] == "float32"
     assert kept["files"]["closure_tables"]["storage"]["mean"]["dtype"] == "float16"
-    small = _asset(seed=4, ramps=2)
-    small.closure_tables.mean[..., 1] *= 1e-6   # half's subnormals: fine for the array's scale, not the channel's
-    kept = json.loads((write_asset(small, tmp_path / "s.nbtf") / "manifest.json").read_text())
-    assert kept["files"]["closure_tables"]["storage"]["mean"]["dtype"] == "float32"
+    small = _asset(seed=4, ramps=2)   # a ramp colour of ~1e-6 (Accurate's unused diffuse, ~1e-5): half's
+    small.closure_tables.mean[..., 0] *= 1e-6   # subnormals hold it to 1e-8, within the floor's 1e-5
+    path_s = write_asset(small, tmp_path / "s.nbtf")
+    kept = json.loads((path_s / "manifest.json").read_text())
+    assert kept["files"]["closure_tables"]["storage"]["mean"]["dtype"] == "float16"
+    got = read_asset(path_s).closure_tables.mean[..., 0]
+    assert float(np.max(np.abs(got - small.closure_tables.mean[..., 0]))) <= 1e-5
     assert back.closure_tables.layout == ct.TableLayout(2, True)
     assert back.closure_tables.flat_size == a.closure_tables.flat_size
     man = json.loads((path / "manifest.json").read_text())

@@ -24,6 +24,10 @@ from .lobes import LobeDecoderWeights, LobeLayout
 HALF_REL_RANGE_TOL = 1e-3      # latent and PCA coefficient maps: relative to the map's value range
 HALF_LOG_ABS_TOL = 1e-3        # stats_mean (log units): 1e-3 there is 0.1 % relative in linear RGB
 HALF_STD_REL_TOL = 1e-3        # stats_std: relative, element-wise (it scales every output)
+# closure tables: every channel is an O(1) quantity (albedo, normal slope, roughness, anisotropy), so a channel
+# whose values are all below this (an unused ramp's colour, ~1e-5) is held to 1e-3 of it, 1e-5 absolute: far
+# below render noise and display quantization, where its own scale would ask half's subnormals for 1e-8
+TABLE_SCALE_FLOOR = 1e-2
 
 _SAFE_NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$")
 MAX_FILE_NAME = 128  # our own names are short; a longer one is corrupt (and may exceed NAME_MAX)
@@ -64,7 +68,8 @@ def _half_decision(kind: str, data: np.ndarray, half) -> tuple[bool, float, floa
             ok = bool(a.size == 0 or float(np.max(rel)) <= tol)
     else:
         rng = float(np.max(data) - np.min(data)) if data.size else 0.0
-        tol = HALF_REL_RANGE_TOL * max(rng, float(np.max(np.abs(data))) if data.size else 0.0, 1e-12)
+        floor = TABLE_SCALE_FLOOR if kind == "tables" else 1e-12
+        tol = HALF_REL_RANGE_TOL * max(rng, float(np.max(np.abs(data))) if data.size else 0.0, floor)
         ok = err <= tol
     if half == "auto":
         use = ok
@@ -102,16 +107,16 @@ def _write_npz(path: pathlib.Path, arrays: dict, half: frozenset = frozenset()) 
 
 def _table_storage(arrays: dict, half) -> dict:
     """Per table array (``mean``, ``coeffs``, ``basis``): float16 where every channel (last axis) rounds within
-    the latent maps' tolerance of that channel's own scale (the channels mix colours, slopes and roughness),
-    else float32; ``half`` as ``write_asset``'s. Returns {name: manifest entry}."""
+    1e-3 of that channel's own scale, at least ``TABLE_SCALE_FLOOR`` (the channels mix colours, slopes and
+    roughness), else float32; ``half`` as ``write_asset``'s. Returns {name: manifest entry}."""
     out = {}
     for name in ("mean", "coeffs", "basis"):
         a = np.asarray(arrays[name], np.float32)
-        per = [_half_decision("maps", a[..., c], half) for c in range(a.shape[-1])]
+        per = [_half_decision("tables", a[..., c], half) for c in range(a.shape[-1])]
         use = all(u for u, _, _ in per) if half == "auto" else bool(half) and all(math.isfinite(e) for _, e, _ in per)
         out[name] = {"dtype": "float16" if use else "float32",
                      "half_max_abs_error": max((e for _, e, _ in per), default=0.0),
-                     "tolerance_kind": "per channel: 1e-3 x max(value range, max abs value)"}
+                     "tolerance_kind": "per channel: 1e-3 x max(value range, max abs value, 0.01)"}
     return out
 
 
