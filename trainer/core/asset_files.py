@@ -113,7 +113,7 @@ def _table_storage(arrays: dict, half) -> dict:
     for name in ("mean", "coeffs", "basis"):
         a = np.asarray(arrays[name], np.float32)
         per = [_half_decision("tables", a[..., c], half) for c in range(a.shape[-1])]
-        use = all(u for u, _, _ in per) if half == "auto" else bool(half) and all(math.isfinite(e) for _, e, _ in per)
+        use = all(u for u, _, _ in per)   # each channel's decision already follows ``half``
         out[name] = {"dtype": "float16" if use else "float32",
                      "half_max_abs_error": max((e for _, e, _ in per), default=0.0),
                      "tolerance_kind": "per channel: 1e-3 x max(value range, max abs value, 0.01)"}
