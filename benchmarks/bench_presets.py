@@ -6,12 +6,14 @@
 Training: the preset's own command, built by ``blender_addon.runner.fit_command`` exactly as the panel's
 Train builds it (step budgets, the default 5 % validation split, seed 0), on the default fabric (the
 panel's embedded Synthetic Fabric: 32 x 32 texels, ubo2014:every=3, seed 0, as a Bonn DFMF file). The
-held-out PSNRs come from the written asset's manifest (``summary``); ``train s`` is the command's
+held-out PSNRs (the paper's decoder, closure mode, the closure node group) come from the written asset's
+manifest (``summary``); ``train s`` is the command's
 wall-clock time, ``stopped`` says whether a stage hit the ``--max-minutes`` cap (then the figures depend
 on this machine's speed and are not reproducible).
 
 Render cost: ``benchmarks/bench_closure_render.py --lights 1`` with the preset's lobe decoder and
-exact key-light decoder, ratios against a Principled BSDF in the same run (OSL, one sun).
+exact key-light decoder, ratios against a Principled BSDF in the same run (OSL, one sun; the node group
+against Principled under SVM).
 """
 
 from __future__ import annotations
@@ -64,6 +66,7 @@ def train(key: str, preset: dict, src: pathlib.Path, folder: pathlib.Path, runne
     summ, fit = man["summary"], man["training"]["fit"]
     stopped = [fit.get("stopped"), (fit.get("lobes") or {}).get("stopped")]
     return {"psnr_db": summ["holdout_psnr_db"], "closure_psnr_db": summ["closure_holdout_psnr_db"],
+            "nodes_psnr_db": summ.get("nodes_holdout_psnr_db"),
             "relative_rmse": summ["holdout_relative_rmse"], "stored_bytes": summ["stored_bytes"],
             "compression_ratio": summ["compression_ratio"], "train_s": seconds,
             "steps": [fit.get("steps"), (fit.get("lobes") or {}).get("steps")],
@@ -130,13 +133,14 @@ def main(argv=None) -> int:
              f"{args.rounds} interleaved rounds; load average {load_before:.1f} before, {os.getloadavg()[0]:.1f} after"
              + (f"; safety cap raised to {args.cap_minutes:g} min" if args.cap_minutes else ""), "",
              "| preset | steps (neural + lobes) | train s | stopped by | held-out PSNR dB | closure mode dB | "
-             "relative RMSE | stored bytes | compression | closure x Principled | key lights x Principled | "
-             "node group x Principled (SVM) |",
-             "|---|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+             "node group dB | relative RMSE | stored bytes | compression | closure x Principled | "
+             "key lights x Principled | node group x Principled (SVM) |",
+             "|---|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in rows:
         steps = " + ".join(f"{s:,}" for s in r["steps"] if s is not None) if r.get("steps") else "-"
         lines.append(f"| {r['preset']} | {steps} | {fmt(r.get('train_s'), '.0f')} | {r.get('stopped', '-')} | "
                      f"{fmt(r.get('psnr_db'), '.2f')} | {fmt(r.get('closure_psnr_db'), '.2f')} | "
+                     f"{fmt(r.get('nodes_psnr_db'), '.2f')} | "
                      f"{fmt(r.get('relative_rmse'), '.4f')} | {fmt(r.get('stored_bytes'), ',')} | "
                      f"{fmt(r.get('compression_ratio'), '.1f')} | {fmt(r.get('closure_x_principled'), '.2f')} | "
                      f"{fmt(r.get('key_x_principled'), '.2f')} | {fmt(r.get('node_group_x_principled_svm'), '.2f')} |")

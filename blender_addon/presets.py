@@ -14,23 +14,25 @@ machine a step takes 2-4 x longer: ``train_s`` is the measured wall time, with t
 Every figure below was measured with the preset's own budget by one command; a figure that was not
 measured is None, and the tooltip says so instead of quoting one:
 
-    .venv/bin/python benchmarks/bench_presets.py --presets FAST BALANCED --cap-minutes 60
+    .venv/bin/python benchmarks/bench_presets.py --presets FAST BALANCED ACCURATE --cap-minutes 60
 
-* ``psnr_db``, ``closure_psnr_db``, ``train_s``: the preset's own training command
+* ``psnr_db``, ``closure_psnr_db``, ``nodes_psnr_db``, ``train_s``: the preset's own training command
   (``runner.fit_command``, as Train runs it) on the default fabric (the panel's embedded Synthetic
-  Fabric: 32 x 32 texels, ubo2014:every=3, seed 0): the held-out PSNR of the exact key-light decoder and
-  of closure mode from the asset's manifest (``summary``), and the fit's wall-clock seconds;
-* ``closure_x_principled``, ``key_x_principled``: ``benchmarks/bench_presets.py --no-train`` (for each
-  preset ``benchmarks/bench_closure_render.py --lights 1 --samples 4 36 --rounds 3 --lobe-hidden W W
-  --ramps R --key-hidden ...`` with its decoders: render cost per camera sample against a Principled BSDF in
-  the same interleaved rounds, OSL, one sun, 2 threads, ``benchmarks/render_cost.py``'s method), all three
-  in one run at a load of 1.5-1.6 (2026-12-24, after the decoders' loops got independent sums and the
-  shaders their own tangent reads); they vary about +-10 % between runs.
+  Fabric: 32 x 32 texels, ubo2014:every=3, seed 0): the held-out PSNR of the exact key-light decoder, of
+  closure mode and of the closure node group from the asset's manifest (``summary``), and the fit's
+  wall-clock seconds;
+* ``closure_x_principled``, ``key_x_principled``, ``nodes_x_principled``: the same command's render
+  columns (for each preset ``benchmarks/bench_closure_render.py --lights 1 --samples 4 36 --rounds 3
+  --lobe-hidden W W --ramps R --key-hidden ...`` with its decoders: render cost per camera sample against a
+  Principled BSDF in the same interleaved rounds, one sun, 2 threads, ``benchmarks/render_cost.py``'s
+  method; closure mode and exact key lights under OSL, the node group against Principled under SVM); they
+  vary between runs (Balanced's closure mode: 1.78 x in a run of 2026-12-24, 2.30 x in this one).
 
-Fast was measured on 2 CPU cores shared with other work, with ``--cap-minutes 60`` so that the load could
-not cut the budgets short (the figures are the step budgets'); Balanced on the same 2 cores idle, with its
-own cap (``bench_presets.py --presets BALANCED``; its budget ran whole); Accurate on the same 2 cores idle
-(``bench_presets.py --presets ACCURATE --cap-minutes 60``: the 30-minute cap was not reached, 689 s).
+All three in one run on 2 idle cores (load average 0.1 before, 1.8 after, 2026-12-25), every budget run
+whole (``max_steps``), the 60-minute cap not reached (Accurate: 558 s). Balanced's exact key-light decoder
+measured 31.13 dB in a run of 2026-12-17 and 29.77 dB in this one, same seed and steps (its closure mode
+27.88 and 27.89 dB): the figure is this run's.
+
 Update the dict, not the UI: ``tooltip()`` and the
 panel read it.
 """
@@ -44,16 +46,14 @@ HOLDOUT = DEFAULT_HOLDOUT   # fit's default validation split, which every preset
 
 # The figures measured with each preset's own budget (see above); None: not measured (the tooltip says so).
 MEASURED: dict[str, dict] = {
-    # bench_presets.py, 2 cores: 1,200 + 600 steps done; 195 s wall under a load average of 4-8
-    "FAST": {"psnr_db": 28.45, "closure_psnr_db": 27.44, "train_s": 195,
-             "closure_x_principled": 1.68, "key_x_principled": 0.80},
-    # bench_presets.py --presets BALANCED, 2 cores, idle (load 0.2): 6,000 + 4,000 steps done in 318 s
-    "BALANCED": {"psnr_db": 31.13, "closure_psnr_db": 27.88, "train_s": 318,
-                 "closure_x_principled": 1.78, "key_x_principled": 2.00},
-    # bench_presets.py --presets ACCURATE --cap-minutes 60, 2 cores, idle (load 0.2): 3,600 + 5,000 steps done
-    # in 689 s
-    "ACCURATE": {"psnr_db": 31.21, "closure_psnr_db": 31.49, "train_s": 689,
-                 "closure_x_principled": 3.71, "key_x_principled": 6.03},
+    # bench_presets.py --presets FAST BALANCED ACCURATE --cap-minutes 60, 2 idle cores, 2026-12-25: every
+    # budget ran whole (1,200 + 600, 6,000 + 4,000, 3,600 + 5,000 steps)
+    "FAST": {"psnr_db": 28.56, "closure_psnr_db": 27.40, "nodes_psnr_db": 27.31, "train_s": 55,
+             "closure_x_principled": 1.54, "key_x_principled": 0.98, "nodes_x_principled": 1.42},
+    "BALANCED": {"psnr_db": 29.77, "closure_psnr_db": 27.89, "nodes_psnr_db": 27.81, "train_s": 299,
+                 "closure_x_principled": 2.30, "key_x_principled": 2.38, "nodes_x_principled": 1.42},
+    "ACCURATE": {"psnr_db": 31.86, "closure_psnr_db": 30.96, "nodes_psnr_db": 30.41, "train_s": 558,
+                 "closure_x_principled": 4.26, "key_x_principled": 6.05, "nodes_x_principled": 2.02},
 }
 
 # The panel's presets: the trainer's (architecture and budgets, trainer/core/architecture.py: `fit --preset NAME`)
@@ -91,12 +91,17 @@ def tooltip(key: str) -> str:
         parts.append(lobe)
     if p.get("key_x_principled") is not None:
         parts.append(f"exact key lights ~{p['key_x_principled']:.1f} x Principled (one light)")
+    if p.get("nodes_x_principled") is not None:
+        parts.append(f"GPU/EEVEE node group ~{p['nodes_x_principled']:.1f} x Principled (SVM)")
     if p.get("closure_x_principled") is None and p.get("key_x_principled") is None:
         parts.append("render cost not measured")
     if p.get("psnr_db") is not None:
         text = f"held-out PSNR {p['psnr_db']:.1f} dB"
-        if p.get("closure_psnr_db") is not None:
-            text += f" ({p['closure_psnr_db']:.1f} dB in closure mode)"
+        modes = [f"{p[k]:.1f} dB {what}" for k, what in (("closure_psnr_db", "in closure mode"),
+                                                          ("nodes_psnr_db", "as the node group"))
+                 if p.get(k) is not None]
+        if modes:
+            text += f" ({', '.join(modes)})"
         parts.append(f"{text} on {MEASURED_ON}")
     else:
         parts.append("held-out PSNR with this budget not measured (benchmarks/bench_presets.py)")
@@ -113,7 +118,7 @@ def short_line(key: str) -> str:
 
 
 # Train for This Scene: the preset a shot's screen coverage needs (pixels of the material per frame, at most).
-# A sample that covers a few thousand pixels shows no difference between Fast's and Balanced's ~2.7 dB of
+# A sample that covers a few thousand pixels shows no difference between Fast's and Balanced's 1.2 dB of
 # held-out PSNR that a viewer could see at that size; Accurate pays only on close-ups.
 SUGGEST_PIXELS = (("FAST", 64 * 64), ("BALANCED", 512 * 512))
 

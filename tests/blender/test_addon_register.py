@@ -231,6 +231,10 @@ def test_preset_tooltips_show_the_numbers():
             assert f"~{p['closure_x_principled']:.1f} x a Principled BSDF's render cost" in desc
         else:
             assert "render cost not measured" in desc
+        if p.get("nodes_x_principled") is not None:
+            assert f"GPU/EEVEE node group ~{p['nodes_x_principled']:.1f} x Principled (SVM)" in desc
+        if p.get("nodes_psnr_db") is not None:
+            assert f"{p['nodes_psnr_db']:.1f} dB as the node group" in desc
 
 
 def test_interpreter_detection(tmp_path):
