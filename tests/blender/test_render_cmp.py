@@ -176,7 +176,11 @@ def test_demo_command_end_to_end(tmp_path):
     assert f"Report: {out / 'render' / 'report.md'}" in r.stdout
     doc = json.loads((out / "demo.json").read_text())
     assert set(doc["assets"]) == {"pca8", "pca16", "neural8"}
-    assert (out / "table.md").read_text().count("|") > 20
+    table = (out / "table.md").read_text()
+    assert table.count("|") > 20
+    for mode in ("closure", "nodes"):   # the neural asset in each mode it renders in, as eval would give it
+        assert doc["eval"]["neural8"][mode]["rmse"] > 0 and mode not in doc["eval"]["pca8"]
+    assert "| Neural(8) closure mode |" in table and "| Neural(8) node group |" in table
     assert (out / "render" / "contact_sheet.png").is_file()
 
 

@@ -13,7 +13,7 @@ from test_asset import neural_asset, pca_asset
 
 from trainer.commands.compare import compare_assets, markdown_table, plot_tradeoff
 from trainer.core import closure_tables, lobes
-from trainer.core.asset import write_asset
+from trainer.core.asset import read_asset, write_asset
 from trainer.core.dataset import DatasetInfo, DenseDataset
 from trainer.core.decoder import fade_limits, horizon_mask
 from trainer.core.errors import UsageError
@@ -70,6 +70,23 @@ def test_node_group_mode_is_the_node_groups_twin_at_every_sample(rng):
     assert res["rmse"] == pytest.approx(float(np.sqrt(np.mean((pred - ref) ** 2))), rel=1e-5)
     closure = evaluate_asset(a, ds, mode="closure")
     assert closure["mode"] == "closure" and closure["rmse"] != res["rmse"]   # tables approximate the decoder
+
+
+def test_compare_has_a_row_for_each_mode_an_asset_renders_in(tmp_path, rng):
+    a = with_lobes(bs.random_asset(4, width=5, latent_dim=4, hidden=(8,), seed=2), lobes, seed=2, hidden=(12,))
+    path = write_asset(a, tmp_path / "n.nbtf")
+    b = read_asset(path)
+    ds = unseen_dataset(rng, a)
+    rows = compare_assets([path], ds)
+    assert [r["label"] for r in rows] == ["Neural(4)", "Neural(4) closure mode", "Neural(4) node group"]
+    for r, mode in zip(rows, ("asset", "closure", "nodes")):
+        assert r["mode"] == mode and r["rmse"] == pytest.approx(evaluate_asset(b, ds, mode=mode)["rmse"], rel=1e-6)
+        assert r["compression_ratio"] == pytest.approx(r["input_coefficients"] / r["total"])
+    t = b.closure_tables
+    assert rows[1]["decoder"] == b.lobe_decoder.n_parameters and rows[1]["maps"] == rows[0]["maps"]
+    assert rows[2]["total"] == t.basis.size + t.mean.size + t.coeffs.size + 4 * 5   # + a cluster per texel
+    md = markdown_table(rows)
+    assert "| Neural(4) node group | `n.nbtf` |" in md
 
 
 def test_modes_the_asset_lacks_are_usage_errors(rng):

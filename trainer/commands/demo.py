@@ -1,8 +1,10 @@
 """``python -m trainer demo``: the whole job on the embedded default, end to end.
 
 Synthesize a sample BTF (woven fabric, closed-form ground truth), fit PCA and a
-neural BTF on 80 % of its configurations, evaluate both on all of them (the
-held-out ones test interpolation), tabulate and plot, then build the Blender
+neural BTF on 80 % of its configurations, evaluate each on all of them in every
+mode it renders in (the neural asset: exact key lights, closure mode and the
+closure node group; the held-out ones test interpolation) with one ``compare``,
+which tabulates and plots, then build the Blender
 material and render the comparison with ``render_cmp.py`` (bpy module), and
 print where the report is. Each step runs the same command a user would type,
 as a subprocess, so the demo exercises the real CLI.
@@ -124,7 +126,7 @@ def run_demo(out: pathlib.Path, size: int, sampling: str, minutes: float, render
             ("pca16", ["--method", "pca", "--latent", "16"]),
             ("neural8", ["--method", "neural", "--latent", "8", "--max-steps", str(steps),
                          "--lobe-steps", str(lobe_steps), "--max-minutes", f"{minutes:g}"]))
-    n_stages = 1 + len(fits) + len(fits) + 1 + (1 if render else 0)
+    n_stages = 1 + len(fits) + 1 + (1 if render else 0)
     stage = iter(range(1, n_stages + 1))
 
     def run(title: str, cmd: list[str]) -> str:
@@ -139,12 +141,19 @@ def run_demo(out: pathlib.Path, size: int, sampling: str, minutes: float, render
         run(f"fitting {label}", [py, "-m", "trainer", "fit", str(src), str(path), *extra, "--holdout", "0.2",
                                  "--seed", "0", "--overwrite", "--json", "--progress-jsonl"])
         assets[label] = path
-    evals = {}
+    rows = json.loads(run("evaluating every asset in every mode on every configuration",
+                          [py, "-m", "trainer", "compare", *map(str, assets.values()), "--src", str(src),
+                           "--markdown", str(out / "table.md"), "--plot", str(out / "error_vs_compression.png"),
+                           "--json"]))["rows"]
+    evals = {}   # per asset: its own mode's metrics, closure mode's and the node group's under their names
     for label, path in assets.items():
-        evals[label] = json.loads(run(f"evaluating {label} on every configuration",
-                                      [py, "-m", "trainer", "eval", str(path), str(src), "--json"]))
-    run("tabulating", [py, "-m", "trainer", "compare", *map(str, assets.values()), "--src", str(src),
-                       "--markdown", str(out / "table.md"), "--plot", str(out / "error_vs_compression.png")])
+        for row in (r for r in rows if r["asset"] == path.name):
+            entry = {**row["metrics"], "coefficients": {k: row[k] for k in ("decoder", "maps", "total")},
+                     "compression_ratio": row["compression_ratio"], "bytes_on_disk": row["bytes_on_disk"]}
+            if row["mode"] == "asset":
+                evals[label] = {**entry, **evals.get(label, {})}
+            else:
+                evals.setdefault(label, {})[row["mode"]] = entry
     report = {"source": str(src), "assets": {k: str(v) for k, v in assets.items()}, "eval": evals,
               "table": str(out / "table.md"), "plot": str(out / "error_vs_compression.png"),
               "neural_steps": [steps, lobe_steps]}
