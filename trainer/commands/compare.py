@@ -128,11 +128,14 @@ def plot_tradeoff(rows: list[dict], path) -> pathlib.Path:
                 ax.annotate(r["label"], (r["compression_ratio"], r["rmse"]), textcoords="offset points",
                             xytext=(5, 4), fontsize=8)
     ax.set_xscale("log")
+    ax.xaxis.set_major_locator(matplotlib.ticker.LogLocator(subs=(1.0, 2.0, 5.0)))   # 20, 50, 100, ...:
+    ax.xaxis.set_major_formatter(matplotlib.ticker.FormatStrFormatter("%g"))       # labels a decade
+    ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())                # can hold
     ax.set_xlabel("compression ratio (input / stored coefficients)")
     ax.set_ylabel("RMSE (linear RGB)")
     ax.set_title("Error against compression")
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend()
+    ax.legend(fontsize=8)
     fig.tight_layout()
     out = pathlib.Path(path)
     fig.savefig(out)
