@@ -77,6 +77,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def fit_all(args, out: pathlib.Path) -> list[dict]:
     from trainer.commands.cli_fit import FitOptions, fit_asset
+    from trainer.commands.compare import mode_coefficients
     from trainer.core.asset import bytes_on_disk, write_asset
     from trainer.core.sampling import parse_spec
     from trainer.synth import make_synthetic
@@ -112,19 +113,19 @@ def fit_all(args, out: pathlib.Path) -> list[dict]:
         closure, nodes = training.get("holdout_closure"), training.get("holdout_nodes")
         if closure is not None:
             lob = asset.lobe_decoder
-            coeffs = counts["maps"] + lob.n_parameters
+            c = mode_coefficients(asset, "closure", counts)
             rows.append({**rows[-1], "label": f"closure {label} (lobes {'x'.join(map(str, lob.hidden_widths))})",
                          "method": "closure", "holdout_rmse": closure["rmse"], "holdout_psnr": closure["psnr"],
-                         "coefficients": coeffs, "decoder_coefficients": lob.n_parameters})
+                         "coefficients": c["total"], "decoder_coefficients": c["decoder"]})
             rows[-2]["coefficients"] -= lob.n_parameters   # each row counts the decoder its mode renders
             rows[-2]["decoder_coefficients"] -= lob.n_parameters
         if nodes is not None:   # the tables alone: the node group reads neither latents nor decoders
             tab = asset.closure_tables
+            c = mode_coefficients(asset, "nodes", counts)
             rows.append({**rows[-1], "label": f"node group {label} ({tab.n_clusters} x {tab.rank}, "
                                               f"{tab.views}x{tab.views} views)",
                          "method": "nodes", "holdout_rmse": nodes["rmse"], "holdout_psnr": nodes["psnr"],
-                         "coefficients": int(sum(a.size for a in tab.to_arrays().values())),
-                         "decoder_coefficients": int(tab.basis.size)})
+                         "coefficients": c["total"], "decoder_coefficients": c["decoder"]})
     return rows
 
 

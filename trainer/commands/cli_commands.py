@@ -178,11 +178,8 @@ def lobes_command(args) -> int:
     return _write_and_report(asset, out, True, log, args.json)
 
 
-EVAL_KEYS = ("rmse", "rmse_preprocessed", "psnr", "relative_rmse", "mae", "n_samples", "seconds")
-
-
 def eval_command(args) -> int:
-    from ..fitting.evaluate import evaluate_asset
+    from ..fitting.evaluate import METRIC_KEYS, MODE_NAMES, evaluate_asset, modes_of
     asset = read_asset(args.asset)
     dataset = _open(args.src, getattr(args, "orientation", None))
     crop = parse_crop(args.crop) if getattr(args, "crop", None) else asset.manifest.get("source", {}).get("crop")
@@ -190,14 +187,10 @@ def eval_command(args) -> int:
         dataset = dataset.crop(*crop)
     say(f"evaluating {args.asset} on {dataset.source}: {dataset.n_texels * dataset.n_configs:,} samples")
     res = evaluate_asset(asset, dataset)
-    if asset.lobe_decoder is not None:   # closure mode, under the same keys
-        say("evaluating closure mode (the lobe decoder)")
-        closure = evaluate_asset(asset, dataset, mode="closure")
-        res["closure"] = {k: closure[k] for k in EVAL_KEYS}
-    if asset.closure_tables is not None:   # the closure node group (GPU Cycles, EEVEE), under the same keys
-        say("evaluating the closure node group (its tables)")
-        nodes = evaluate_asset(asset, dataset, mode="nodes")
-        res["nodes"] = {k: nodes[k] for k in EVAL_KEYS}
+    for mode in modes_of(asset)[1:]:   # closure mode, the closure node group (GPU Cycles, EEVEE): the same keys
+        say(f"evaluating the {MODE_NAMES[mode]}")
+        other = evaluate_asset(asset, dataset, mode=mode)
+        res[mode] = {k: other[k] for k in METRIC_KEYS}
     if args.json:
         _emit(res)
     else:

@@ -270,25 +270,22 @@ def _warn_time_cap(stage: str, max_steps, stats: dict, note) -> None:
 HOLDOUT_KEYS = ("rmse", "rmse_preprocessed", "psnr", "relative_rmse", "n_samples")
 
 
-HOLDOUT_OF = {"closure": ("holdout_closure", "closure mode"), "nodes": ("holdout_nodes", "closure node group")}
-
-
 def record_holdouts(asset: Asset, dataset, hold_idx, note) -> None:
     """``training.holdout_closure`` and ``training.holdout_nodes``: closure mode's and the closure node group's
     metrics on the held-out configurations (those the asset has), under the keys of ``training.holdout``.
     Figures of an earlier decoder or earlier tables are dropped, also where nothing is held out."""
-    from ..fitting.evaluate import evaluate_asset
+    from ..fitting.evaluate import MODE_NAMES, evaluate_asset, modes_of
 
     training = asset.manifest.setdefault("training", {})
     held = dataset.with_sampling_subset(hold_idx) if len(hold_idx) else None
-    for mode, present in (("closure", asset.lobe_decoder), ("nodes", asset.closure_tables)):
-        key, what = HOLDOUT_OF[mode]
-        training.pop(key, None)
-        if present is None or held is None:
+    present = modes_of(asset)
+    for mode, what in MODE_NAMES.items():
+        training.pop(f"holdout_{mode}", None)
+        if mode not in present or held is None:
             continue
         res = evaluate_asset(asset, held, mode=mode)
         note(f"held-out configurations, {what}: rmse {res['rmse']:.5g}, preprocessed {res['rmse_preprocessed']:.5g}")
-        training[key] = {k: res[k] for k in HOLDOUT_KEYS}
+        training[f"holdout_{mode}"] = {k: res[k] for k in HOLDOUT_KEYS}
 
 
 def _fit_lobes(train, hold, latents, options: FitOptions, note, log, minutes: float | None = None,

@@ -26,20 +26,13 @@ COLUMNS = ("asset", "method", "k", "rmse", "rmse_preprocessed", "psnr", "decoder
            "compression_ratio", "bytes_on_disk")
 
 
-MODE_LABELS = {"closure": "closure mode", "nodes": "node group"}
-METRICS = ("rmse", "rmse_preprocessed", "psnr", "relative_rmse", "mae", "n_samples", "seconds")
+MODE_LABELS = {"closure": "closure mode", "nodes": "node group"}   # after the asset's label: "Neural(8) ..."
 
 
 def label(row: dict) -> str:
     base = f"{'Neural' if row['method'] == 'neural' else 'PCA'}({row['k']})"
     mode = MODE_LABELS.get(row.get("mode"))
     return f"{base} {mode}" if mode else base
-
-
-def modes_of(asset) -> list[str]:
-    """The modes an asset renders in (``evaluate_asset``'s): its own, closure mode, the closure node group."""
-    return ["asset"] + (["closure"] if getattr(asset, "lobe_decoder", None) is not None else []) \
-        + (["nodes"] if getattr(asset, "closure_tables", None) is not None else [])
 
 
 def mode_coefficients(asset, mode: str, counts: dict) -> dict:
@@ -57,7 +50,7 @@ def mode_coefficients(asset, mode: str, counts: dict) -> dict:
 def compare_assets(paths, dataset, log=None) -> list[dict]:
     """One row per asset and mode it renders in (``modes_of``): its evaluation on ``dataset`` (flattened
     coefficient counts, ``mode``; ``metrics``: every key of the evaluation's)."""
-    from ..fitting.evaluate import evaluate_asset
+    from ..fitting.evaluate import METRIC_KEYS, evaluate_asset, modes_of
     if not paths:
         raise UsageError("compare: give at least one asset")
     rows = []
@@ -75,7 +68,7 @@ def compare_assets(paths, dataset, log=None) -> list[dict]:
             row["mode"] = mode
             row["asset"] = pathlib.Path(asset.path).name if asset.path is not None else asset.name
             row["label"] = label(row)
-            row["metrics"] = {k: res.get(k) for k in METRICS}
+            row["metrics"] = {k: res.get(k) for k in METRIC_KEYS}
             rows.append(row)
     return rows
 

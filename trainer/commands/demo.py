@@ -150,10 +150,10 @@ def run_demo(out: pathlib.Path, size: int, sampling: str, minutes: float, render
         for row in (r for r in rows if r["asset"] == path.name):
             entry = {**row["metrics"], "coefficients": {k: row[k] for k in ("decoder", "maps", "total")},
                      "compression_ratio": row["compression_ratio"], "bytes_on_disk": row["bytes_on_disk"]}
-            if row["mode"] == "asset":
-                evals[label] = {**entry, **evals.get(label, {})}
+            if row["mode"] == "asset":   # compare gives an asset's own row first
+                evals[label] = entry
             else:
-                evals.setdefault(label, {})[row["mode"]] = entry
+                evals[label][row["mode"]] = entry
     report = {"source": str(src), "assets": {k: str(v) for k, v in assets.items()}, "eval": evals,
               "table": str(out / "table.md"), "plot": str(out / "error_vs_compression.png"),
               "neural_steps": [steps, lobe_steps]}

@@ -39,6 +39,16 @@ from ..core.reconstruct import pca_at_directions
 
 BAND_ELEMENTS = 1 << 21   # hidden activations per decoder chunk (floats)
 MODES = ("asset", "closure", "nodes")   # what evaluate_asset evaluates (see there)
+MODE_NAMES = {"closure": "closure mode", "nodes": "closure node group"}
+METRIC_KEYS = ("rmse", "rmse_preprocessed", "psnr", "relative_rmse", "mae", "n_samples", "seconds")   # per mode
+
+
+def modes_of(asset) -> list[str]:
+    """The modes ``asset`` renders in, in ``MODES`` order: its own; closure mode with a lobe decoder; the
+    closure node group with its tables."""
+    present = {"asset": True, "closure": getattr(asset, "lobe_decoder", None) is not None,
+               "nodes": getattr(asset, "closure_tables", None) is not None}
+    return [m for m in MODES if present[m]]
 
 
 def _check_mode(mode: str) -> None:
