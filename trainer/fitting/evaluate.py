@@ -94,6 +94,15 @@ class _NeuralBatch:
         return h.reshape(n, C, 3)
 
 
+def view_groups(view_dirs: np.ndarray) -> list[np.ndarray]:
+    """The configurations' indices grouped by view (rounded to 1e-6): a group shares one wo, so a per-view
+    evaluation (lobe decoder, table lookup) runs once for it."""
+    keys = np.round(np.asarray(view_dirs, np.float64), 6)
+    _, inverse = np.unique(keys, axis=0, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    return [np.flatnonzero(inverse == v) for v in range(int(inverse.max()) + 1)] if inverse.size else []
+
+
 class _LobeBatch:
     """Closure mode's f_cos over (texels x configurations): the lobe decoder once per (texel, view)."""
 
@@ -101,9 +110,7 @@ class _LobeBatch:
         self.dec = lobe_decoder
         self.light = np.asarray(light_dirs, np.float64)
         self.view = np.asarray(view_dirs, np.float64)
-        keys = np.round(self.view, 6)
-        self.views, self.inverse = np.unique(keys, axis=0, return_inverse=True)
-        self.inverse = self.inverse.reshape(-1)
+        self.groups = view_groups(self.view)
 
     def __call__(self, latents: np.ndarray, mean: np.ndarray) -> np.ndarray:
         """latents (n, k), whitening means (n, 3) -> linear f_cos (n, C, 3) float32."""
@@ -111,8 +118,7 @@ class _LobeBatch:
 
         n, C = latents.shape[0], self.light.shape[0]
         out = np.empty((n, C, 3), dtype=np.float32)
-        for v in range(self.views.shape[0]):
-            cfg = np.flatnonzero(self.inverse == v)
+        for cfg in self.groups:
             wo = self.view[cfg[0]]
             params = lobe_params(self.dec.layout, evaluate_raw(self.dec, latents, wo), mean)
             for c in cfg:
@@ -129,8 +135,7 @@ class _TableBatch:
         self.light = np.asarray(light_dirs, np.float64)
         self.view = np.asarray(view_dirs, np.float64)
         self.view_fade = float(view_fade)
-        self.views, self.inverse = np.unique(np.round(self.view, 6), axis=0, return_inverse=True)
-        self.inverse = self.inverse.reshape(-1)
+        self.groups = view_groups(self.view)
 
     def __call__(self, texels: np.ndarray) -> np.ndarray:
         """flat texel indices (n,) -> linear f_cos (n, C, 3) float32."""
@@ -138,8 +143,7 @@ class _TableBatch:
 
         n, C = texels.shape[0], self.light.shape[0]
         out = np.empty((n, C, 3), dtype=np.float32)
-        for v in range(self.views.shape[0]):
-            cfg = np.flatnonzero(self.inverse == v)
+        for cfg in self.groups:
             wo = self.view[cfg[0]]
             ch = lookup(self.tables, wo, texels)
             for c in cfg:
